@@ -1,0 +1,1 @@
+"""Benchmarks: figures, not pass/fail tests. Each prints medians; run them via ``launch.py bench``."""
