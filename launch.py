@@ -3,6 +3,10 @@
 
 from __future__ import annotations
 
+import sys
+import time
+from pathlib import Path
+
 import click
 
 
@@ -10,6 +14,172 @@ import click
 def cli() -> None:
     """Transfer reinforcement learning for collision avoidance (Liu and Jin), split into a game
     process and a learner process."""
+
+
+
+# ------------------------------------------------------------------------------- run config
+def config_options(f):  # type: ignore[no-untyped-def]
+    """The options that build a RunConfig, shared by train, learner and game."""
+    options = [
+        click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path),
+                     help="A resolved config.json (as written into a run directory); other "
+                          "config options then must not be given."),
+        click.option("--profile", type=click.Choice(["quick", "paper"]), default="quick",
+                     show_default=True, help="Named preset: quick (rays, CPU minutes) or paper "
+                                             "(the paper's table; pixels, for a GPU)."),
+        click.option("--task", type=click.Choice(["source", "target"]), help="Task to train on."),
+        click.option("--obs", type=click.Choice(["pixels", "rays"]), help="Observation mode."),
+        click.option("--seed", type=click.IntRange(min=0), help="Seed of the whole run."),
+        click.option("--frames", type=click.IntRange(min=1), help="Training budget [frames]."),
+        click.option("--async", "async_mode", is_flag=True, default=None,
+                     help="Act with the latest weights (faster, not reproducible) instead of the "
+                          "deterministic weight schedule."),
+    ]
+    for option in reversed(options):
+        f = option(f)
+    return f
+
+
+def resolve_config(config_path, profile, task, obs, seed, frames, async_mode):  # type: ignore[no-untyped-def]
+    from experiment.config import PROFILES, load_config, with_overrides
+
+    overrides = {"env.task": task, "env.obs": obs, "seed": seed, "total_frames": frames,
+                 "acting.mode": "async" if async_mode else None}
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    try:
+        if config_path is not None:
+            if overrides:
+                raise click.UsageError(f"--config cannot be combined with {sorted(overrides)}")
+            return load_config(config_path)
+        return with_overrides(PROFILES[profile](), **overrides)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc)) from None
+
+
+def default_run_dir(config) -> Path:  # type: ignore[no-untyped-def]
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"{config.env.task}-{config.env.obs}-s{config.seed}-{stamp}"
+
+
+device_option = click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
+                             show_default=True, help="Where the learner trains.")
+progress_option = click.option("--progress/--no-progress", default=True, show_default=True,
+                               help="Show a live progress line on stderr.")
+
+
+def fail(message: str) -> None:
+    click.echo(f"error: {message}", err=True)
+    sys.exit(1)
+
+
+@cli.command()
+@config_options
+@click.option("--run-dir", type=click.Path(file_okay=False, path_type=Path),
+              help="Run directory (default: runs/TASK-OBS-sSEED-TIME).")
+@click.option("--endpoint", default=None, help="Endpoint the learner binds (default: a free "
+                                               "loopback TCP port).")
+@device_option
+@progress_option
+def train(config_path, profile, task, obs, seed, frames, async_mode, run_dir, endpoint, device,
+          progress) -> None:  # type: ignore[no-untyped-def]
+    """Train: start a learner and a game as two child processes, then evaluate the network."""
+    from experiment.run import RunFailed
+    from experiment.run import train as run_train
+
+    config = resolve_config(config_path, profile, task, obs, seed, frames, async_mode)
+    run_dir = run_dir or default_run_dir(config)
+    click.echo(f"run directory: {run_dir}")
+    try:
+        summary = run_train(config, run_dir, device=device, endpoint=endpoint, progress=progress)
+    except RunFailed as exc:
+        fail(str(exc))
+    click.echo(f"trained {summary['frames']:,} frames, {summary['updates']:,} updates, "
+               f"{summary['episodes']:,} episodes in {summary['seconds']:.0f} s")
+    if "eval" in summary:
+        ev = summary["eval"]
+        click.echo(f"greedy evaluation: {ev['success_rate']:.0%} success over {ev['episodes']} "
+                   f"episodes on the {ev['task']} task (mean return {ev['mean_return']:.1f}); "
+                   f"network: {run_dir / summary['final_checkpoint']}")
+
+
+@cli.command()
+@config_options
+@click.option("--run-dir", type=click.Path(file_okay=False, path_type=Path),
+              help="Run directory (default: runs/TASK-OBS-sSEED-TIME).")
+@click.option("--endpoint", default="tcp://127.0.0.1:5555", show_default=True,
+              help="ZeroMQ endpoint to bind.")
+@device_option
+@click.option("--backend", default="torch-dqn", show_default=True, help="Learner backend.")
+@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
+              help="torch threads (1 where game and learner share two cores).")
+@progress_option
+def learner(config_path, profile, task, obs, seed, frames, async_mode, run_dir, endpoint, device,
+            backend, threads, progress) -> None:  # type: ignore[no-untyped-def]
+    """Start the learner process: bind, wait for a game, train, write the run directory."""
+    from experiment.run import run_learner, watch_parent
+    from learner.server import LearnerStopped
+
+    watch_parent()
+    config = resolve_config(config_path, profile, task, obs, seed, frames, async_mode)
+    run_dir = run_dir or default_run_dir(config)
+    click.echo(f"learner: run directory {run_dir}, listening on {endpoint}", err=True)
+    try:
+        run_learner(config, run_dir, endpoint, device=device, backend=backend, threads=threads,
+                    progress=progress)
+    except LearnerStopped as exc:
+        fail(f"learner: {exc}")
+    except KeyboardInterrupt:
+        fail("learner: interrupted")
+    except ValueError as exc:
+        fail(f"learner: {exc}")
+
+
+@cli.command()
+@config_options
+@click.option("--connect", default="tcp://127.0.0.1:5555", show_default=True,
+              help="The learner's endpoint.")
+@click.option("--game-id", default="game-0", show_default=True, help="This game's name.")
+@progress_option
+def game(config_path, profile, task, obs, seed, frames, async_mode, connect, game_id,
+         progress) -> None:  # type: ignore[no-untyped-def]
+    """Start the game process: play, stream transitions to the learner, act with its weights."""
+    from experiment.run import run_game, watch_parent
+    from protocol.transport import PeerTimeout, RemoteError
+
+    watch_parent()
+    config = resolve_config(config_path, profile, task, obs, seed, frames, async_mode)
+    try:
+        summary = run_game(config, connect, game_id=game_id, progress=progress)
+    except (PeerTimeout, RemoteError, RuntimeError) as exc:
+        fail(f"game: {exc}")
+    except KeyboardInterrupt:
+        fail("game: interrupted")
+    click.echo(f"game: {summary['frames']:,} frames, {summary['episodes']:,} episodes in "
+               f"{summary['seconds']:.0f} s", err=True)
+
+
+@cli.command()
+@click.argument("checkpoint", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--task", type=click.Choice(["source", "target"]), default="source",
+              show_default=True, help="Task to evaluate on.")
+@click.option("--episodes", type=click.IntRange(min=1), default=100, show_default=True,
+              help="Greedy episodes.")
+@click.option("--seed", type=click.IntRange(min=0), default=1_000_003, show_default=True,
+              help="Seed of the evaluation layouts.")
+@click.option("--n-rays", type=click.IntRange(min=4), default=24, show_default=True,
+              help="Rays, for a rays network.")
+def evaluate(checkpoint, task, episodes, seed, n_rays) -> None:  # type: ignore[no-untyped-def]
+    """Run greedy episodes with a saved network (numpy only) and print the success rate."""
+    from experiment.evaluate import evaluate as run_evaluate
+    from learner.checkpoint import CheckpointError
+
+    try:
+        result = run_evaluate(checkpoint, task=task, episodes=episodes, seed=seed, n_rays=n_rays)
+    except CheckpointError as exc:
+        fail(str(exc))
+    click.echo(f"{result['success_rate']:.0%} success over {episodes} greedy episodes on the "
+               f"{task} task; mean return {result['mean_return']:.1f}, mean length "
+               f"{result['mean_length']:.1f}; outcomes {result['outcomes']}")
 
 
 @cli.command()

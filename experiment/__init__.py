@@ -1,0 +1,1 @@
+"""On top of the game and the learner: run configs and profiles, run directories, experiments."""

@@ -1,0 +1,148 @@
+"""A run's full configuration, its profiles, its JSON form and its hash.
+
+A :class:`RunConfig` gathers the per-concern dataclasses (environment, acting, learner) with the
+seed and the frame budget. Both processes of a run are started from the same config; the game
+announces ``config_hash(config)`` in its Hello and the learner refuses a different one, so a
+split run cannot silently mix two configurations. Process-local settings (endpoints, device, run
+directory, progress display) are not part of the config: they do not change the results
+(except ``--device``, whose floating-point results may differ between CPU and GPU).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import types
+import typing
+from dataclasses import dataclass, field, fields, is_dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from game.config import ActingConfig, EnvConfig
+from game.policy import EpsilonSchedule
+from learner.config import DQNConfig, LearnerConfig
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything that decides what a training run computes."""
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    acting: ActingConfig = field(default_factory=ActingConfig)
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    seed: int = 0  # seeds layouts, actions, network initialisation and replay sampling
+    total_frames: int = 50_000  # [frames] training budget
+    eval_episodes: int = 100  # greedy episodes evaluated after training
+
+    def __post_init__(self) -> None:
+        if type(self.seed) is not int or self.seed < 0:
+            raise ValueError(f"RunConfig.seed must be an int >= 0, got {self.seed!r}")
+        if type(self.total_frames) is not int or self.total_frames < 1:
+            raise ValueError(f"RunConfig.total_frames must be an int >= 1, got {self.total_frames!r}")
+        if type(self.eval_episodes) is not int or self.eval_episodes < 0:
+            raise ValueError(f"RunConfig.eval_episodes must be an int >= 0, got {self.eval_episodes!r}")
+
+
+def quick_profile() -> RunConfig:
+    """Rays, a budget that trains the source task in minutes on a CPU: 60,000 frames, ε annealed
+    over the first 30,000, one update every 2 frames (16 samples per stored transition)."""
+    return RunConfig(acting=ActingConfig(epsilon=EpsilonSchedule(1.0, 0.1, 30_000)),
+                     learner=LearnerConfig(train_period=2), total_frames=60_000)
+
+
+def paper_profile() -> RunConfig:
+    """The paper's table: pixels, replay 50,000, batch 32, γ 0.99, Adam 0.001, ε 1 → 0.1 over 1M
+    frames. Its budget is for a GPU: the paper trains 50,000 episodes (about 4.3M frames)."""
+    return RunConfig(env=EnvConfig(obs="pixels"),
+                     acting=ActingConfig(epsilon=EpsilonSchedule(1.0, 0.1, 1_000_000),
+                                         weight_period=1_000, weight_lag=1_000, send_batch=50),
+                     learner=LearnerConfig(learning_starts=10_000, train_period=4,
+                                           credit_window=4_000),
+                     total_frames=4_300_000)
+
+
+PROFILES = {"quick": quick_profile, "paper": paper_profile}
+
+
+# ------------------------------------------------------------------------------- JSON and hash
+def to_dict(config: Any) -> Any:
+    """A JSON-ready dict of a (nested) config dataclass; tuples become lists."""
+    if is_dataclass(config):
+        return {f.name: to_dict(getattr(config, f.name)) for f in fields(config)}
+    if isinstance(config, tuple):
+        return [to_dict(v) for v in config]
+    return config
+
+
+def from_dict(cls: type, data: Any, where: str = "") -> Any:
+    """Rebuild ``cls`` from ``to_dict``'s output; unknown or mistyped keys are errors naming them."""
+    where = where or cls.__name__
+    if not isinstance(data, dict):
+        raise ValueError(f"{where}: expected an object, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ValueError(f"{where}: unknown field(s) {sorted(unknown)}; known: {sorted(names)}")
+    kwargs = {}
+    for name, value in data.items():
+        hint = hints[name]
+        if is_dataclass(hint):
+            kwargs[name] = from_dict(hint, value, f"{where}.{name}")
+        elif typing.get_origin(hint) is tuple:
+            if not isinstance(value, list):
+                raise ValueError(f"{where}.{name}: expected a list, got {value!r}")
+            kwargs[name] = tuple(value)
+        elif hint is float and isinstance(value, int) and not isinstance(value, bool):
+            kwargs[name] = float(value)
+        else:
+            base = typing.get_origin(hint) or hint
+            if isinstance(base, type) and base is not types.NoneType and not isinstance(value, base):
+                raise ValueError(f"{where}.{name}: expected {base.__name__}, got {value!r}")
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+def config_hash(config: RunConfig) -> str:
+    """A short, stable hash of the config (sorted-key JSON, SHA-256, 16 hex digits)."""
+    text = json.dumps(to_dict(config), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def save_config(config: RunConfig, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    body = {"config_hash": config_hash(config), "config": to_dict(config)}
+    path.write_text(json.dumps(body, indent=2) + "\n", encoding="utf-8")
+
+
+def load_config(path: Path) -> RunConfig:
+    """The RunConfig in ``path`` (as written by :func:`save_config`), its hash checked."""
+    path = Path(path)
+    try:
+        body = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ValueError(f"config file {path} does not exist") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"config file {path} is not valid JSON: {exc}") from None
+    config = from_dict(RunConfig, body.get("config"), "RunConfig")
+    if body.get("config_hash") not in (None, config_hash(config)):
+        raise ValueError(f"config file {path}: its config_hash {body['config_hash']} does not match "
+                         f"its contents ({config_hash(config)}); was it edited by hand?")
+    return config
+
+
+def with_overrides(config: RunConfig, **changes: Any) -> RunConfig:
+    """``config`` with dotted-path fields replaced, e.g. ``{"env.obs": "pixels"}``."""
+    for path, value in changes.items():
+        config = _replace_path(config, path.split("."), value)
+    return config
+
+
+def _replace_path(obj: Any, parts: list[str], value: Any) -> Any:
+    name = parts[0]
+    if not dataclasses.is_dataclass(obj) or name not in {f.name for f in fields(obj)}:
+        raise ValueError(f"unknown config field {name!r} in {type(obj).__name__}")
+    if len(parts) == 1:
+        return replace(obj, **{name: value})
+    return replace(obj, **{name: _replace_path(getattr(obj, name), parts[1:], value)})

@@ -1,0 +1,148 @@
+"""Starting a run's processes: the learner, the game, and ``train``, which runs both as children.
+
+``train`` writes the resolved config into the run directory, starts ``launch.py learner`` and
+``launch.py game`` as child processes on a free loopback port, and waits. If either child fails,
+the other is stopped and the failure is reported plainly; Ctrl-C stops both. Children watch their
+parent and exit if it disappears, so no orphan outlives a killed ``train``. After training, the
+final network is evaluated greedily and the result written to ``eval.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from experiment.config import RunConfig, config_hash, save_config
+
+ROOT = Path(__file__).resolve().parents[1]
+PARENT_ENV = "TRL_PARENT_PID"
+
+
+class RunFailed(RuntimeError):
+    """A child process of a run failed; the message says which and how."""
+
+
+def watch_parent() -> None:
+    """If started by ``train``, exit as soon as that parent process is gone (no orphans)."""
+    parent = os.environ.get(PARENT_ENV)
+    if not parent:
+        return
+
+    def watch() -> None:
+        while True:
+            if os.getppid() != int(parent):
+                os._exit(3)
+            time.sleep(0.5)
+
+    threading.Thread(target=watch, daemon=True, name="parent-watch").start()
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp://127.0.0.1:{s.getsockname()[1]}"
+
+
+# ------------------------------------------------------------------------------- the processes
+def run_learner(config: RunConfig, run_dir: Path, endpoint: str, device: str = "auto",
+                backend: str = "torch-dqn", threads: int = 1, progress: bool = True) -> dict:
+    """The learner process: serve one game until it says Bye; returns the learner's summary."""
+    import torch
+
+    from game.client import env_spec  # pure: builds the EnvSpec, imports no pygame
+    from learner.backends import make_backend
+    from learner.server import LearnerServer
+    from protocol.models import arch_for
+
+    torch.set_num_threads(threads)
+    spec = env_spec(config.env)
+    arch = arch_for(spec, hidden=config.learner.dqn.hidden)
+    save_config(config, run_dir / "config.json")
+    model = make_backend(backend, arch, config.learner.dqn, seed=config.seed, device=device)
+    server = LearnerServer(config.learner, spec, arch, model, seed=config.seed,
+                           config_hash=config_hash(config), run_dir=run_dir, endpoint=endpoint,
+                           weight_period=config.acting.weight_period,
+                           weight_lag=config.acting.weight_lag, mode=config.acting.mode,
+                           total_frames=config.total_frames,
+                           progress=progress)
+    server.serve()
+    return json.loads((run_dir / "learner_summary.json").read_text())
+
+
+def run_game(config: RunConfig, endpoint: str, game_id: str = "game-0",
+             progress: bool = True) -> dict:
+    """The game process: play the run's frames against the learner at ``endpoint``."""
+    from game.client import GameClient
+
+    client = GameClient(config.env, config.acting, seed=config.seed,
+                        config_hash=config_hash(config), endpoint=endpoint, game_id=game_id,
+                        reply_timeout=config.learner.idle_timeout, progress=progress)
+    return client.run(config.total_frames)
+
+
+# ------------------------------------------------------------------------------- train
+def _child(args: list[str]) -> subprocess.Popen:
+    env = dict(os.environ, **{PARENT_ENV: str(os.getpid())})
+    return subprocess.Popen([sys.executable, str(ROOT / "launch.py"), *args], env=env, cwd=ROOT)
+
+
+def _stop(procs: dict[str, subprocess.Popen], grace: float = 5.0) -> None:
+    for proc in procs.values():
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + grace
+    for proc in procs.values():
+        try:
+            proc.wait(max(deadline - time.monotonic(), 0.1))
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str | None = None,
+          backend: str = "torch-dqn", progress: bool = True, evaluate_after: bool = True) -> dict:
+    """Train through two child processes; returns the learner summary plus the evaluation."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    config_path = run_dir / "config.json"
+    save_config(config, config_path)
+    endpoint = endpoint or free_endpoint()
+    procs = {
+        "learner": _child(["learner", "--config", str(config_path), "--run-dir", str(run_dir),
+                           "--endpoint", endpoint, "--device", device, "--backend", backend,
+                           "--progress" if progress else "--no-progress"]),
+    }
+    procs["game"] = _child(["game", "--config", str(config_path), "--connect", endpoint,
+                            "--no-progress"])
+    try:
+        while all(p.poll() is None for p in procs.values()):
+            time.sleep(0.1)
+        failed = {name: p.returncode for name, p in procs.items()
+                  if p.poll() is not None and p.returncode != 0}
+        if failed:
+            name, code = next(iter(failed.items()))
+            raise RunFailed(f"the {name} process exited with code {code} (its messages are above); "
+                            f"the other process was stopped. Run directory: {run_dir}")
+        for name, proc in procs.items():
+            if proc.wait(timeout=max(config.learner.idle_timeout, 10.0)) != 0:
+                raise RunFailed(f"the {name} process exited with code {proc.returncode}")
+    except KeyboardInterrupt:
+        raise RunFailed(f"interrupted; both processes were stopped. Run directory: {run_dir}") from None
+    finally:
+        _stop(procs)
+    summary = json.loads((run_dir / "learner_summary.json").read_text())
+    if evaluate_after and config.eval_episodes:
+        from experiment.evaluate import evaluate
+
+        result = evaluate(run_dir / summary["final_checkpoint"], task=config.env.task,
+                          episodes=config.eval_episodes, seed=config.seed + 1_000_003,
+                          n_rays=config.env.n_rays)
+        (run_dir / "eval.json").write_text(json.dumps(result, indent=2) + "\n")
+        summary["eval"] = result
+    return summary

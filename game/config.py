@@ -1,0 +1,52 @@
+"""The game process's configuration: what it plays and how it acts. Pure dataclasses."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from game.env import OBS_MODES
+from game.policy import EpsilonSchedule
+from game.rays import DEFAULT_N_RAYS
+from game.world import TASKS
+
+MODES = ("deterministic", "async")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Which environment the game runs."""
+
+    task: str = "source"  # "source" or "target"
+    obs: str = "rays"  # "pixels" or "rays"
+    n_rays: int = DEFAULT_N_RAYS  # rays for obs="rays"
+
+    def __post_init__(self) -> None:
+        if self.task not in TASKS:
+            raise ValueError(f"EnvConfig.task: unknown task {self.task!r}; known: {sorted(TASKS)}")
+        if self.obs not in OBS_MODES:
+            raise ValueError(f"EnvConfig.obs: unknown observation mode {self.obs!r}; known: {OBS_MODES}")
+        if not 4 <= self.n_rays <= 256:
+            raise ValueError(f"EnvConfig.n_rays must be in 4..256, got {self.n_rays}")
+
+
+@dataclass(frozen=True)
+class ActingConfig:
+    """How the game acts and how it keeps its acting weights fresh."""
+
+    epsilon: EpsilonSchedule = field(default_factory=EpsilonSchedule)
+    weight_period: int = 500  # [frames] K: the acting weights are refreshed every K frames
+    weight_lag: int = 500  # [frames] at frame m·K the game acts with the weights of frame m·K - lag
+    mode: str = "deterministic"  # "deterministic" (bit-reproducible) or "async" (latest weights)
+    send_batch: int = 50  # [frames] transitions per message (also flushed at every K boundary)
+
+    def __post_init__(self) -> None:
+        if self.weight_period < 1:
+            raise ValueError(f"ActingConfig.weight_period must be >= 1, got {self.weight_period}")
+        if self.weight_lag < 0 or self.weight_lag % self.weight_period:
+            raise ValueError("ActingConfig.weight_lag must be a non-negative multiple of "
+                             f"weight_period ({self.weight_period}), got {self.weight_lag}")
+        if self.mode not in MODES:
+            raise ValueError(f"ActingConfig.mode must be one of {MODES}, got {self.mode!r}")
+        if not 1 <= self.send_batch <= self.weight_period:
+            raise ValueError(f"ActingConfig.send_batch must be in 1..weight_period "
+                             f"({self.weight_period}), got {self.send_batch}")

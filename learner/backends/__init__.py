@@ -1,0 +1,45 @@
+"""Training backends: what trains the network, behind one contract.
+
+A backend receives mini-batches (``learner.replay.Batch``) and must produce weights in the
+protocol's layout (``protocol.models``), whatever framework it trains with; the server owns the
+transport, replay and pacing. Backends are imported lazily by name, so importing this package
+does not pull in torch.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Mapping
+from typing import Protocol
+
+import numpy as np
+
+from learner.config import DQNConfig
+from learner.replay import Batch
+from protocol.models import ArchSpec
+
+
+class Backend(Protocol):
+    """What the learner server needs from a backend."""
+
+    batch_size: int  # [transitions] per update, which the server samples
+    n_updates: int  # updates done so far
+
+    def update(self, batch: Batch) -> dict[str, float]: ...
+
+    def params(self) -> dict[str, np.ndarray]:
+        """The online weights, float32, in the protocol's order for the architecture."""
+        ...
+
+    def load_params(self, params: Mapping[str, np.ndarray]) -> None: ...
+
+
+#: name -> "module:class"; the class is called as cls(arch, config, seed=..., device=...).
+BACKENDS = {"torch-dqn": "learner.backends.torch_dqn:TorchDQN"}
+
+
+def make_backend(name: str, arch: ArchSpec, config: DQNConfig, seed: int, device: str) -> Backend:
+    if name not in BACKENDS:
+        raise ValueError(f"unknown backend {name!r}; known backends: {', '.join(sorted(BACKENDS))}")
+    module, cls = BACKENDS[name].split(":")
+    return getattr(importlib.import_module(module), cls)(arch, config, seed=seed, device=device)

@@ -1,0 +1,293 @@
+"""Dueling double DQN in torch, emitting the parameter layout owned by `protocol.models`.
+
+Networks: `dueling_mlp` (rays) and `nature_dueling_cnn` (pixels, uint8 in, /255 inside the net),
+laid out exactly as the `protocol.models` docstring says; the module attribute names (fc1, ...,
+value, advantage; conv1..conv3, value_fc, value, advantage_fc, advantage) are the parameter
+names, and their registration order is the wire order of `protocol.models.param_shapes`.
+Initial weights come from `protocol.models.init_params` with a numpy Generator seeded by
+`TorchDQN(seed=...)`, so the global torch RNG is never touched (modules are built on the meta
+device and then filled).
+
+One `TorchDQN.update(batch)` is one Adam step:
+
+    y    = reward_scale * r + gamma * (1 - terminated) * Q_target(s', argmax_a Q_online(s', a))
+    loss = mean_B Huber_delta(Q_online(s, a) - y)
+    clip the global gradient L2 norm to grad_clip_norm; Adam step;
+    every target_update_period updates: target <- online (hard copy).
+
+A truncated (time-limit) step bootstraps like any non-terminal one; only `terminated` stops it.
+
+Choices the paper (Liu & Jin) leaves open, made in `DQNConfig`:
+    target_update_period = 1000 updates: hard sync as in Nature DQN, whose 10,000 frames at one
+        update per 4 frames is 2,500 updates; 1,000 tracks faster for our shorter runs.
+    grad_clip_norm = 10: guards against the occasional huge gradient of a -900 crash early on;
+        in practice Huber already bounds per-sample gradients, so it rarely binds.
+    reward_scale = 0.01: the game's rewards are +200 (goal), -900 (crash), -1 (step). Scaled to
+        +2 / -9 / -0.01, Q stays O(1..10), the Huber loss (delta=1) is quadratic for ordinary
+        TD errors instead of being pure L1 on errors of hundreds, and Adam's lr=1e-3 is a
+        sensible step for outputs of that size. The greedy policy is unchanged by the scale.
+    Adam eps is torch's default 1e-8; no weight decay; loss is the batch mean.
+`update` reports loss in scaled units and q_mean (mean Q(s, a) of the batch) in game reward
+units, i.e. divided back by reward_scale. Determinism: on CPU, the same seed and the same
+batches give bit-identical parameters. Thread count is the caller's business.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Protocol
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from learner.config import DEVICES, DQNConfig
+from learner.replay import Batch
+from protocol.models import NATURE_CONVS, NATURE_FC, conv_output_shape, init_params, param_shapes
+
+
+class ArchLike(Protocol):
+    """What the backend reads of `protocol.models.ArchSpec`."""
+
+    name: str
+    in_shape: tuple[int, ...]
+    n_actions: int
+    hidden: tuple[int, ...]
+
+
+def _dueling(value: torch.Tensor, advantage: torch.Tensor) -> torch.Tensor:
+    return value + advantage - advantage.mean(dim=1, keepdim=True)
+
+
+class DuelingMLP(nn.Module):
+    """`dueling_mlp`: obs (B, d) float32 -> Q (B, A)."""
+
+    def __init__(self, in_features: int, hidden: tuple[int, ...], n_actions: int) -> None:
+        super().__init__()
+        sizes = (in_features, *hidden)
+        for i in range(1, len(sizes)):
+            setattr(self, f"fc{i}", nn.Linear(sizes[i - 1], sizes[i]))
+        self.value = nn.Linear(sizes[-1], 1)
+        self.advantage = nn.Linear(sizes[-1], n_actions)
+        # A plain list (not a ModuleList) so the parameter names stay fc1, fc2, ...
+        self._trunk = [getattr(self, f"fc{i}") for i in range(1, len(sizes))]
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        x = obs
+        for layer in self._trunk:
+            x = F.relu(layer(x))
+        return _dueling(self.value(x), self.advantage(x))
+
+
+class NatureDuelingCNN(nn.Module):
+    """`nature_dueling_cnn`: obs (B, C, H, W) uint8 -> Q (B, A)."""
+
+    def __init__(self, in_shape: tuple[int, int, int], n_actions: int) -> None:
+        super().__init__()
+        channels = in_shape[0]
+        for name, out, kernel, stride in NATURE_CONVS:
+            setattr(self, name, nn.Conv2d(channels, out, kernel, stride))
+            channels = out
+        features = math.prod(conv_output_shape(in_shape))
+        self.value_fc = nn.Linear(features, NATURE_FC)
+        self.value = nn.Linear(NATURE_FC, 1)
+        self.advantage_fc = nn.Linear(features, NATURE_FC)
+        self.advantage = nn.Linear(NATURE_FC, n_actions)
+        self._convs = [getattr(self, name) for name, *_ in NATURE_CONVS]
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        x = obs.to(torch.float32) / 255.0  # same float32 division as the numpy forward
+        for conv in self._convs:
+            x = F.relu(conv(x))
+        x = x.flatten(1)  # C order (64, 7, 7), as the protocol lays it out
+        value = self.value(F.relu(self.value_fc(x)))
+        return _dueling(value, self.advantage(F.relu(self.advantage_fc(x))))
+
+
+def build_network(arch: ArchLike, rng: np.random.Generator | None = None,
+                  device: torch.device | str = "cpu") -> nn.Module:
+    """The torch network for `arch`, with `protocol.models.init_params(arch, rng)` weights.
+
+    rng=None leaves all parameters zero: a placeholder that `import_params` will fill (a target
+    net, a net receiving an expert's weights). Never touches the global torch RNG.
+    """
+    with torch.device("meta"):  # no default init, so no draw from the global torch RNG
+        if arch.name == "dueling_mlp":
+            net: nn.Module = DuelingMLP(arch.in_shape[0], tuple(arch.hidden), arch.n_actions)
+        elif arch.name == "nature_dueling_cnn":
+            net = NatureDuelingCNN(tuple(arch.in_shape), arch.n_actions)
+        else:
+            raise ValueError(f"arch.name: unknown architecture {arch.name!r}")
+    net = net.to_empty(device=device)
+    if rng is None:
+        with torch.no_grad():
+            for p in net.parameters():
+                p.zero_()
+    else:
+        import_params(net, init_params(arch, rng))
+    names = [name for name, _ in net.named_parameters()]
+    expected = [name for name, _ in param_shapes(arch)]
+    if names != expected:  # a guard on this module's own code, kept out of `assert` so -O keeps it
+        raise RuntimeError(f"module layout {names} drifted from protocol {expected}")
+    return net
+
+
+def export_params(net: nn.Module) -> dict[str, np.ndarray]:
+    """Parameters as CPU float32 C-contiguous numpy copies, in protocol (registration) order."""
+    return {name: _numpy(p) for name, p in net.named_parameters()}
+
+
+def import_params(net: nn.Module, params: Mapping[str, np.ndarray]) -> None:
+    """Copy `params` into `net`; names, shapes and dtype (float32) must match exactly, all finite."""
+    own = dict(net.named_parameters())
+    if set(params) != set(own):
+        raise ValueError(f"params: names {sorted(params)} do not match the network's {sorted(own)}")
+    for name, p in own.items():
+        value = np.asarray(params[name])
+        if value.shape != tuple(p.shape) or value.dtype != np.float32:
+            raise ValueError(f"params[{name!r}]: expected {tuple(p.shape)} float32, got {value.shape} {value.dtype}")
+        if not np.isfinite(value).all():
+            raise ValueError(f"params[{name!r}]: contains non-finite values")
+    with torch.no_grad():
+        for name, p in own.items():
+            p.copy_(torch.from_numpy(np.ascontiguousarray(params[name])))
+
+
+def td_target(rewards: torch.Tensor, next_q_online: torch.Tensor, next_q_target: torch.Tensor,
+              terminated: torch.Tensor, gamma: float) -> torch.Tensor:
+    """Double-DQN target (torch twin of `learner.replay.td_target`): rewards (B,), next_q_* (B, A)."""
+    best = next_q_online.argmax(dim=1, keepdim=True)  # online selects, target evaluates
+    next_value = next_q_target.gather(1, best).squeeze(1)
+    # Easy to miss: only a true terminal stops bootstrapping; a truncated step still bootstraps.
+    return rewards + gamma * (1.0 - terminated) * next_value
+
+
+def torch_device(device: str) -> torch.device:
+    """The torch device for "auto" (cuda when available), "cpu" or "cuda"."""
+    if device not in DEVICES:
+        raise ValueError(f"device must be one of {DEVICES}, got {device!r}")
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device 'cuda' was asked for but torch sees no CUDA device")
+    return torch.device(device)
+
+
+_ADAM_SLOTS = ("exp_avg", "exp_avg_sq", "step")
+
+
+class TorchDQN:
+    """Online and target dueling networks with Adam; see the module docstring for the update.
+
+    Args:
+        arch: the network (`protocol.models.ArchSpec` or anything with its four fields).
+        config: hyper-parameters.
+        seed: seeds the initial weights (a local numpy Generator); same seed, same weights.
+        device: "auto", "cpu" or "cuda".
+    """
+
+    def __init__(self, arch: ArchLike, config: DQNConfig, seed: int, device: str = "cpu") -> None:
+        self.arch = arch
+        self.config = config
+        self.device = torch_device(device)
+        self.batch_size = config.batch_size
+        self.online = build_network(arch, np.random.default_rng(seed), self.device)
+        self.target = build_network(arch, None, self.device)
+        self.target.load_state_dict(self.online.state_dict())
+        self.target.requires_grad_(False)
+        self._optim = torch.optim.Adam(self.online.parameters(), lr=config.lr)
+        self._obs_dtype = np.uint8 if arch.name == "nature_dueling_cnn" else np.float32
+        self.n_updates = 0  # [updates] Adam steps taken
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        """One Adam step on the batch; returns loss [scaled], q_mean [reward units], grad_norm."""
+        self._check(batch)
+        cfg = self.config
+        obs, next_obs = self._tensor(batch.obs), self._tensor(batch.next_obs)
+        actions = self._tensor(batch.actions)
+        with torch.no_grad():
+            target = td_target(self._tensor(batch.rewards) * cfg.reward_scale, self.online(next_obs),
+                               self.target(next_obs), self._tensor(batch.terminated), cfg.gamma)
+        q = self.online(obs).gather(1, actions[:, None]).squeeze(1)
+        loss = F.huber_loss(q, target, delta=cfg.huber_delta)
+        self._optim.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = nn.utils.clip_grad_norm_(self.online.parameters(), cfg.grad_clip_norm)
+        self._optim.step()
+        self.n_updates += 1
+        if self.n_updates % cfg.target_update_period == 0:
+            self.target.load_state_dict(self.online.state_dict())
+        return {"loss": loss.item(), "q_mean": q.detach().mean().item() / cfg.reward_scale,
+                "grad_norm": float(grad_norm)}
+
+    def q_values(self, obs: np.ndarray) -> np.ndarray:
+        """Online Q(s, .) for a numpy batch (B, *in_shape) -> (B, A) float32."""
+        with torch.no_grad():
+            return self.online(self._tensor(np.asarray(obs))).cpu().numpy()
+
+    def params(self) -> dict[str, np.ndarray]:
+        """Online weights, CPU float32 copies in protocol order (what the game acts with)."""
+        return export_params(self.online)
+
+    def load_params(self, params: Mapping[str, np.ndarray]) -> None:
+        """Set online AND target weights (e.g. a student starting from an expert).
+
+        Optimiser moments and n_updates are left as they are; start from a fresh TorchDQN when
+        a clean optimiser is wanted.
+        """
+        import_params(self.online, params)
+        import_params(self.target, params)
+
+    def state_dict(self) -> dict[str, np.ndarray | int]:
+        """Everything to resume training, as numpy arrays plus the int n_updates (no pickle)."""
+        state: dict[str, np.ndarray | int] = {}
+        for prefix, net in (("online", self.online), ("target", self.target)):
+            state.update({f"{prefix}.{k}": v for k, v in export_params(net).items()})
+        for name, p in self.online.named_parameters():
+            slots = self._optim.state.get(p, {})
+            # Before the first step Adam has no state; zeros with step 0 behave the same.
+            state[f"adam.{name}.exp_avg"] = _numpy(slots.get("exp_avg", torch.zeros_like(p)))
+            state[f"adam.{name}.exp_avg_sq"] = _numpy(slots.get("exp_avg_sq", torch.zeros_like(p)))
+            state[f"adam.{name}.step"] = np.array(float(slots.get("step", 0.0)), dtype=np.float32)
+        state["n_updates"] = self.n_updates
+        return state
+
+    def load_state_dict(self, state: Mapping[str, np.ndarray | int]) -> None:
+        """Restore from `state_dict()` output (same arch); the config in force stays this one's."""
+        names = [name for name, _ in self.online.named_parameters()]
+        expected = {f"{prefix}.{n}" for prefix in ("online", "target") for n in names}
+        expected |= {f"adam.{n}.{slot}" for n in names for slot in _ADAM_SLOTS} | {"n_updates"}
+        if set(state) != expected:
+            raise ValueError(f"TorchDQN state: missing {sorted(expected - set(state))}, "
+                             f"unexpected {sorted(set(state) - expected)}")
+        n_updates = int(state["n_updates"])
+        if n_updates < 0:
+            raise ValueError(f"TorchDQN state: n_updates must be >= 0, got {n_updates}")
+        import_params(self.online, {n: state[f"online.{n}"] for n in names})
+        import_params(self.target, {n: state[f"target.{n}"] for n in names})
+        optim_state = self._optim.state_dict()
+        optim_state["state"] = {
+            i: {"step": torch.tensor(float(np.asarray(state[f"adam.{n}.step"])), dtype=torch.float32),
+                "exp_avg": torch.from_numpy(np.array(state[f"adam.{n}.exp_avg"], np.float32)),
+                "exp_avg_sq": torch.from_numpy(np.array(state[f"adam.{n}.exp_avg_sq"], np.float32))}
+            for i, n in enumerate(names)}
+        self._optim.load_state_dict(optim_state)  # moves the moments onto the parameters' device
+        self.n_updates = n_updates
+
+    def _check(self, batch: Batch) -> None:
+        want = (batch.batch_size, *self.arch.in_shape)
+        if batch.obs.shape != want or batch.obs.dtype != self._obs_dtype:
+            raise ValueError(f"batch.obs: expected {want} {np.dtype(self._obs_dtype)}, "
+                             f"got {batch.obs.shape} {batch.obs.dtype}")
+        if batch.actions.min() < 0 or batch.actions.max() >= self.arch.n_actions:
+            raise ValueError(f"batch.actions: must lie in [0, {self.arch.n_actions})")
+
+    def _tensor(self, array: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(array).to(self.device)
+
+
+def _numpy(tensor: torch.Tensor) -> np.ndarray:
+    # A copy, because .numpy() of a CPU tensor shares memory that the next Adam step overwrites.
+    return tensor.detach().to("cpu", torch.float32).numpy().copy(order="C")

@@ -1,0 +1,83 @@
+"""The learner's configuration: replay, pacing and the DQN's hyper-parameters. Pure dataclasses
+(no torch), so that a run's full config can be built, hashed and checked by either process.
+
+Choices the paper leaves open, and why:
+
+* ``target_update_period`` 1,000 updates: the usual hard sync of DQN-family code at this scale.
+* ``train_period`` and ``updates_per_train`` 1: one update per received frame by default. The quick
+  profile updates every 2 frames (it learned as fast and more stably in our tuning runs) and the
+  paper profile every 4 frames, as Nature DQN does.
+* ``learning_starts`` 1,000 frames: enough for the first mini-batches to span many episodes.
+* ``reward_scale`` 0.01: the rewards are +200, -900 and -1; scaled, the TD errors stay within a
+  few units, where the Huber loss (delta 1) and Adam at 0.001 behave.
+* ``grad_clip_norm`` 10: a guard against the rare -900 surprise, not a tuning knob.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from protocol.messages import DEFAULT_MAX_MESSAGE_BYTES
+
+DEVICES = ("auto", "cpu", "cuda")
+
+
+@dataclass(frozen=True)
+class DQNConfig:
+    """Dueling double DQN hyper-parameters (the paper's table where it gives them)."""
+
+    lr: float = 1e-3  # Adam step size (paper)
+    gamma: float = 0.99  # discount per step (paper)
+    batch_size: int = 32  # [transitions] per update (paper)
+    huber_delta: float = 1.0  # [scaled reward] Huber quadratic-to-linear point
+    target_update_period: int = 1000  # [updates] between hard target-network syncs
+    grad_clip_norm: float = 10.0  # max global gradient L2 norm
+    reward_scale: float = 0.01  # factor applied to the game's rewards before the TD target
+    hidden: tuple[int, ...] = (256, 256)  # [units] hidden layers of the rays MLP
+
+    def __post_init__(self) -> None:
+        for name in ("lr", "huber_delta", "grad_clip_norm", "reward_scale"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not value > 0 or not math.isfinite(value):
+                raise ValueError(f"DQNConfig.{name} must be a finite number > 0, got {value!r}")
+        if not isinstance(self.gamma, (int, float)) or not 0.0 <= self.gamma < 1.0:
+            raise ValueError(f"DQNConfig.gamma must be in [0, 1), got {self.gamma!r}")
+        for name in ("batch_size", "target_update_period"):
+            value = getattr(self, name)
+            if type(value) is not int or value < 1:
+                raise ValueError(f"DQNConfig.{name} must be an int >= 1, got {value!r}")
+        if not self.hidden or any(type(h) is not int or h < 1 for h in self.hidden):
+            raise ValueError(f"DQNConfig.hidden must be positive ints, got {self.hidden!r}")
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    """Replay, pacing and service settings of the learner process."""
+
+    dqn: DQNConfig = field(default_factory=DQNConfig)
+    replay_capacity: int = 50_000  # [frames] (paper)
+    learning_starts: int = 1_000  # [frames] stored before the first update
+    train_period: int = 1  # [frames] an update round every this many received frames
+    updates_per_train: int = 1  # [updates] per round
+    credit_window: int = 2_000  # [frames] how far past the learner the game may run
+    checkpoint_period: int = 0  # [frames] a weights checkpoint every this many (0: final only)
+    idle_timeout: float = 120.0  # [s] a connected game silent this long is treated as dead
+    join_timeout: float = 120.0  # [s] waiting for the first game
+    max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES  # [bytes] larger messages are rejected
+
+    def __post_init__(self) -> None:
+        for name in ("replay_capacity", "train_period", "updates_per_train", "credit_window"):
+            value = getattr(self, name)
+            if type(value) is not int or value < 1:
+                raise ValueError(f"LearnerConfig.{name} must be an int >= 1, got {value!r}")
+        for name in ("learning_starts", "checkpoint_period"):
+            value = getattr(self, name)
+            if type(value) is not int or value < 0:
+                raise ValueError(f"LearnerConfig.{name} must be an int >= 0, got {value!r}")
+        for name in ("idle_timeout", "join_timeout"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"LearnerConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if self.replay_capacity < self.dqn.batch_size + 8:
+            raise ValueError(f"LearnerConfig.replay_capacity {self.replay_capacity} is too small "
+                             f"for batches of {self.dqn.batch_size}")

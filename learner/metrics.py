@@ -1,0 +1,75 @@
+"""Per-episode metrics rebuilt from the transition stream, written as JSON lines.
+
+The learner writes them (not the game) because it owns the run directory and sees every
+transition whichever machine the game runs on. One line per finished episode:
+
+    {"episode": 0, "return": -923.0, "length": 24, "outcome": "collision", "collided_with": "wall",
+     "epsilon": 0.99, "frames": 24, "branches": {"exploit": 0, "explore": 24, "transfer": 0}}
+
+``return`` is the undiscounted sum of the game's rewards; ``epsilon`` is ε at the episode's last
+step; ``frames`` is the run's frame count when the episode ended.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import deque
+from pathlib import Path
+from typing import IO
+
+import numpy as np
+
+from protocol.messages import OUTCOME_CODES
+
+BRANCH_NAMES = ("exploit", "explore", "transfer")
+
+
+class EpisodeLog:
+    """Accumulates episodes from transitions and appends each finished one to ``path``."""
+
+    def __init__(self, path: Path | None, window: int = 100) -> None:
+        self._file: IO[str] | None = path.open("a", encoding="utf-8") if path else None
+        self.episodes = 0
+        self.recent_goals: deque[bool] = deque(maxlen=window)
+        self.recent_returns: deque[float] = deque(maxlen=window)
+        self._return = 0.0
+        self._length = 0
+        self._branches = np.zeros(len(BRANCH_NAMES), dtype=np.int64)
+
+    def start(self) -> None:
+        """A new episode begins (an unfinished one before it is dropped: it has no outcome)."""
+        self._return, self._length = 0.0, 0
+        self._branches[:] = 0
+
+    def step(self, reward: float, branch: int, epsilon: float, outcome: int, frames: int) -> None:
+        self._return += reward
+        self._length += 1
+        self._branches[branch] += 1
+        if outcome:
+            name, collided_with = OUTCOME_CODES[outcome]
+            record = {"episode": self.episodes, "return": self._return, "length": self._length,
+                      "outcome": name, "collided_with": collided_with,
+                      "epsilon": round(float(epsilon), 6), "frames": frames,
+                      "branches": dict(zip(BRANCH_NAMES, map(int, self._branches)))}
+            if self._file:
+                self._file.write(json.dumps(record) + "\n")
+            self.episodes += 1
+            self.recent_goals.append(name == "goal")
+            self.recent_returns.append(self._return)
+            self.start()
+
+    @property
+    def success_rate(self) -> float:
+        """Share of goals over the last ``window`` episodes (nan before the first)."""
+        return float(np.mean(self.recent_goals)) if self.recent_goals else float("nan")
+
+    def close(self) -> None:
+        if self._file:
+            self._file.close()
+            self._file = None
+
+
+def read_episodes(path: Path) -> list[dict[str, object]]:
+    """The records of an ``episodes.jsonl`` file."""
+    with path.open(encoding="utf-8") as f:
+        return [json.loads(line) for line in f if line.strip()]

@@ -1,0 +1,292 @@
+"""Frame-deduplicated replay memory and the double-DQN TD target (numpy reference).
+
+Stream (per game): for each episode `add_first(f_0)`, then for each step
+`add_step(a_t, r_t, terminated, truncated, f_{t+1})`. After a step with `terminated` or
+`truncated` the next call must be `add_first`; an `add_first` while an episode is still open
+simply ends that episode there (its last frame has no transition and is never sampled as `obs`).
+
+Storage: a circular buffer of `capacity` slots, one per frame, so an episode of T steps uses T+1
+slots. Slot i (absolute index i, stored at i % capacity) holds
+
+    frame          frame_shape, frame_dtype   f_i
+    action         uint8                      a_i        (meaningful if has_transition)
+    reward         float32                    r_i        (unscaled, as the game sent it)
+    flags          uint8 bitfield             HAS_TRANSITION | TERMINATED | TRUNCATED
+    episode_first  int64                      absolute index of f_0 of i's episode
+
+Observation: for stack > 1, obs_shape = (stack, *frame_shape), channels first, oldest first;
+for stack == 1 (ray vectors), obs_shape = frame_shape. Frames before an episode's start are its
+first frame repeated (s_0 = [f0,f0,f0,f0], s_1 = [f0,f0,f0,f1], ...), never a previous episode's.
+
+Validity: the retained window is absolute indices [max(0, n - capacity), n) after n frames.
+The transition at i is sampleable iff it has a transition, i+1 is retained and every frame its
+stack needs, max(episode_first, i - stack + 1) .. i, is retained. `len()` counts exactly these
+and is kept incrementally (O(stack) per add), so it is O(1) to ask.
+
+Sampling: uniform with replacement over valid transitions, by rejection sampling over absolute
+indices of the window; stacks are rebuilt with one vectorised gather. Deterministic for a given
+rng state and insertion history.
+
+Memory: 7,056 + 14 bytes per pixel slot, so with episodes of >= 20 steps about 1.05 x 7,056
+bytes per transition (50,000 in ~354 MB instead of ~706 MB for separate obs/next_obs frames
+or 2.8 GB for separate stacks).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+HAS_TRANSITION = 1
+TERMINATED = 2
+TRUNCATED = 4
+_ARRAY_KEYS = ("frames", "actions", "rewards", "flags", "episode_first")
+_INT_KEYS = ("capacity", "stack", "next_index", "open_episode_first")
+
+
+@dataclass(frozen=True)
+class Batch:
+    """A batch of B transitions, as numpy arrays ready to hand to a backend."""
+
+    obs: np.ndarray  # [frame units] (B, *obs_shape), frame dtype
+    actions: np.ndarray  # [action index] (B,) int64
+    rewards: np.ndarray  # [game reward, unscaled] (B,) float32
+    next_obs: np.ndarray  # [frame units] (B, *obs_shape), frame dtype
+    terminated: np.ndarray  # [0/1] (B,) float32; 1.0 only for true terminals (no bootstrap)
+    truncated: np.ndarray  # [0/1] (B,) float32; time limit (still bootstraps)
+
+    def __post_init__(self) -> None:
+        b = self.actions.shape[0] if self.actions.ndim == 1 else -1
+        if b < 1:
+            raise ValueError(f"Batch.actions must have shape (B,) with B >= 1, got {self.actions.shape}")
+        if self.obs.ndim < 2 or self.obs.shape[0] != b:
+            raise ValueError(f"Batch.obs must have shape (B={b}, ...), got {self.obs.shape}")
+        if self.next_obs.shape != self.obs.shape or self.next_obs.dtype != self.obs.dtype:
+            raise ValueError("Batch.next_obs must match obs in shape and dtype, got "
+                             f"{self.next_obs.shape}/{self.next_obs.dtype} vs {self.obs.shape}/{self.obs.dtype}")
+        for name, dtype in (("actions", np.int64), ("rewards", np.float32),
+                            ("terminated", np.float32), ("truncated", np.float32)):
+            value = getattr(self, name)
+            if value.shape != (b,) or value.dtype != dtype:
+                raise ValueError(f"Batch.{name} must be ({b},) {np.dtype(dtype)}, got {value.shape} {value.dtype}")
+
+    @property
+    def batch_size(self) -> int:
+        """Number of transitions B."""
+        return int(self.actions.shape[0])
+
+
+class FrameReplay:
+    """Circular replay storing each frame once; see the module docstring for the full spec.
+
+    Args:
+        capacity: [frames] number of slots; must exceed `stack`.
+        frame_shape: shape of one frame, e.g. (84, 84) pixels or (27,) rays.
+        frame_dtype: dtype of one frame, e.g. uint8 pixels or float32 rays.
+        stack: [frames] frames per observation (4 for pixels, 1 for rays).
+    """
+
+    def __init__(self, capacity: int, frame_shape: tuple[int, ...], frame_dtype: np.dtype | type,
+                 stack: int) -> None:
+        if not isinstance(stack, int) or stack < 1:
+            raise ValueError(f"stack must be an int >= 1, got {stack!r}")
+        if not isinstance(capacity, int) or capacity < max(2, stack + 1):
+            raise ValueError(f"capacity must be an int > stack={stack} (and >= 2), got {capacity!r}")
+        frame_shape = tuple(frame_shape)
+        if not all(isinstance(d, (int, np.integer)) and d > 0 for d in frame_shape):
+            raise ValueError(f"frame_shape must be positive ints, got {frame_shape!r}")
+        self.capacity = capacity
+        self.stack = stack
+        self.frame_shape: tuple[int, ...] = tuple(int(d) for d in frame_shape)
+        self.frame_dtype = np.dtype(frame_dtype)
+        self.obs_shape: tuple[int, ...] = self.frame_shape if stack == 1 else (stack, *self.frame_shape)
+        # np.zeros maps lazily zeroed pages, so a 354 MB buffer costs nothing until it is filled.
+        self._frames = np.zeros((capacity, *self.frame_shape), self.frame_dtype)
+        self._actions = np.zeros(capacity, np.uint8)
+        self._rewards = np.zeros(capacity, np.float32)
+        self._flags = np.zeros(capacity, np.uint8)
+        self._episode_first = np.zeros(capacity, np.int64)
+        self._next = 0  # [frames] absolute index of the next frame to write
+        self._open_first = -1  # absolute index of the open episode's f_0; -1: add_first is due
+        self._count = 0  # [transitions] sampleable now
+
+    # ----------------------------------------------------------------------------- writing
+    def add_first(self, frame: np.ndarray) -> None:
+        """Start an episode with its reset frame f_0 (ending any unfinished one)."""
+        frame = self._checked_frame(frame)
+        self._write_frame(frame, self._next)
+        self._open_first = self._next - 1
+
+    def add_step(self, action: int, reward: float, terminated: bool, truncated: bool,
+                 next_frame: np.ndarray) -> None:
+        """Record (a_t, r_t, terminated, truncated) for the last frame and append f_{t+1}."""
+        if self._open_first < 0:
+            raise ValueError("add_step needs an open episode: call add_first first "
+                             "(at the start and after every terminated/truncated step)")
+        if not (isinstance(action, (int, np.integer)) and 0 <= action <= 255):
+            raise ValueError(f"action must be an int in [0, 255], got {action!r}")
+        if not np.isfinite(reward):
+            raise ValueError(f"reward must be finite, got {reward!r}")
+        if not isinstance(terminated, (bool, np.bool_)) or not isinstance(truncated, (bool, np.bool_)):
+            raise ValueError(f"terminated/truncated must be bools, got {terminated!r}/{truncated!r}")
+        next_frame = self._checked_frame(next_frame)
+        i = self._next - 1
+        self._write_frame(next_frame, self._open_first)  # evicts i+1-capacity, never slot i
+        s = i % self.capacity
+        self._actions[s] = action
+        self._rewards[s] = reward
+        self._flags[s] = HAS_TRANSITION | (TERMINATED * bool(terminated)) | (TRUNCATED * bool(truncated))
+        # Always valid when made: its oldest frame, >= i - stack + 1, is within the newest
+        # capacity > stack frames. It loses validity only later, in _write_frame's eviction.
+        self._count += 1
+        if terminated or truncated:
+            self._open_first = -1
+
+    def _checked_frame(self, frame: np.ndarray) -> np.ndarray:
+        frame = np.asarray(frame)
+        if frame.shape != self.frame_shape:
+            raise ValueError(f"frame shape must be {self.frame_shape}, got {frame.shape}")
+        if not np.can_cast(frame.dtype, self.frame_dtype, "safe"):
+            raise ValueError(f"frame dtype {frame.dtype} does not cast safely to {self.frame_dtype}")
+        if frame.dtype.kind == "f" and not np.isfinite(frame).all():
+            raise ValueError("frame contains non-finite values")
+        return frame
+
+    def _write_frame(self, frame: np.ndarray, episode_first: int) -> None:
+        n = self._next
+        evicted = n - self.capacity
+        if evicted >= 0:
+            # Transitions whose earliest needed frame is exactly `evicted` stop being valid.
+            # Those needing an earlier frame were already invalid; later ones are unaffected.
+            for i in range(evicted, min(evicted + self.stack, n)):
+                s = i % self.capacity
+                if self._flags[s] & HAS_TRANSITION and \
+                        max(int(self._episode_first[s]), i - self.stack + 1) == evicted:
+                    self._count -= 1
+        s = n % self.capacity
+        self._frames[s] = frame
+        self._actions[s] = 0
+        self._rewards[s] = 0.0
+        self._flags[s] = 0
+        self._episode_first[s] = episode_first
+        self._next = n + 1
+
+    # ----------------------------------------------------------------------------- reading
+    def __len__(self) -> int:
+        """Number of sampleable transitions."""
+        return self._count
+
+    @property
+    def window(self) -> tuple[int, int]:
+        """Retained absolute frame indices [lo, hi)."""
+        return max(0, self._next - self.capacity), self._next
+
+    @property
+    def nbytes(self) -> int:
+        """[bytes] all array storage (allocated, whether filled or not)."""
+        return sum(a.nbytes for a in (self._frames, self._actions, self._rewards,
+                                      self._flags, self._episode_first))
+
+    def is_valid(self, indices: np.ndarray) -> np.ndarray:
+        """Vectorised validity (bool array) of transitions at absolute `indices`."""
+        idx = np.asarray(indices, np.int64)
+        lo, hi = self.window
+        inside = (idx >= lo) & (idx + 1 < hi)
+        s = np.where(inside, idx, 0) % self.capacity  # keep out-of-window reads harmless
+        needed_from = np.maximum(self._episode_first[s], idx - self.stack + 1)
+        return inside & (self._flags[s] & HAS_TRANSITION != 0) & (needed_from >= lo)
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
+        """Draw `batch_size` transitions uniformly (with replacement) from the valid ones."""
+        if not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
+        if self._count == 0:
+            raise ValueError("cannot sample from a replay with no valid transitions")
+        lo, hi = self.window
+        span = hi - 1 - lo  # candidates are lo .. hi-2: the newest frame has no transition yet
+        if 4 * self._count < span:
+            # Rare (mostly zero-step episodes): rejection would need many rounds; enumerate.
+            valid = lo + np.flatnonzero(self.is_valid(np.arange(lo, hi - 1)))
+            return self.batch_at(valid[rng.integers(0, valid.size, size=batch_size)])
+        chunks, have = [], 0
+        while have < batch_size:
+            candidates = rng.integers(lo, hi - 1, size=batch_size)
+            candidates = candidates[self.is_valid(candidates)]
+            chunks.append(candidates)
+            have += candidates.size
+        return self.batch_at(np.concatenate(chunks)[:batch_size])
+
+    def batch_at(self, indices: np.ndarray) -> Batch:
+        """The transitions at absolute `indices` (all must be valid), stacks rebuilt."""
+        idx = np.asarray(indices, np.int64)
+        if idx.ndim != 1 or idx.size == 0 or not self.is_valid(idx).all():
+            raise ValueError("batch_at needs a non-empty 1-d array of valid absolute indices")
+        s = idx % self.capacity
+        # Frame indices for stack+1 frames serve both obs ([:-1]) and next_obs ([1:]); clamping
+        # to episode_first repeats f_0 instead of reaching into the previous episode.
+        offsets = np.arange(1 - self.stack, 2)
+        frame_idx = np.maximum(idx[:, None] + offsets, self._episode_first[s][:, None]) % self.capacity
+        if self.stack == 1:
+            obs, next_obs = self._frames[frame_idx[:, 0]], self._frames[frame_idx[:, 1]]
+        else:  # two gathers straight into contiguous arrays beat one gather plus two copies
+            obs, next_obs = self._frames[frame_idx[:, :-1]], self._frames[frame_idx[:, 1:]]
+        flags = self._flags[s]
+        return Batch(obs=obs, actions=self._actions[s].astype(np.int64),
+                     rewards=self._rewards[s], next_obs=next_obs,
+                     terminated=((flags & TERMINATED) != 0).astype(np.float32),
+                     truncated=((flags & TRUNCATED) != 0).astype(np.float32))
+
+    # ----------------------------------------------------------------------------- checkpoint
+    def state_dict(self) -> dict[str, np.ndarray | int]:
+        """Numpy arrays (read-only views, not copies) and ints; no pickle needed to save them."""
+        state: dict[str, np.ndarray | int] = {}
+        for key in _ARRAY_KEYS:
+            view = getattr(self, f"_{key}").view()
+            view.flags.writeable = False
+            state[key] = view
+        state.update(capacity=self.capacity, stack=self.stack, next_index=self._next,
+                     open_episode_first=self._open_first)
+        return state
+
+    def load_state_dict(self, state: dict[str, np.ndarray | int]) -> None:
+        """Restore from `state_dict()` output (arrays are copied in; shapes/dtypes must match)."""
+        if set(state) != set(_ARRAY_KEYS) | set(_INT_KEYS):
+            raise ValueError(f"replay state keys must be {sorted(_ARRAY_KEYS + _INT_KEYS)}, got {sorted(state)}")
+        ints = {k: int(state[k]) for k in _INT_KEYS}
+        if (ints["capacity"], ints["stack"]) != (self.capacity, self.stack):
+            raise ValueError(f"state is for capacity={ints['capacity']}, stack={ints['stack']}; "
+                             f"this replay has capacity={self.capacity}, stack={self.stack}")
+        if ints["next_index"] < 0 or not -1 <= ints["open_episode_first"] < max(ints["next_index"], 0):
+            raise ValueError(f"inconsistent counters next_index/open_episode_first: {ints}")
+        for key in _ARRAY_KEYS:
+            mine, theirs = getattr(self, f"_{key}"), np.asarray(state[key])
+            if theirs.shape != mine.shape or theirs.dtype != mine.dtype:
+                raise ValueError(f"state[{key!r}] must be {mine.shape} {mine.dtype}, got {theirs.shape} {theirs.dtype}")
+        for key in _ARRAY_KEYS:
+            getattr(self, f"_{key}")[...] = state[key]
+        self._next = ints["next_index"]
+        self._open_first = ints["open_episode_first"]
+        lo, hi = self.window
+        self._count = int(self.is_valid(np.arange(lo, max(lo, hi - 1))).sum())
+
+
+def bytes_per_transition(replay: FrameReplay) -> float:
+    """[bytes/transition] all storage divided by sampleable transitions (benchmark figure)."""
+    if len(replay) == 0:
+        raise ValueError("bytes_per_transition needs a replay with at least one valid transition")
+    return replay.nbytes / len(replay)
+
+
+def td_target(rewards: np.ndarray, next_q_online: np.ndarray, next_q_target: np.ndarray,
+              terminated: np.ndarray, gamma: float) -> np.ndarray:
+    """Double-DQN target y = r + gamma * (1 - terminated) * Q_target(s', argmax_a Q_online(s', a)).
+
+    Numpy reference (the torch backend has its own for training). Shapes: rewards and terminated
+    (B,), next_q_* (B, A).
+    """
+    best = np.argmax(next_q_online, axis=1)  # the online net selects, the target net evaluates
+    next_value = np.take_along_axis(next_q_target, best[:, None], axis=1)[:, 0]
+    # Easy to miss: only a true terminal stops bootstrapping. A truncated (time-limit) step is
+    # not an end of the MDP, so it still bootstraps; that is why `truncated` is not an argument.
+    return rewards + gamma * (1.0 - terminated) * next_value

@@ -1,0 +1,141 @@
+"""The sockets: a ZeroMQ ROUTER for the learner, a DEALER per game (PROTOCOL.md, "Sockets").
+
+Every message is one frame (the ROUTER adds and strips the peer's routing id). These classes only
+move bytes and decode them; what a message means is the business of ``learner/server.py`` and
+``game/client.py``. Every wait has a timeout, so a dead peer is detected, never waited on forever.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+from urllib.parse import urlsplit
+
+import zmq
+
+from protocol.codec import decode, encode
+from protocol.messages import DEFAULT_MAX_MESSAGE_BYTES, Error, Message, ProtocolError
+
+DEFAULT_ENDPOINT = "tcp://127.0.0.1:5555"
+
+
+class PeerTimeout(RuntimeError):
+    """The peer said nothing within the timeout: it is treated as dead."""
+
+
+class RemoteError(RuntimeError):
+    """The peer answered with an Error message."""
+
+    def __init__(self, error: Error) -> None:
+        super().__init__(f"peer replied with error {error.code}: {error.message}")
+        self.error = error
+
+
+def check_endpoint(endpoint: str) -> str:
+    """``endpoint`` if it is a ZeroMQ tcp:// or ipc:// address, else a ValueError saying why."""
+    parts = urlsplit(endpoint)
+    if parts.scheme == "ipc" and len(endpoint) > len("ipc://"):
+        return endpoint
+    if parts.scheme != "tcp" or not parts.hostname or parts.port is None:
+        raise ValueError(f"endpoint {endpoint!r} must look like tcp://HOST:PORT or ipc://PATH")
+    return endpoint
+
+
+def is_loopback(endpoint: str) -> bool:
+    """True for ipc:// and tcp:// on a loopback address or ``localhost``."""
+    parts = urlsplit(endpoint)
+    if parts.scheme == "ipc":
+        return True
+    host = parts.hostname or ""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _socket(kind: int, max_bytes: int) -> zmq.Socket:
+    sock = zmq.Context.instance().socket(kind)
+    sock.setsockopt(zmq.LINGER, 0)  # closing never blocks on a dead peer
+    # zmq drops (and disconnects) anything far past the protocol's limit before it reaches memory;
+    # messages just over the limit still arrive so that the codec can answer with a clear error.
+    sock.setsockopt(zmq.MAXMSGSIZE, 2 * max_bytes)
+    return sock
+
+
+class LearnerChannel:
+    """The learner's ROUTER socket, bound to ``endpoint``."""
+
+    def __init__(self, endpoint: str, max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> None:
+        self.max_bytes = max_bytes
+        self.sock = _socket(zmq.ROUTER, max_bytes)
+        self.sock.setsockopt(zmq.ROUTER_MANDATORY, 1)  # sending to a vanished game raises
+        self.sock.bind(check_endpoint(endpoint))
+        self.endpoint = self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.bytes_in = 0
+        self.bytes_out = 0
+
+    def poll(self, timeout_s: float) -> bool:
+        return bool(self.sock.poll(int(timeout_s * 1000), zmq.POLLIN))
+
+    def recv(self) -> tuple[bytes, Message | ProtocolError]:
+        """(routing id, the decoded message or the ProtocolError that decoding raised)."""
+        frames = self.sock.recv_multipart(copy=True)
+        identity, payload = frames[0], b"".join(frames[1:])
+        self.bytes_in += len(payload)
+        if len(frames) != 2:
+            return identity, ProtocolError("bad_encoding",
+                                           f"expected one frame per message, got {len(frames) - 1}")
+        try:
+            return identity, decode(payload, self.max_bytes)
+        except ProtocolError as exc:
+            return identity, exc
+
+    def send(self, identity: bytes, msg: Message) -> bool:
+        """Send ``msg`` to one game; False if that game is gone (ROUTER_MANDATORY)."""
+        data = encode(msg)
+        try:
+            self.sock.send_multipart([identity, data], copy=False)
+        except zmq.ZMQError:
+            return False
+        self.bytes_out += len(data)
+        return True
+
+    def close(self) -> None:
+        self.sock.close(linger=0)
+
+
+class GameChannel:
+    """A game's DEALER socket, connected to the learner's endpoint with ``game_id`` as routing id."""
+
+    def __init__(self, endpoint: str, game_id: str,
+                 max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> None:
+        self.max_bytes = max_bytes
+        self.sock = _socket(zmq.DEALER, max_bytes)
+        self.sock.setsockopt(zmq.ROUTING_ID, game_id.encode())
+        self.sock.connect(check_endpoint(endpoint))
+        self.bytes_in = 0
+        self.bytes_out = 0
+
+    def send(self, msg: Message) -> None:
+        data = encode(msg)
+        self.sock.send(data, copy=False)
+        self.bytes_out += len(data)
+
+    def poll(self, timeout_s: float) -> bool:
+        return bool(self.sock.poll(int(timeout_s * 1000), zmq.POLLIN))
+
+    def recv(self, timeout_s: float, waiting_for: str) -> Message:
+        """The next message; PeerTimeout after ``timeout_s``; RemoteError for an Error message."""
+        if not self.poll(timeout_s):
+            raise PeerTimeout(f"no reply from the learner within {timeout_s:g} s while waiting for "
+                              f"{waiting_for}; is it running and reachable?")
+        data = self.sock.recv(copy=True)
+        self.bytes_in += len(data)
+        msg = decode(data, self.max_bytes)
+        if isinstance(msg, Error):
+            raise RemoteError(msg)
+        return msg
+
+    def close(self) -> None:
+        self.sock.close(linger=0)

@@ -1,0 +1,192 @@
+"""Processes: a real learner and a real game over loopback TCP, asserting counts and values."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiment.config import config_hash, quick_profile, save_config, with_overrides
+from experiment.run import free_endpoint, train
+from learner.checkpoint import load_weights
+from learner.metrics import read_episodes
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SHORT = {"total_frames": 3_000, "learner.learning_starts": 500, "acting.weight_period": 250,
+         "acting.weight_lag": 250, "acting.send_batch": 50, "eval_episodes": 5,
+         "learner.credit_window": 400}
+
+
+def short_config(**more):
+    return with_overrides(quick_profile(), **{**SHORT, **more})
+
+
+def params_bytes(path: Path) -> bytes:
+    _, params, _ = load_weights(path)
+    return b"".join(a.tobytes() for a in params.values())
+
+
+@pytest.fixture(scope="module")
+def first_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("runs") / "a"
+    summary = train(short_config(), run_dir, device="cpu", progress=False)
+    return run_dir, summary
+
+
+def test_train_writes_a_complete_run_directory(first_run):
+    run_dir, summary = first_run
+    config = short_config()
+    assert json.loads((run_dir / "config.json").read_text())["config_hash"] == config_hash(config)
+    assert summary["frames"] == 3_000
+    # A fixed update ratio: one update every 2nd frame from the 500th on, whatever the speeds.
+    assert config.learner.train_period == 2
+    assert summary["updates"] == len(range(500, 3_001, 2))
+    episodes = read_episodes(run_dir / "episodes.jsonl")
+    assert len(episodes) == summary["episodes"] > 10
+    assert [e["episode"] for e in episodes] == list(range(len(episodes)))
+    assert all(e["outcome"] in ("goal", "collision", "timeout") for e in episodes)
+    frames = [e["frames"] for e in episodes]
+    assert frames == sorted(frames) and frames[-1] <= 3_000
+    assert sum(e["length"] for e in episodes) == frames[-1]
+    for e in episodes:  # the return is rebuilt exactly from the game's rewards
+        bonus = {"goal": 200, "collision": -900, "timeout": -1}[e["outcome"]]
+        assert e["return"] == pytest.approx(-(e["length"] - 1) + bonus)
+        assert sum(e["branches"].values()) == e["length"]
+    assert episodes[0]["epsilon"] > episodes[-1]["epsilon"]
+    arch, params, meta = load_weights(run_dir / "checkpoints" / "final.safetensors")
+    assert arch.name == "dueling_mlp" and meta["version"] == "3000"
+    assert summary["eval"]["episodes"] == 5
+
+
+def test_same_seed_gives_bit_identical_runs_also_when_started_by_hand(first_run, tmp_path):
+    run_dir, _ = first_run
+    again = tmp_path / "b"
+    train(short_config(), again, device="cpu", progress=False, evaluate_after=False)
+    by_hand = tmp_path / "c"
+    config = short_config()
+    config_path = tmp_path / "config.json"
+    save_config(config, config_path)
+    endpoint = free_endpoint()
+    launch = [sys.executable, str(ROOT / "launch.py")]
+    learner = subprocess.Popen([*launch, "learner", "--config", str(config_path), "--run-dir",
+                                str(by_hand), "--endpoint", endpoint, "--device", "cpu",
+                                "--no-progress"], cwd=ROOT)
+    game = subprocess.run([*launch, "game", "--config", str(config_path), "--connect", endpoint,
+                           "--no-progress"], cwd=ROOT, timeout=300)
+    assert game.returncode == 0 and learner.wait(timeout=60) == 0
+
+    def episode_returns(d):
+        return [(e["return"], e["length"], e["outcome"]) for e in read_episodes(d / "episodes.jsonl")]
+
+    reference = episode_returns(run_dir)
+    assert episode_returns(again) == reference and episode_returns(by_hand) == reference
+    final = params_bytes(run_dir / "checkpoints" / "final.safetensors")
+    assert params_bytes(again / "checkpoints" / "final.safetensors") == final
+    assert params_bytes(by_hand / "checkpoints" / "final.safetensors") == final
+
+
+def test_a_different_seed_gives_a_different_run(first_run, tmp_path):
+    run_dir, _ = first_run
+    other = tmp_path / "d"
+    train(short_config(seed=1, total_frames=1_000), other, device="cpu", progress=False,
+          evaluate_after=False)
+    mine = [e["return"] for e in read_episodes(run_dir / "episodes.jsonl")][:10]
+    theirs = [e["return"] for e in read_episodes(other / "episodes.jsonl")][:10]
+    assert mine != theirs
+
+
+def test_config_mismatch_is_a_clear_error_on_both_sides(tmp_path):
+    endpoint = free_endpoint()
+    launch = [sys.executable, str(ROOT / "launch.py")]
+    learner = subprocess.Popen([*launch, "learner", "--seed", "1", "--run-dir", str(tmp_path / "x"),
+                                "--endpoint", endpoint, "--device", "cpu", "--no-progress"],
+                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    time.sleep(0.5)
+    game = subprocess.run([*launch, "game", "--seed", "2", "--connect", endpoint, "--no-progress"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    learner_out, _ = learner.communicate(timeout=60)
+    assert game.returncode != 0 and "config hash differs" in game.stderr
+    assert learner.returncode != 0 and "config hash differs" in learner_out
+
+
+def test_a_game_without_a_learner_times_out_clearly():
+    from game.client import GameClient
+
+    config = short_config()
+    client = GameClient(config.env, config.acting, seed=0, config_hash="x",
+                        endpoint=free_endpoint(), handshake_timeout=0.5, progress=False)
+    from protocol.transport import PeerTimeout
+
+    started = time.monotonic()
+    with pytest.raises(PeerTimeout, match="welcome"):
+        client.run(100)
+    assert time.monotonic() - started < 5
+
+
+def test_train_reports_a_dead_child_and_leaves_no_orphan(tmp_path):
+    # The game is killed from outside in mid-run: train must say so and stop the learner.
+    config = short_config(total_frames=200_000)
+    run_dir = tmp_path / "dead"
+    script = (f"import sys; sys.path.insert(0, {str(ROOT)!r});"
+              "from experiment.run import train, RunFailed;"
+              "from experiment.config import load_config;"
+              f"c = load_config({str(tmp_path / 'c.json')!r});"
+              f"train(c, __import__('pathlib').Path({str(run_dir)!r}), device='cpu', progress=False)")
+    save_config(config, tmp_path / "c.json")
+    parent = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True)
+    children: list[int] = []
+    for _ in range(100):
+        time.sleep(0.2)
+        children = _children(parent.pid)
+        if len(children) == 2:
+            break
+    assert len(children) == 2
+    time.sleep(2.0)
+    game_pid = next(pid for pid in children if b" game " in Path(f"/proc/{pid}/cmdline")
+                    .read_bytes().replace(b"\0", b" "))
+    os.kill(game_pid, 9)
+    out, _ = parent.communicate(timeout=60)
+    assert parent.returncode != 0
+    assert "game process exited with code -9" in out
+    time.sleep(0.5)
+    assert all(not Path(f"/proc/{pid}").exists() or _is_zombie(pid) for pid in children)
+
+
+def _children(pid: int) -> list[int]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                found.append(int(entry.name))
+    return found
+
+
+def _is_zombie(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except OSError:
+        return True
+
+
+def test_pixels_run_end_to_end_on_the_cpu(tmp_path):
+    config = short_config(**{"env.obs": "pixels", "total_frames": 400,
+                             "learner.learning_starts": 200, "learner.train_period": 4,
+                             "acting.weight_period": 100, "acting.weight_lag": 100,
+                             "eval_episodes": 1})
+    summary = train(config, tmp_path / "px", device="cpu", progress=False)
+    assert summary["frames"] == 400 and summary["updates"] == len(range(200, 401, 4))
+    arch, params, _ = load_weights(tmp_path / "px" / "checkpoints" / "final.safetensors")
+    assert arch.name == "nature_dueling_cnn" and params["conv1.weight"].shape == (32, 4, 8, 8)
+    assert np.isfinite(summary["eval"]["mean_return"])
