@@ -228,5 +228,43 @@ def bench_env(steps: int, repeats: int) -> None:
     main(steps, repeats)
 
 
+@bench.command("learner")
+@click.option("--repeats", type=click.IntRange(min=1), default=5, show_default=True)
+@device_option
+def bench_learner(repeats: int, device: str) -> None:
+    """Learner updates/s at batch 32 against a minimal torch loop (ratio)."""
+    from benchmarks.learner_speed import main
+
+    main(repeats, "cpu" if device == "auto" else device)
+
+
+@bench.command("protocol")
+@click.option("--frames", type=click.IntRange(min=1000), default=100_000, show_default=True)
+@click.option("--repeats", type=click.IntRange(min=1), default=5, show_default=True)
+def bench_protocol(frames: int, repeats: int) -> None:
+    """Pixel transitions/s between two processes over TCP loopback."""
+    from benchmarks.protocol_speed import main
+
+    main(frames, repeats)
+
+
+@bench.command("pipeline")
+@click.option("--frames", type=click.IntRange(min=10_000), default=30_000, show_default=True)
+@click.option("--repeats", type=click.IntRange(min=1), default=3, show_default=True)
+def bench_pipeline(frames: int, repeats: int) -> None:
+    """End-to-end frames/s of train over the slower stage's standalone rate."""
+    from benchmarks.pipeline import main
+
+    main(frames, repeats)
+
+
+@bench.command("replay")
+def bench_replay() -> None:
+    """Bytes per stored pixel transition in replay at the paper's capacity."""
+    from benchmarks.replay_memory import main
+
+    main()
+
+
 if __name__ == "__main__":
     cli()

@@ -208,20 +208,24 @@ class FrameReplay:
         if 4 * self._count < span:
             # Rare (mostly zero-step episodes): rejection would need many rounds; enumerate.
             valid = lo + np.flatnonzero(self.is_valid(np.arange(lo, hi - 1)))
-            return self.batch_at(valid[rng.integers(0, valid.size, size=batch_size)])
+            return self._gather(valid[rng.integers(0, valid.size, size=batch_size)])
         chunks, have = [], 0
         while have < batch_size:
             candidates = rng.integers(lo, hi - 1, size=batch_size)
             candidates = candidates[self.is_valid(candidates)]
             chunks.append(candidates)
             have += candidates.size
-        return self.batch_at(np.concatenate(chunks)[:batch_size])
+        return self._gather(chunks[0] if len(chunks) == 1 else np.concatenate(chunks)[:batch_size])
 
     def batch_at(self, indices: np.ndarray) -> Batch:
         """The transitions at absolute `indices` (all must be valid), stacks rebuilt."""
         idx = np.asarray(indices, np.int64)
         if idx.ndim != 1 or idx.size == 0 or not self.is_valid(idx).all():
             raise ValueError("batch_at needs a non-empty 1-d array of valid absolute indices")
+        return self._gather(idx)
+
+    def _gather(self, idx: np.ndarray) -> Batch:
+        """batch_at without the validity check (sample has just done it)."""
         s = idx % self.capacity
         # Frame indices for stack+1 frames serve both obs ([:-1]) and next_obs ([1:]); clamping
         # to episode_first repeats f_0 instead of reaching into the previous episode.

@@ -88,6 +88,9 @@ class LearnerServer:
         self.errors_sent = 0
         self.progress = ProgressLine(progress)
         self._started = time.monotonic()
+        # A line of counters about once a second: rates over any window can be read off later.
+        self._metrics = (run_dir / "learner_metrics.jsonl").open("a", encoding="utf-8")
+        self._metrics_at = 0.0
 
     # ------------------------------------------------------------------------------- loop
     def serve(self) -> None:
@@ -121,6 +124,7 @@ class LearnerServer:
         finally:
             self.progress.close()
             self.episodes.close()
+            self._metrics.close()
             self.channel.close()
 
     def _dispatch(self, identity: bytes, msg: Message) -> None:
@@ -240,7 +244,15 @@ class LearnerServer:
         self.channel.send(identity, Error.about(exc))
 
     def _show_progress(self, force: bool = False) -> None:
-        elapsed = time.monotonic() - self._started
+        now = time.monotonic()
+        elapsed = now - self._started
+        if force or now - self._metrics_at >= 1.0:
+            self._metrics_at = now
+            self._metrics.write(json.dumps({
+                "seconds": round(elapsed, 3), "frames": self.frames,
+                "updates": self.backend.n_updates, "episodes": self.episodes.episodes,
+                "bytes_in": self.channel.bytes_in, "bytes_out": self.channel.bytes_out}) + "\n")
+            self._metrics.flush()
         total = f"/{self.total_frames:,}" if self.total_frames else ""
         success = self.episodes.success_rate
         self.progress.update(

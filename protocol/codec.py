@@ -276,7 +276,9 @@ def encode_array(a: np.ndarray) -> dict[str, Any]:
     """An array as its wire map; its dtype must be a value of DTYPES (the dataclasses ensure it)."""
     if a.dtype.str not in DTYPES.values():
         raise ProtocolError("internal", f"encode_array: dtype {a.dtype.str} cannot go on the wire")
-    return {"dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes(order="C")}
+    # A memoryview of the C-contiguous buffer: msgpack copies it once, into the message.
+    data = memoryview(np.ascontiguousarray(a)).cast("B") if a.size else b""
+    return {"dtype": a.dtype.str, "shape": list(a.shape), "data": data}
 
 
 def decode_array(obj: object, where: str) -> np.ndarray:

@@ -1,0 +1,173 @@
+"""Pipeline efficiency of ``train``: end-to-end frames/s over the slower stage's standalone rate.
+
+* game alone: the real game process (acting with numpy weights, stepping, encoding, sending)
+  against a null learner that acks at once and serves the same weights for every version;
+* learner alone: the real learner ingest (replay inserts, episode metrics, one update every
+  ``train_period`` frames, weight snapshots) fed with recorded Transitions messages, no socket;
+* end to end: ``train`` on the quick profile; frames/s over the part of the run after
+  ``warmup`` frames (so that start-up and the update-free first frames do not count).
+
+Target (issue 3): efficiency >= 0.9.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from experiment.config import RunConfig, quick_profile, with_overrides
+from experiment.run import free_endpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def null_learner(endpoint: str, config_json: str) -> None:
+    """Acks everything at once and answers every GetWeights with the initial weights."""
+    from experiment.config import from_dict
+    from game.client import env_spec
+    from protocol.messages import Ack, Bye, GetWeights, Hello, Transitions, Weights, WeightsMsg, Welcome
+    from protocol.models import arch_for, init_params
+    from protocol.transport import LearnerChannel
+
+    config = from_dict(RunConfig, json.loads(config_json))
+    arch = arch_for(env_spec(config.env), hidden=config.learner.dqn.hidden)
+    params = init_params(arch, np.random.default_rng(0))
+    channel = LearnerChannel(endpoint)
+    big = 1 << 40
+    while True:
+        if not channel.poll(60):
+            return
+        identity, msg = channel.recv()
+        if isinstance(msg, Hello):
+            channel.send(identity, Welcome(run_id="null", arch=arch,
+                                           weights=Weights(version=0, arch_name=arch.name, params=params),
+                                           weight_period=config.acting.weight_period,
+                                           weight_lag=config.acting.weight_lag, credit=big))
+        elif isinstance(msg, Transitions):
+            channel.send(identity, Ack(next_seq=msg.seq + len(msg.actions), credit=big))
+        elif isinstance(msg, GetWeights):
+            version = max(msg.version, 0)
+            channel.send(identity, WeightsMsg(weights=Weights(version=version, arch_name=arch.name,
+                                                              params=params)))
+        elif isinstance(msg, Bye):
+            channel.send(identity, Ack(next_seq=msg.frames, credit=big))
+            return
+
+
+def game_alone(config: RunConfig, frames: int) -> float:
+    from experiment.config import to_dict
+    from experiment.run import run_game
+
+    endpoint = free_endpoint()
+    code = (f"import sys; sys.path.insert(0, {str(ROOT)!r});"
+            f"from benchmarks.pipeline import null_learner;"
+            f"null_learner({endpoint!r}, {json.dumps(to_dict(config))!r})")
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    try:
+        summary = run_game(with_overrides(config, total_frames=frames), endpoint, progress=False)
+    finally:
+        proc.wait(timeout=60)
+    return summary["frames"] / summary["seconds"]
+
+
+def learner_alone(config: RunConfig, frames: int, warmup: int) -> float:
+    """Learner ingest rate [frames/s] after ``warmup`` frames, from recorded game messages."""
+    import torch
+
+    from game.client import env_spec
+    from learner.backends import make_backend
+    from learner.server import LearnerServer, _Session
+    from protocol.models import arch_for
+
+    torch.set_num_threads(1)
+    batches = record_batches(config, warmup + frames)
+    spec = env_spec(config.env)
+    arch = arch_for(spec, hidden=config.learner.dqn.hidden)
+    with tempfile.TemporaryDirectory() as tmp:
+        backend = make_backend("torch-dqn", arch, config.learner.dqn, seed=0, device="cpu")
+        server = LearnerServer(config.learner, spec, arch, backend, seed=0, config_hash="x",
+                               run_dir=Path(tmp), endpoint=free_endpoint(),
+                               weight_period=config.acting.weight_period,
+                               weight_lag=config.acting.weight_lag, progress=False)
+        session = _Session(b"g", "g")
+        start = None
+        for batch in batches:
+            if start is None and batch.seq >= warmup:
+                start = time.perf_counter()
+            server._ingest(session, batch)
+        elapsed = time.perf_counter() - (start or time.perf_counter())
+        server.channel.close()
+        server.episodes.close()
+    return frames / elapsed
+
+
+def record_batches(config: RunConfig, frames: int) -> list:  # type: ignore[type-arg]
+    """The Transitions messages a game sends in ``frames`` frames of random play."""
+    from game.client import GameClient
+
+    client = GameClient(config.env, config.acting, seed=0, config_hash="x",
+                        endpoint=free_endpoint(), progress=False)
+    sent: list = []  # type: ignore[type-arg]
+    client.channel.send = sent.append  # type: ignore[method-assign]
+    client.credit = 1 << 40
+    obs, _ = client.env.reset(seed=0)
+    start_frame = client._frame(obs)
+    rng = np.random.default_rng(0)
+    from protocol.messages import OUTCOME_CODE
+
+    for t in range(frames):
+        action = int(rng.integers(7))
+        obs, reward, terminated, truncated, info = client.env.step(action)
+        client._record(start_frame, action, reward, terminated, truncated, 1, 1.0,
+                       OUTCOME_CODE[(info["outcome"], info["collided_with"])], client._frame(obs))
+        start_frame = None
+        if terminated or truncated:
+            obs, _ = client.env.reset()
+            start_frame = client._frame(obs)
+        if len(client._outbox) >= config.acting.send_batch:
+            client._flush()
+    client._flush()
+    client.channel.close()
+    return sent
+
+
+def end_to_end(config: RunConfig, warmup: int) -> float:
+    from experiment.run import train
+
+    with tempfile.TemporaryDirectory() as tmp:
+        run_dir = Path(tmp) / "run"
+        train(with_overrides(config, eval_episodes=0), run_dir, device="cpu", progress=False,
+              evaluate_after=False)
+        rows = [json.loads(line) for line in (run_dir / "learner_metrics.jsonl").open()]
+    first = next(r for r in rows if r["frames"] >= warmup)
+    last = rows[-1]
+    return (last["frames"] - first["frames"]) / (last["seconds"] - first["seconds"])
+
+
+def main(frames: int = 30_000, repeats: int = 3) -> dict[str, float]:
+    config = quick_profile()
+    warmup = 5_000
+    print(f"pipeline efficiency, quick profile (rays), {frames:,} frames, median of {repeats}; "
+          "learner-alone and end-to-end runs alternate so that machine noise hits both alike")
+    game = statistics.median(game_alone(config, frames) for _ in range(repeats))
+    print(f"  game alone     {game:10,.0f} frames/s")
+    learners, e2es, ratios = [], [], []
+    for _ in range(repeats):
+        learners.append(learner_alone(config, frames - warmup, warmup))
+        e2es.append(end_to_end(with_overrides(config, total_frames=frames), warmup))
+        ratios.append(e2es[-1] / min(game, learners[-1]))
+    learner, e2e, efficiency = (statistics.median(x) for x in (learners, e2es, ratios))
+    print(f"  learner alone  {learner:10,.0f} frames/s (one update every "
+          f"{config.learner.train_period} frames; runs: {', '.join(f'{r:,.0f}' for r in learners)})")
+    print(f"  end to end     {e2e:10,.0f} frames/s (runs: {', '.join(f'{r:,.0f}' for r in e2es)})")
+    verdict = "meets" if efficiency >= 0.9 else "MISSES"
+    print(f"  efficiency     {efficiency:10.2f}  (per pair: {', '.join(f'{r:.2f}' for r in ratios)})"
+          f"  {verdict} target 0.9")
+    return {"game": game, "learner": learner, "end_to_end": e2e, "efficiency": efficiency}

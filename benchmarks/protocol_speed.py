@@ -1,0 +1,116 @@
+"""Protocol throughput: pixel transitions/s from a game process to a learner process over TCP.
+
+Both ends use the real stack: ``GameChannel``/``LearnerChannel``, ``Transitions`` built, encoded,
+decoded and checked against the EnvSpec (shape, dtype, actions, sequence, episode flags), and
+``Ack`` credits flowing back. The receiver stores nothing, so this measures the wire alone.
+Target (issue 3): >= 50,000 pixel transitions/s. Each repeat moves ``frames`` transitions; the
+figure is the median over repeats.
+"""
+
+from __future__ import annotations
+
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from game.client import _Outbox, env_spec
+from game.config import EnvConfig
+from protocol.messages import Ack, Transitions
+from protocol.transport import GameChannel, LearnerChannel
+
+ROOT = Path(__file__).resolve().parents[1]
+SPEC = env_spec(EnvConfig(obs="pixels"))
+WINDOW = 2_000  # [frames] credit window, as the learner's default
+
+
+def receiver(endpoint: str, total: int) -> None:
+    """The learner side: decode, check, ack with credit, until ``total`` transitions arrived."""
+    channel = LearnerChannel(endpoint)
+    print("ready", flush=True)
+    next_seq = 0
+    while next_seq < total:
+        if not channel.poll(30):
+            raise SystemExit("receiver: sender went silent")
+        identity, msg = channel.recv()
+        assert isinstance(msg, Transitions), msg
+        msg.check(SPEC, next_seq)
+        next_seq += len(msg.actions)
+        channel.send(identity, Ack(next_seq=next_seq, credit=next_seq + WINDOW))
+    channel.close()
+
+
+def _batch(rng: np.random.Generator, n: int, seq: int) -> _Outbox:
+    box = _Outbox()
+    frames = rng.integers(0, 256, size=(n, 84, 84), dtype=np.uint8)
+    for i in range(n):
+        box.frames.append(frames[i])
+        box.actions.append(int(i % 7))
+        box.rewards.append(-1.0)
+        box.terminated.append(False)
+        box.truncated.append(False)
+        box.episode_start.append(seq + i == 0)
+        box.branch.append(1)
+        box.epsilon.append(1.0)
+        box.outcome.append(0)
+    if seq == 0:
+        box.first_frames.append(frames[0])
+    return box
+
+
+def send(endpoint: str, total: int, batch: int) -> float:
+    """The game side: transitions/s for ``total`` transitions in messages of ``batch``."""
+    rng = np.random.default_rng(0)
+    boxes = [_batch(rng, batch, seq) for seq in (0, batch)]  # seq 0 starts the episode
+    channel = GameChannel(endpoint, "bench")
+    credit, acked, seq = WINDOW, 0, 0
+    start = time.perf_counter()
+    while seq < total:
+        while seq + batch > credit:
+            ack = channel.recv(30, "an ack")
+            assert isinstance(ack, Ack)
+            credit, acked = ack.credit, ack.next_seq
+        box = boxes[0] if seq == 0 else boxes[1]
+        # Building the message from per-step frames is part of the game's real cost.
+        channel.send(box.message("bench", seq, SPEC.frame_shape, np.dtype(np.uint8)))
+        seq += batch
+    while acked < total:
+        ack = channel.recv(30, "the final ack")
+        acked = ack.next_seq  # type: ignore[union-attr]
+    elapsed = time.perf_counter() - start
+    channel.close()
+    return total / elapsed
+
+
+def run_once(total: int, batch: int) -> float:
+    from experiment.run import free_endpoint
+
+    endpoint = free_endpoint()
+    code = (f"import sys; sys.path.insert(0, {str(ROOT)!r});"
+            f"from benchmarks.protocol_speed import receiver; receiver({endpoint!r}, {total})")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
+    try:
+        return send(endpoint, total, batch)
+    finally:
+        proc.wait(timeout=60)
+
+
+def main(frames: int = 100_000, repeats: int = 5) -> list[dict[str, object]]:
+    print(f"pixel transitions/s over TCP loopback between two processes, {frames:,} per run, "
+          f"median of {repeats}")
+    rows = []
+    for batch in (50, 1):
+        total = frames if batch > 1 else frames // 5
+        rates = [run_once(total, batch) for _ in range(repeats)]
+        median = statistics.median(rates)
+        mb = median * (84 * 84 + 12) / 1e6
+        verdict = ("meets" if median >= 50_000 else "MISSES") + " target 50,000" if batch == 50 else \
+            "(one transition per message, for reference)"
+        print(f"  {batch:3d} per message: {median:10,.0f} transitions/s (~{mb:,.0f} MB/s)  runs: "
+              f"{', '.join(f'{r:,.0f}' for r in rates)}  {verdict}")
+        rows.append({"batch": batch, "median": median, "runs": rates})
+    return rows
