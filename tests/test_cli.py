@@ -1,0 +1,61 @@
+"""The command line: every command has --help; demo and errors read well."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from launch import cli
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _commands(group, prefix=()):
+    for name, command in group.commands.items():
+        yield (*prefix, name)
+        if hasattr(command, "commands"):
+            yield from _commands(command, (*prefix, name))
+
+
+@pytest.mark.parametrize("path", list(_commands(cli)))
+def test_every_command_has_help(path):
+    result = CliRunner().invoke(cli, [*path, "--help"])
+    assert result.exit_code == 0 and "Usage:" in result.output and len(result.output) > 100
+
+
+def test_demo_prints_one_line_per_episode():
+    result = CliRunner().invoke(cli, ["demo", "--episodes", "3", "--seed", "1"])
+    assert result.exit_code == 0
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 3 and all(line.startswith(f"episode {i}:") for i, line in enumerate(lines))
+
+
+def test_config_file_and_overrides_do_not_mix(tmp_path):
+    from experiment.config import quick_profile, save_config
+
+    save_config(quick_profile(), tmp_path / "c.json")
+    result = CliRunner().invoke(cli, ["game", "--config", str(tmp_path / "c.json"), "--seed", "3"])
+    assert result.exit_code != 0 and "cannot be combined" in result.output
+
+
+def test_a_missing_checkpoint_is_a_clear_error(tmp_path):
+    result = CliRunner().invoke(cli, ["evaluate", str(tmp_path / "nope.safetensors")])
+    assert result.exit_code == 1 and "does not exist" in result.output
+
+
+def test_game_process_never_imports_torch():
+    code = ("import sys, launch, game.client, experiment.run, experiment.evaluate, "
+            "learner.checkpoint; print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "False"
+
+
+def test_learner_process_never_imports_pygame():
+    code = ("import sys, learner.server, learner.backends.torch_dqn, experiment.run; "
+            "print('pygame' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "False"
