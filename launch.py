@@ -150,7 +150,7 @@ def game(config_path, profile, task, obs, seed, frames, async_mode, connect, gam
     config = resolve_config(config_path, profile, task, obs, seed, frames, async_mode)
     try:
         summary = run_game(config, connect, game_id=game_id, progress=progress)
-    except (PeerTimeout, RemoteError, RuntimeError) as exc:
+    except (PeerTimeout, RemoteError, RuntimeError, ValueError) as exc:
         fail(f"game: {exc}")
     except KeyboardInterrupt:
         fail("game: interrupted")
@@ -171,7 +171,7 @@ def game(config_path, profile, task, obs, seed, frames, async_mode, connect, gam
 def evaluate(checkpoint, task, episodes, seed, n_rays) -> None:  # type: ignore[no-untyped-def]
     """Run greedy episodes with a saved network (numpy only) and print the success rate."""
     from experiment.evaluate import evaluate as run_evaluate
-    from learner.checkpoint import CheckpointError
+    from protocol.checkpoint import CheckpointError
 
     try:
         result = run_evaluate(checkpoint, task=task, episodes=episodes, seed=seed, n_rays=n_rays)
@@ -209,6 +209,64 @@ def demo(task: str, obs: str, episodes: int, seed: int) -> None:
             done = terminated or truncated
         what = info["outcome"] + (f" ({info['collided_with']})" if info["collided_with"] else "")
         click.echo(f"episode {episode}: {what:20s} steps {info['steps']:4d}  return {total:8.1f}")
+
+
+@cli.command()
+@click.option("--profile", type=click.Choice(["quick", "paper"]), default="quick", show_default=True,
+              help="quick: rays, frame counts scaled by 0.015, 5 seeds, about 30 min on 2 cores; "
+                   "paper: the paper's table, for a GPU and days.")
+@click.option("--out", "exp_dir", type=click.Path(file_okay=False, path_type=Path),
+              help="Experiment directory (default: runs/experiment-PROFILE).")
+@click.option("--seeds", type=click.IntRange(min=1), help="Seeds per configuration "
+                                                          "(default: the profile's).")
+@click.option("--parallel", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Runs at once (each is a game and a learner process).")
+@click.option("--expert", type=click.Path(dir_okay=False, path_type=Path),
+              help="Reuse this source-task network instead of training one.")
+@click.option("--student-init", type=click.Choice(["expert", "random"]), default="expert",
+              show_default=True, help="ε_T-greedy students start from the expert's weights (the "
+                                      "paper) or from random ones (separates the two effects).")
+@click.option("--print-commands", is_flag=True,
+              help="Write every run's config and print one command per run, for a scheduler; "
+                   "train nothing.")
+@progress_option
+def experiment(profile, exp_dir, seeds, parallel, expert, student_init, print_commands,
+               progress) -> None:  # type: ignore[no-untyped-def]
+    """The paper's experiment: the expert, then bootstrap, copy expert and ε_T-greedy with four
+    transfer periods on the target task, then the report. Rerun to resume."""
+    from experiment.experiment import run_experiment
+
+    exp_dir = exp_dir or Path("runs") / f"experiment-{profile}"
+    started = time.monotonic()
+    try:
+        failed = run_experiment(exp_dir, profile, seeds, parallel, expert, student_init,
+                                print_commands, progress)
+    except KeyboardInterrupt:
+        fail(f"interrupted; rerun the same command to resume ({exp_dir})")
+    except FileNotFoundError as exc:
+        fail(str(exc))
+    if print_commands:
+        return
+    if failed:
+        fail(f"{len(failed)} run(s) failed: {', '.join(failed)}; rerun the same command to "
+             f"retry them ({exp_dir})")
+    click.echo(f"experiment complete in {(time.monotonic() - started) / 60:.1f} min: {exp_dir}")
+    _write_report(exp_dir)
+
+
+def _write_report(exp_dir: Path) -> None:
+    from experiment.report import write_report
+
+    path = write_report(exp_dir)
+    click.echo(f"report: {path}")
+
+
+@cli.command()
+@click.argument("exp_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
+def report(exp_dir) -> None:  # type: ignore[no-untyped-def]
+    """Figures 6 to 8, transfer metrics with confidence intervals and the claims table, from
+    whatever run directories EXP_DIR holds (REPORT.md)."""
+    _write_report(exp_dir)
 
 
 @cli.group()

@@ -13,7 +13,7 @@ import numpy as np
 
 from game.env import CollisionAvoidanceEnv, observation_shape
 from game.policy import greedy
-from learner.checkpoint import CheckpointError, load_weights
+from protocol.checkpoint import CheckpointError, load_weights
 from protocol.models import q_values
 
 

@@ -23,6 +23,7 @@ from experiment.config import RunConfig, config_hash, save_config
 
 ROOT = Path(__file__).resolve().parents[1]
 PARENT_ENV = "TRL_PARENT_PID"
+DONE = "DONE"  # marker file of a complete run directory
 
 
 class RunFailed(RuntimeError):
@@ -66,6 +67,14 @@ def run_learner(config: RunConfig, run_dir: Path, endpoint: str, device: str = "
     arch = arch_for(spec, hidden=config.learner.dqn.hidden)
     save_config(config, run_dir / "config.json")
     model = make_backend(backend, arch, config.learner.dqn, seed=config.seed, device=device)
+    if config.learner.init_from:  # copy expert / ε_T-greedy: the student starts as the expert
+        from protocol.checkpoint import CheckpointError, load_weights
+
+        init_arch, params, _ = load_weights(Path(config.learner.init_from))
+        if init_arch != arch:
+            raise CheckpointError(f"{config.learner.init_from} holds a {init_arch}, but this run "
+                                  f"trains a {arch}")
+        model.load_params(params)
     server = LearnerServer(config.learner, spec, arch, model, seed=config.seed,
                            config_hash=config_hash(config), run_dir=run_dir, endpoint=endpoint,
                            weight_period=config.acting.weight_period,
@@ -145,4 +154,6 @@ def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str 
                           n_rays=config.env.n_rays)
         (run_dir / "eval.json").write_text(json.dumps(result, indent=2) + "\n")
         summary["eval"] = result
+    # Written last: a run directory with DONE is complete (experiments skip it when resumed).
+    (run_dir / DONE).write_text(json.dumps({"config_hash": config_hash(config)}) + "\n")
     return summary

@@ -23,16 +23,18 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from game.config import ActingConfig, EnvConfig
 from game.env import CollisionAvoidanceEnv, observation_shape
-from game.policy import BRANCH_NAMES, epsilon_greedy
+from game.policy import BRANCH_NAMES, epsilon_t_greedy
 from protocol.messages import (
     OUTCOME_CODE, Ack, Bye, EnvSpec, Hello, Message, Transitions, Weights, WeightsMsg, Welcome,
     check_weights,
 )
+from protocol.checkpoint import CheckpointError, load_weights
 from protocol.models import ArchSpec, q_values
 from protocol.progress import ProgressLine, rate
 from protocol.transport import GameChannel
@@ -109,6 +111,16 @@ class GameClient:
         self.arch: ArchSpec | None = None
         self.params: dict[str, np.ndarray] = {}
         self._outbox = _Outbox()
+        self.expert = self._load_expert() if acting.transfer.enabled else None
+
+    def _load_expert(self) -> tuple[ArchSpec, dict[str, np.ndarray]]:
+        """The expert network followed on the transfer branch (numpy, from its checkpoint)."""
+        arch, params, _ = load_weights(Path(self.acting.expert))
+        if tuple(arch.in_shape) != self.spec.obs_shape or arch.n_actions != self.spec.n_actions:
+            raise CheckpointError(f"expert {self.acting.expert} takes {arch.in_shape} -> "
+                                  f"{arch.n_actions} actions, but this game gives "
+                                  f"{self.spec.obs_shape} and has {self.spec.n_actions} actions")
+        return arch, params
 
     # ------------------------------------------------------------------------------- main loop
     def run(self, total_frames: int) -> dict[str, float]:
@@ -119,12 +131,17 @@ class GameClient:
             obs, _ = self.env.reset(seed=self._layout_seed)
             start_frame: np.ndarray | None = self._frame(obs)  # the next transition starts here
             schedule, K = self.acting.epsilon, self.acting.weight_period
+            transfer = self.acting.transfer
+            expert_q = (lambda: q_values(self.expert[0], self.expert[1], obs[None])[0]) \
+                if self.expert else None
             while self.frames < total_frames:
                 if self.frames and self.frames % K == 0:
                     self._refresh_weights()
                 epsilon = schedule(self.frames)
-                action, branch = epsilon_greedy(
-                    epsilon, lambda: q_values(self.arch, self.params, obs[None])[0], self.rng)
+                action, branch = epsilon_t_greedy(
+                    epsilon, transfer(self.frames),
+                    lambda: q_values(self.arch, self.params, obs[None])[0], expert_q, self.rng,
+                    transfer.top_k)
                 obs, reward, terminated, truncated, info = self.env.step(action)
                 self._record(start_frame, action, reward, terminated, truncated, branch, epsilon,
                              OUTCOME_CODE[(info["outcome"], info["collided_with"])], self._frame(obs))

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from game.env import OBS_MODES
-from game.policy import EpsilonSchedule
+from game.policy import EpsilonSchedule, TransferSchedule
 from game.rays import DEFAULT_N_RAYS
 from game.world import TASKS
 
@@ -34,6 +34,8 @@ class ActingConfig:
     """How the game acts and how it keeps its acting weights fresh."""
 
     epsilon: EpsilonSchedule = field(default_factory=EpsilonSchedule)
+    transfer: TransferSchedule = field(default_factory=TransferSchedule)  # off unless β0 > 0
+    expert: str = ""  # path of the expert's checkpoint, followed on the transfer branch
     weight_period: int = 500  # [frames] K: the acting weights are refreshed every K frames
     weight_lag: int = 500  # [frames] at frame m·K the game acts with the weights of frame m·K - lag
     mode: str = "deterministic"  # "deterministic" (bit-reproducible) or "async" (latest weights)
@@ -47,6 +49,9 @@ class ActingConfig:
                              f"weight_period ({self.weight_period}), got {self.weight_lag}")
         if self.mode not in MODES:
             raise ValueError(f"ActingConfig.mode must be one of {MODES}, got {self.mode!r}")
+        if self.transfer.enabled and not self.expert:
+            raise ValueError("ActingConfig.expert: a transfer phase (transfer_belief > 0) needs "
+                             "the path of an expert checkpoint")
         if not 1 <= self.send_batch <= self.weight_period:
             raise ValueError(f"ActingConfig.send_batch must be in 1..weight_period "
                              f"({self.weight_period}), got {self.send_batch}")

@@ -56,6 +56,7 @@ class LearnerConfig:
     """Replay, pacing and service settings of the learner process."""
 
     dqn: DQNConfig = field(default_factory=DQNConfig)
+    init_from: str = ""  # checkpoint whose weights start the network ("" : random, from the seed)
     replay_capacity: int = 50_000  # [frames] (paper)
     learning_starts: int = 1_000  # [frames] stored before the first update
     train_period: int = 1  # [frames] an update round every this many received frames

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from learner.backends import Backend
-from learner.checkpoint import save_weights
+from protocol.checkpoint import save_weights
 from learner.config import LearnerConfig
 from learner.metrics import EpisodeLog
 from learner.replay import FrameReplay

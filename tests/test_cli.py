@@ -47,7 +47,7 @@ def test_a_missing_checkpoint_is_a_clear_error(tmp_path):
 
 def test_game_process_never_imports_torch():
     code = ("import sys, launch, game.client, experiment.run, experiment.evaluate, "
-            "learner.checkpoint; print('torch' in sys.modules)")
+            "protocol.checkpoint; print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
                          check=True)
     assert out.stdout.strip() == "False"

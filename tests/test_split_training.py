@@ -14,7 +14,7 @@ import pytest
 
 from experiment.config import config_hash, quick_profile, save_config, with_overrides
 from experiment.run import free_endpoint, train
-from learner.checkpoint import load_weights
+from protocol.checkpoint import load_weights
 from learner.metrics import read_episodes
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -1,0 +1,264 @@
+"""Watching an episode: a re-simulated recording drawn frame by frame and written as MP4 or GIF.
+
+Frames (:func:`render_frames`)
+    One frame per step t = 0 .. N-1 showing the state in which action t was chosen, then the
+    final state held for ``hold_seconds`` with the outcome written large: ``N + round(hold_seconds
+    * fps)`` frames in all. The scene is :class:`game.render.Renderer`'s full-size colour picture
+    (window size × ``scale``, ``scale`` >= 1 so it is at least 400 × 400): black background, red
+    obstacles, orange goal, green agent with a white heading mark. Behind the agent its path so
+    far is drawn, each move in the colour of the branch that chose it. Below the scene a panel
+    of ``PANEL_HEIGHT`` × ``scale`` pixels reads: kind and episode, step and frame in the run;
+    action index with its (v, ω); the return so far; ε; the largest Q-value when recorded; and
+    the branch that chose the action, as a coloured tag. Frames are (H, W, 3) uint8 with H and
+    W even (what H.264 in yuv420p needs); the scene is the top-left W × H of the window's size.
+
+Colours of the branches (tag and path)
+
+    ======== ================ ===================================================
+    branch   RGB              meaning
+    ======== ================ ===================================================
+    exploit  (80, 190, 255)   sky blue: argmax of the student's own Q-values
+    explore  (255, 225, 50)   yellow: a uniformly random action (probability ε)
+    transfer (235, 95, 235)   magenta: one of the expert's top-k actions
+    ======== ================ ===================================================
+
+Outcomes are written in orange (goal), light red (collision, with "wall" or "obstacle") and light
+gray (timeout).
+
+Files (:func:`write_video`)
+    ``.mp4``: H.264 in yuv420p (plays everywhere), CRF 18 with x264's ``veryfast`` preset and
+    ``animation`` tuning, through imageio's ffmpeg plugin (the binary ships with imageio-ffmpeg),
+    ffmpeg logging only errors. ``.gif``: every second frame at half the rate, looping, for slides.
+
+This and :mod:`game.render` are the only modules that use pygame; only its font module is
+initialised here (``pygame.font.init()``), and ``game.render`` hides pygame's import banner.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import statistics
+import tempfile
+import time
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+import imageio.v2 as imageio
+import imageio.v3 as iio
+import numpy as np
+
+from game.policy import BRANCH_NAMES, EXPLOIT, EXPLORE, TRANSFER
+from game.recording import Recording, Replay, resimulate
+from game.render import AGENT, BACKGROUND, GOAL, HEADING, OBSTACLE, Renderer, pygame
+from game.world import ACTIONS, TASKS, Layout
+
+PANEL_HEIGHT = 64  # [px at scale 1] below the scene; 400 + 64 = 464 = 29 macro blocks of 16
+BRANCH_COLOURS = {EXPLOIT: (80, 190, 255), EXPLORE: (255, 225, 50), TRANSFER: (235, 95, 235)}
+OUTCOME_COLOURS = {"goal": GOAL, "collision": (255, 95, 95), "timeout": (210, 210, 210)}
+_SCENE_COLOURS = {"bg": BACKGROUND, "obstacle": OBSTACLE, "agent": AGENT, "goal": GOAL,
+                  "heading": HEADING}
+_PANEL_BG = (28, 28, 34)
+_TEXT = (235, 235, 235)
+_DIM = (150, 150, 160)
+
+
+@functools.lru_cache(maxsize=None)
+def _font(size: int) -> pygame.font.Font:
+    pygame.font.init()  # the font module only: no display, no audio
+    return pygame.font.Font(None, size)  # pygame's bundled default font: no download
+
+
+class _Text:
+    """Rendered text surfaces, memoised: most strings (labels, actions, ε) repeat across frames."""
+
+    def __init__(self) -> None:
+        self._cache: dict[tuple[str, int, tuple[int, int, int]], pygame.Surface] = {}
+
+    def __call__(self, text: str, size: int, colour: tuple[int, int, int]) -> pygame.Surface:
+        key = (text, size, colour)
+        surface = self._cache.get(key)
+        if surface is None:
+            surface = self._cache[key] = _font(size).render(text, True, colour)
+        return surface
+
+
+def _even(n: int) -> int:
+    return n + n % 2
+
+
+def render_frames(replay: Replay, scale: float = 1.0, hold_seconds: float = 1.0,
+                  fps: float = 30) -> Iterator[np.ndarray]:
+    """The episode's frames, (H, W, 3) uint8 each (module docstring)."""
+    if scale < 1.0:
+        raise ValueError(f"scale must be >= 1 (frames at least the window's size), got {scale}")
+    if hold_seconds < 0 or fps <= 0:
+        raise ValueError(f"hold_seconds must be >= 0 and fps > 0, got {hold_seconds} and {fps}")
+    rec = replay.recording
+    renderer = Renderer(replay.task, scale)
+    w, h = renderer.rgb_size
+    panel = round(PANEL_HEIGHT * scale)
+    width, height = _even(w), _even(h + panel)
+    canvas = pygame.Surface((width, height), depth=24)
+    # The static scene is drawn once; the path is then added to it move by move.
+    scene = pygame.Surface((w, h), depth=24)
+    renderer._draw_static(scene, (w, h), replay.layout, _SCENE_COLOURS)
+    text = _Text()
+    small, large = round(19 * scale), round(72 * scale)
+    pad, row = round(8 * scale), round(19 * scale)
+    rows = [h + round(6 * scale) + i * row for i in range(3)]
+    title = f"{rec.kind} episode {rec.episode:,}"
+    task_name = f"{rec.task.name} task"
+    sx, sy = w / replay.task.world_size[0], h / replay.task.world_size[1]
+    trail = max(1, round(2 * scale))
+
+    def to_screen(pose: np.ndarray) -> tuple[float, float]:
+        return float(pose[0]) * sx, h - float(pose[1]) * sy
+
+    def draw(t: int) -> None:
+        """The scene at pose t and the panel; t == steps is the final state."""
+        canvas.blit(scene, (0, 0))
+        renderer._draw_agent(canvas, (w, h), replay.poses[t], _SCENE_COLOURS)
+        canvas.fill(_PANEL_BG, pygame.Rect(0, h, width, height - h))
+        final = t == rec.steps
+        ret = replay.returns[t - 1] if t else 0.0
+        canvas.blit(text(title, small, _TEXT), (pad, rows[0]))
+        right = (f"end after {rec.steps} steps" if final else
+                 f"step {t + 1}/{rec.steps}  ·  frame {rec.frames + t:,}")
+        _blit_right(canvas, text(right, small, _DIM), width - pad, rows[0])
+        canvas.blit(text(f"return {ret:+.0f}", small, _TEXT), (pad, rows[2]))
+        _blit_centre(canvas, text(task_name, small, _DIM), width // 2, rows[2])
+        if final:
+            end = rec.outcome + (f" ({rec.collided_with})" if rec.collided_with else "")
+            canvas.blit(text(f"outcome: {end}", small, _TEXT), (pad, rows[1]))
+            return
+        a = rec.actions[t]
+        v, omega = ACTIONS[a]
+        canvas.blit(text(f"action {a}:  v {v:g}  ω {omega:+.2f}", small, _TEXT), (pad, rows[1]))
+        detail = f"ε {rec.epsilon[t]:.3f}"
+        if rec.q_max[t] is not None:
+            detail += f"   max Q {rec.q_max[t]:.2f}"
+        _blit_right(canvas, text(detail, small, _TEXT), width - pad, rows[1])
+        branch = rec.branch[t]
+        label = text(BRANCH_NAMES[branch].upper(), small, (0, 0, 0))
+        tag = label.get_rect(topright=(width - pad, rows[2])).inflate(round(10 * scale), 2)
+        pygame.draw.rect(canvas, BRANCH_COLOURS[branch], tag, border_radius=round(3 * scale))
+        canvas.blit(label, label.get_rect(center=tag.center))
+
+    for t in range(rec.steps):
+        draw(t)
+        yield _pixels(canvas, width, height)
+        colour = tuple(int(0.75 * c) for c in BRANCH_COLOURS[rec.branch[t]])
+        pygame.draw.line(scene, colour, to_screen(replay.poses[t]), to_screen(replay.poses[t + 1]),
+                         trail)
+    draw(rec.steps)
+    _draw_outcome(canvas, text, rec, w, h, large, small)
+    last = _pixels(canvas, width, height)
+    for _ in range(round(hold_seconds * fps)):
+        yield last  # read-only, so handing out the same array is safe
+
+
+def _blit_centre(canvas: pygame.Surface, surface: pygame.Surface, centre: int, top: int) -> None:
+    canvas.blit(surface, surface.get_rect(midtop=(centre, top)))
+
+
+def _blit_right(canvas: pygame.Surface, surface: pygame.Surface, right: int, top: int) -> None:
+    canvas.blit(surface, surface.get_rect(topright=(right, top)))
+
+
+def _draw_outcome(canvas: pygame.Surface, text: _Text, rec: Recording, w: int, h: int,
+                  large: int, small: int) -> None:
+    """The outcome, large, on a dark band across the middle of the scene."""
+    colour = OUTCOME_COLOURS[rec.outcome]
+    word = text(rec.outcome.upper(), large, colour)
+    sub = (f"hit {'the wall' if rec.collided_with == 'wall' else 'an obstacle'}"
+           if rec.outcome == "collision" else "reached the goal" if rec.outcome == "goal"
+           else "step limit reached")
+    note = text(f"{sub}  ·  return {rec.episode_return:+.0f}", small * 5 // 4, colour)
+    band_h = word.get_height() + note.get_height() + small
+    band = pygame.Surface((w, band_h), pygame.SRCALPHA)
+    band.fill((0, 0, 0, 170))
+    top = (h - band_h) // 2
+    canvas.blit(band, (0, top))
+    canvas.blit(word, word.get_rect(midtop=(w // 2, top + small // 3)))
+    canvas.blit(note, note.get_rect(midbottom=(w // 2, top + band_h - small // 3)))
+
+
+def _pixels(canvas: pygame.Surface, width: int, height: int) -> np.ndarray:
+    # tobytes gives rows top to bottom directly: no (x, y) transpose and copy as with surfarray.
+    return np.frombuffer(pygame.image.tobytes(canvas, "RGB"), np.uint8).reshape(height, width, 3)
+
+
+# ------------------------------------------------------------------------------- files
+def write_video(frames: Iterable[np.ndarray], path: Path, fps: float = 30) -> int:
+    """Write ``frames`` to ``path`` (``.mp4`` or ``.gif``); returns the frames written."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in (".mp4", ".gif"):
+        raise ValueError(f"cannot write a video to {path}: unknown extension {path.suffix!r}; "
+                         "use .mp4 or .gif")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    written = 0
+    if suffix == ".mp4":
+        writer = imageio.get_writer(
+            str(path), format="FFMPEG", mode="I", fps=fps, codec="libx264",
+            pixelformat="yuv420p", quality=None, macro_block_size=1, ffmpeg_log_level="error",
+            output_params=["-crf", "18", "-preset", "veryfast", "-tune", "animation",
+                           "-movflags", "+faststart"])
+        with writer:
+            for frame in frames:
+                writer.append_data(_even_sized(frame))
+                written += 1
+        return written
+    with iio.imopen(path, "w", plugin="pillow") as gif:
+        for i, frame in enumerate(frames):
+            if i % 2 == 0:  # half the frames at half the rate: a smaller file, the same timing
+                gif.write(frame, is_batch=False, duration=round(2000 / fps), loop=0)
+                written += 1
+    return written
+
+
+def _even_sized(frame: np.ndarray) -> np.ndarray:
+    """``frame`` padded with black to even height and width (yuv420p halves both for colour)."""
+    h, w = frame.shape[:2]
+    if h % 2 == 0 and w % 2 == 0:
+        return frame
+    return np.pad(frame, ((0, h % 2), (0, w % 2), (0, 0)))
+
+
+# ------------------------------------------------------------------------------- benchmark
+def benchmark_recording(steps: int = 300) -> Recording:
+    """A ``steps``-step episode that survives to its step limit: the agent circles near its start.
+
+    Action 0 turns on a circle of radius v / (2 sin(ω / 2)) ≈ 14 px, clear of walls and of the
+    obstacle; branches and ε vary so that every part of the overlay is drawn.
+    """
+    task = dataclasses.replace(TASKS["source"], name="benchmark", step_limit=steps)
+    rng = np.random.default_rng(0)
+    return Recording(
+        task=task, obs="rays", n_rays=24, episode=1230, frames=456_789, kind="train",
+        layout=Layout(np.array([[200.0, 200.0, 30.0]])), actions=(0,) * steps,
+        epsilon=tuple(np.linspace(0.5, 0.4, steps).tolist()),
+        branch=tuple(rng.integers(3, size=steps).tolist()),
+        q_max=tuple(rng.normal(10.0, 3.0, size=steps).tolist()), outcome="timeout",
+        collided_with=None, episode_return=-float(steps))
+
+
+def benchmark(steps: int = 300, repeats: int = 3) -> dict[str, float]:
+    """Seconds to render a ``steps``-step episode, and to render and encode it to MP4 (medians)."""
+    replay = resimulate(benchmark_recording(steps))
+    render_s, total_s, size = [], [], 0
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "benchmark.mp4"
+        for _ in range(repeats):
+            started = time.perf_counter()
+            frames = sum(1 for _ in render_frames(replay))
+            render_s.append(time.perf_counter() - started)
+            started = time.perf_counter()
+            write_video(render_frames(replay), out)
+            total_s.append(time.perf_counter() - started)
+            size = out.stat().st_size
+    return {"steps": steps, "frames": frames, "repeats": repeats,
+            "render_seconds": statistics.median(render_s),
+            "render_encode_seconds": statistics.median(total_s),
+            "mp4_bytes": size}

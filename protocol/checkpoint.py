@@ -1,0 +1,92 @@
+"""Network checkpoints: safetensors files (no pickle) with what it takes to rebuild the network.
+
+The protocol owns them, like the parameter layout they store, so that the game (an expert to
+follow), the learner (a student to initialise) and tools all read them with numpy alone.
+
+A file holds the float32 parameters under their protocol names (``protocol.models``) and string
+metadata: ``arch`` (the ArchSpec as JSON), ``format`` (``trl-weights-1``) and whatever the writer
+adds (version, config hash, task, observation mode, run id). numpy only, so the game process can
+read an expert or a final network without torch. Writes are atomic (temporary file, fsync, rename).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+from safetensors import SafetensorError
+from safetensors.numpy import load_file, save
+
+from protocol.models import ArchSpec, param_shapes
+
+FORMAT = "trl-weights-1"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be used, with the file's name and the reason."""
+
+
+def arch_to_json(arch: ArchSpec) -> str:
+    return json.dumps({"name": arch.name, "in_shape": list(arch.in_shape),
+                       "n_actions": arch.n_actions, "hidden": list(arch.hidden)})
+
+
+def arch_from_json(text: str) -> ArchSpec:
+    d = json.loads(text)
+    return ArchSpec(name=d["name"], in_shape=tuple(d["in_shape"]), n_actions=d["n_actions"],
+                    hidden=tuple(d["hidden"]))
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with tmp.open("wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def save_weights(path: Path, arch: ArchSpec, params: Mapping[str, np.ndarray],
+                 metadata: Mapping[str, object]) -> Path:
+    """Write ``params`` (protocol layout for ``arch``) and metadata to ``path`` atomically."""
+    want = param_shapes(arch)
+    got = [(name, tuple(a.shape)) for name, a in params.items()]
+    if got != want:
+        raise ValueError(f"parameters do not match {arch}: expected {want}, got {got}")
+    meta = {k: str(v) for k, v in metadata.items()}
+    meta.update(format=FORMAT, arch=arch_to_json(arch), order=json.dumps([n for n, _ in want]))
+    tensors = {name: np.ascontiguousarray(a, dtype=np.float32) for name, a in params.items()}
+    atomic_write(path, save(tensors, metadata=meta))
+    return path
+
+
+def load_weights(path: Path) -> tuple[ArchSpec, dict[str, np.ndarray], dict[str, str]]:
+    """(architecture, parameters in protocol order, metadata); CheckpointError if unusable."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    try:
+        from safetensors import safe_open
+
+        with safe_open(str(path), framework="numpy") as f:
+            meta = dict(f.metadata() or {})
+        tensors = load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"checkpoint {path} is truncated or corrupt: {exc}") from None
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(f"checkpoint {path} is not a {FORMAT} file "
+                              f"(format {meta.get('format')!r})")
+    try:
+        arch = arch_from_json(meta["arch"])
+        order = json.loads(meta["order"])
+    except (KeyError, ValueError, TypeError) as exc:
+        raise CheckpointError(f"checkpoint {path} has bad metadata: {exc}") from None
+    want = param_shapes(arch)
+    if order != [n for n, _ in want] or any(tuple(tensors[n].shape) != s for n, s in want
+                                            if n in tensors) or set(tensors) != set(order):
+        raise CheckpointError(f"checkpoint {path}: parameters do not match {arch}")
+    return arch, {name: tensors[name] for name in order}, meta
