@@ -139,9 +139,13 @@ def learner(config_path, profile, task, obs, seed, frames, async_mode, run_dir, 
 @click.option("--connect", default="tcp://127.0.0.1:5555", show_default=True,
               help="The learner's endpoint.")
 @click.option("--game-id", default="game-0", show_default=True, help="This game's name.")
+@click.option("--record-dir", type=click.Path(file_okay=False, path_type=Path),
+              help="Record episodes for replays into this run directory (recordings/).")
+@click.option("--record-every", type=click.IntRange(min=1), default=100, show_default=True,
+              help="Record every N-th training episode.")
 @progress_option
-def game(config_path, profile, task, obs, seed, frames, async_mode, connect, game_id,
-         progress) -> None:  # type: ignore[no-untyped-def]
+def game(config_path, profile, task, obs, seed, frames, async_mode, connect, game_id, record_dir,
+         record_every, progress) -> None:  # type: ignore[no-untyped-def]
     """Start the game process: play, stream transitions to the learner, act with its weights."""
     from experiment.run import run_game, watch_parent
     from protocol.transport import PeerTimeout, RemoteError
@@ -149,7 +153,8 @@ def game(config_path, profile, task, obs, seed, frames, async_mode, connect, gam
     watch_parent()
     config = resolve_config(config_path, profile, task, obs, seed, frames, async_mode)
     try:
-        summary = run_game(config, connect, game_id=game_id, progress=progress)
+        summary = run_game(config, connect, game_id=game_id, progress=progress,
+                           record_dir=record_dir, record_every=record_every)
     except (PeerTimeout, RemoteError, RuntimeError, ValueError) as exc:
         fail(f"game: {exc}")
     except KeyboardInterrupt:
@@ -227,8 +232,8 @@ def demo(task: str, obs: str, episodes: int, seed: int) -> None:
               show_default=True, help="ε_T-greedy students start from the expert's weights (the "
                                       "paper) or from random ones (separates the two effects).")
 @click.option("--print-commands", is_flag=True,
-              help="Write every run's config and print one command per run, for a scheduler; "
-                   "train nothing.")
+              help="Write every run's config and print one command per run not yet complete, "
+                   "for a scheduler; train nothing.")
 @progress_option
 def experiment(profile, exp_dir, seeds, parallel, expert, student_init, print_commands,
                progress) -> None:  # type: ignore[no-untyped-def]
@@ -323,6 +328,27 @@ def bench_replay() -> None:
 
     main()
 
+
+@bench.command("video")
+@click.option("--repeats", type=click.IntRange(min=1), default=5, show_default=True)
+def bench_video(repeats: int) -> None:
+    """Seconds to render and encode a 300-step episode to MP4."""
+    from game.video import benchmark
+
+    result = benchmark(300, repeats)
+    click.echo(f"300-step episode to MP4 ({result['frames']} frames): median "
+               f"{result['render_encode_seconds']:.2f} s render + encode, "
+               f"{result['render_seconds']:.2f} s render alone "
+               f"({'meets' if result['render_encode_seconds'] <= 3 else 'MISSES'} target 3 s)")
+
+
+def _register() -> None:
+    from experiment.replay import replay
+
+    cli.add_command(replay)
+
+
+_register()
 
 if __name__ == "__main__":
     cli()

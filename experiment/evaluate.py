@@ -29,27 +29,40 @@ def check_fits(arch_in_shape: tuple[int, ...], obs: str, n_rays: int, path: Path
 
 
 def evaluate(checkpoint: Path, task: str = "source", episodes: int = 100, seed: int = 1_000_003,
-             n_rays: int = 24) -> dict[str, object]:
-    """Success rate and returns of greedy episodes; layouts are drawn from ``seed``."""
+             n_rays: int = 24, record_dir: Path | None = None) -> dict[str, object]:
+    """Success rate and returns of greedy episodes; layouts are drawn from ``seed``. With
+    ``record_dir`` (a run directory) every episode is recorded there as an "eval" replay."""
+    from game.recording import EpisodeRecorder
+
     arch, params, _ = load_weights(Path(checkpoint))
     obs_mode = obs_mode_of(arch.name)
     check_fits(arch.in_shape, obs_mode, n_rays, Path(checkpoint))
     env = CollisionAvoidanceEnv(task, obs_mode, n_rays=n_rays)
     outcomes: Counter[str] = Counter()
     returns, lengths = [], []
+    recorder = EpisodeRecorder(record_dir, 1, task=task, obs=obs_mode, n_rays=n_rays) \
+        if record_dir else None
     obs, _ = env.reset(seed=seed)
     for episode in range(episodes):
         if episode:
             obs, _ = env.reset()
+        if recorder:
+            recorder.start(episode, 0, "eval", env.layout)
         total, done, info = 0.0, False, {}
         while not done:
-            obs, reward, terminated, truncated, info = env.step(
-                greedy(q_values(arch, params, obs[None])[0]))
+            action = greedy(q_values(arch, params, obs[None])[0])
+            obs, reward, terminated, truncated, info = env.step(action)
             total += reward
             done = terminated or truncated
+            if recorder:
+                recorder.step(action, reward, 0.0, 0)
+        if recorder:
+            recorder.end(info["outcome"], info["collided_with"], total)
         outcomes[info["outcome"] + (f"_{info['collided_with']}" if info["collided_with"] else "")] += 1
         returns.append(total)
         lengths.append(info["steps"])
+    if recorder:
+        recorder.close()
     return {"checkpoint": str(checkpoint), "task": task, "episodes": episodes, "seed": seed,
             "success_rate": outcomes["goal"] / episodes if episodes else float("nan"),
             "mean_return": float(np.mean(returns)) if returns else float("nan"),

@@ -249,8 +249,8 @@ def run_experiment(exp_dir: Path, profile_name: str | ExperimentProfile = "quick
                    print_commands: bool = False, progress: bool = True) -> list[str]:
     """Train (or reuse) the expert, then every target run not yet complete; returns failures.
 
-    With ``print_commands`` nothing is trained: the configs are written and one command per run
-    is printed (the expert's first, when it is to be trained here)."""
+    With ``print_commands`` nothing is trained: the configs are written and one command is
+    printed per run not yet complete (the expert's first, when it is to be trained here)."""
     profile = PROFILES[profile_name] if isinstance(profile_name, str) else profile_name
     seeds = profile.seeds if seeds is None else seeds
     exp_dir.mkdir(parents=True, exist_ok=True)
@@ -262,7 +262,7 @@ def run_experiment(exp_dir: Path, profile_name: str | ExperimentProfile = "quick
     write_manifest(exp_dir, profile, seeds, expert_path, student_init, None)
     if print_commands:
         listed = ([expert_run(exp_dir, profile)] if own_expert else []) + runs
-        for run in listed:
+        for run in (run for run in listed if not run.done):
             run.run_dir.mkdir(parents=True, exist_ok=True)
             save_config(run.config, run.run_dir / "config.json")
             print(" ".join(shlex.quote(arg) for arg in run.command("python", "auto")))

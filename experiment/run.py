@@ -52,20 +52,10 @@ def free_endpoint() -> str:
 
 
 # ------------------------------------------------------------------------------- the processes
-def run_learner(config: RunConfig, run_dir: Path, endpoint: str, device: str = "auto",
-                backend: str = "torch-dqn", threads: int = 1, progress: bool = True) -> dict:
-    """The learner process: serve one game until it says Bye; returns the learner's summary."""
-    import torch
-
-    from game.client import env_spec  # pure: builds the EnvSpec, imports no pygame
+def build_backend(config: RunConfig, arch, backend: str = "torch-dqn", device: str = "cpu"):  # type: ignore[no-untyped-def]
+    """The run's backend, its network initialised from the seed or from ``learner.init_from``."""
     from learner.backends import make_backend
-    from learner.server import LearnerServer
-    from protocol.models import arch_for
 
-    torch.set_num_threads(threads)
-    spec = env_spec(config.env)
-    arch = arch_for(spec, hidden=config.learner.dqn.hidden)
-    save_config(config, run_dir / "config.json")
     model = make_backend(backend, arch, config.learner.dqn, seed=config.seed, device=device)
     if config.learner.init_from:  # copy expert / ε_T-greedy: the student starts as the expert
         from protocol.checkpoint import CheckpointError, load_weights
@@ -75,6 +65,23 @@ def run_learner(config: RunConfig, run_dir: Path, endpoint: str, device: str = "
             raise CheckpointError(f"{config.learner.init_from} holds a {init_arch}, but this run "
                                   f"trains a {arch}")
         model.load_params(params)
+    return model
+
+
+def run_learner(config: RunConfig, run_dir: Path, endpoint: str, device: str = "auto",
+                backend: str = "torch-dqn", threads: int = 1, progress: bool = True) -> dict:
+    """The learner process: serve one game until it says Bye; returns the learner's summary."""
+    import torch
+
+    from game.client import env_spec  # pure: builds the EnvSpec, imports no pygame
+    from learner.server import LearnerServer
+    from protocol.models import arch_for
+
+    torch.set_num_threads(threads)
+    spec = env_spec(config.env)
+    arch = arch_for(spec, hidden=config.learner.dqn.hidden)
+    save_config(config, run_dir / "config.json")
+    model = build_backend(config, arch, backend, device)
     server = LearnerServer(config.learner, spec, arch, model, seed=config.seed,
                            config_hash=config_hash(config), run_dir=run_dir, endpoint=endpoint,
                            weight_period=config.acting.weight_period,
@@ -85,14 +92,19 @@ def run_learner(config: RunConfig, run_dir: Path, endpoint: str, device: str = "
     return json.loads((run_dir / "learner_summary.json").read_text())
 
 
-def run_game(config: RunConfig, endpoint: str, game_id: str = "game-0",
-             progress: bool = True) -> dict:
-    """The game process: play the run's frames against the learner at ``endpoint``."""
+def run_game(config: RunConfig, endpoint: str, game_id: str = "game-0", progress: bool = True,
+             record_dir: Path | None = None, record_every: int = 100) -> dict:
+    """The game process: play the run's frames against the learner at ``endpoint``; with
+    ``record_dir``, every ``record_every``-th training episode is recorded there for replays."""
     from game.client import GameClient
+    from game.recording import EpisodeRecorder
 
+    recorder = EpisodeRecorder(record_dir, record_every, task=config.env.task, obs=config.env.obs,
+                               n_rays=config.env.n_rays) if record_dir else None
     client = GameClient(config.env, config.acting, seed=config.seed,
                         config_hash=config_hash(config), endpoint=endpoint, game_id=game_id,
-                        reply_timeout=config.learner.idle_timeout, progress=progress)
+                        reply_timeout=config.learner.idle_timeout, progress=progress,
+                        recorder=recorder)
     return client.run(config.total_frames)
 
 
@@ -116,7 +128,8 @@ def _stop(procs: dict[str, subprocess.Popen], grace: float = 5.0) -> None:
 
 
 def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str | None = None,
-          backend: str = "torch-dqn", progress: bool = True, evaluate_after: bool = True) -> dict:
+          backend: str = "torch-dqn", progress: bool = True, evaluate_after: bool = True,
+          record_every: int = 100) -> dict:
     """Train through two child processes; returns the learner summary plus the evaluation."""
     run_dir.mkdir(parents=True, exist_ok=True)
     config_path = run_dir / "config.json"
@@ -128,7 +141,8 @@ def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str 
                            "--progress" if progress else "--no-progress"]),
     }
     procs["game"] = _child(["game", "--config", str(config_path), "--connect", endpoint,
-                            "--no-progress"])
+                            "--no-progress", "--record-dir", str(run_dir),
+                            "--record-every", str(record_every)])
     try:
         while all(p.poll() is None for p in procs.values()):
             time.sleep(0.1)
@@ -151,7 +165,7 @@ def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str 
 
         result = evaluate(run_dir / summary["final_checkpoint"], task=config.env.task,
                           episodes=config.eval_episodes, seed=config.seed + 1_000_003,
-                          n_rays=config.env.n_rays)
+                          n_rays=config.env.n_rays, record_dir=run_dir)
         (run_dir / "eval.json").write_text(json.dumps(result, indent=2) + "\n")
         summary["eval"] = result
     # Written last: a run directory with DONE is complete (experiments skip it when resumed).

@@ -30,6 +30,7 @@ import numpy as np
 from game.config import ActingConfig, EnvConfig
 from game.env import CollisionAvoidanceEnv, observation_shape
 from game.policy import BRANCH_NAMES, epsilon_t_greedy
+from game.recording import EpisodeRecorder
 from protocol.messages import (
     OUTCOME_CODE, Ack, Bye, EnvSpec, Hello, Message, Transitions, Weights, WeightsMsg, Welcome,
     check_weights,
@@ -86,7 +87,8 @@ class GameClient:
 
     def __init__(self, env_config: EnvConfig, acting: ActingConfig, *, seed: int, config_hash: str,
                  endpoint: str, game_id: str = "game-0", handshake_timeout: float = 10.0,
-                 reply_timeout: float = 120.0, progress: bool = True) -> None:
+                 reply_timeout: float = 120.0, progress: bool = True,
+                 recorder: EpisodeRecorder | None = None) -> None:
         self.env_config = env_config
         self.acting = acting
         self.seed = seed
@@ -112,6 +114,7 @@ class GameClient:
         self.params: dict[str, np.ndarray] = {}
         self._outbox = _Outbox()
         self.expert = self._load_expert() if acting.transfer.enabled else None
+        self.recorder = recorder  # keeps every N-th episode for replays (game/recording.py)
 
     def _load_expert(self) -> tuple[ArchSpec, dict[str, np.ndarray]]:
         """The expert network followed on the transfer branch (numpy, from its checkpoint)."""
@@ -130,6 +133,8 @@ class GameClient:
             self._handshake()
             obs, _ = self.env.reset(seed=self._layout_seed)
             start_frame: np.ndarray | None = self._frame(obs)  # the next transition starts here
+            self._start_recording()
+            episode_return = 0.0
             schedule, K = self.acting.epsilon, self.acting.weight_period
             transfer = self.acting.transfer
             expert_q = (lambda: q_values(self.expert[0], self.expert[1], obs[None])[0]) \
@@ -147,11 +152,18 @@ class GameClient:
                              OUTCOME_CODE[(info["outcome"], info["collided_with"])], self._frame(obs))
                 start_frame = None
                 self.frames += 1
+                episode_return += reward
+                if self.recorder:
+                    self.recorder.step(action, reward, epsilon, branch)
                 if terminated or truncated:
+                    if self.recorder:
+                        self.recorder.end(info["outcome"], info["collided_with"], episode_return)
                     self.episodes += 1
                     self.goals.append(info["outcome"] == "goal")
                     obs, _ = self.env.reset()
                     start_frame = self._frame(obs)
+                    self._start_recording()
+                    episode_return = 0.0
                 if len(self._outbox) >= self.acting.send_batch:
                     self._flush()
                 self._show_progress(total_frames, started)
@@ -162,9 +174,15 @@ class GameClient:
         finally:
             self.progress.close()
             self.channel.close()
+            if self.recorder:
+                self.recorder.close()
         elapsed = time.monotonic() - started
         return {"frames": self.frames, "episodes": self.episodes, "seconds": elapsed,
                 "success_rate_last_100": float(np.mean(self.goals[-100:])) if self.goals else 0.0}
+
+    def _start_recording(self) -> None:
+        if self.recorder:
+            self.recorder.start(self.episodes, self.frames, "train", self.env.layout)
 
     def _frame(self, obs: np.ndarray) -> np.ndarray:
         """What one transition carries: the newest pixel frame, or the whole ray vector."""

@@ -1,4 +1,4 @@
-"""Episode recordings: what it takes to re-simulate an episode exactly, written compactly. numpy only.
+"""Episode recordings: what it takes to re-simulate an episode exactly, stored compactly. numpy.
 
 The game is deterministic given a layout and the actions (``env.reset(options={"layout": ...})``
 then the same actions give the same episode), so a recording stores those two and only what a
@@ -80,28 +80,22 @@ class Recording:
 
     def __post_init__(self) -> None:
         check_obs_mode(self.obs)
-        if self.kind not in KINDS:
-            raise RecordingError(f"Recording.kind must be one of {KINDS}, got {self.kind!r}")
-        if self.episode < 0 or self.frames < 0:
-            raise RecordingError(f"Recording.episode and .frames must be >= 0, got "
-                                 f"{self.episode} and {self.frames}")
-        if not self.actions:
-            raise RecordingError("a recording needs at least one step")
-        lengths = {len(self.actions), len(self.epsilon), len(self.branch), len(self.q_max)}
-        if len(lengths) != 1:
-            raise RecordingError(f"per-step lists differ in length: actions {len(self.actions)}, "
-                                 f"epsilon {len(self.epsilon)}, branch {len(self.branch)}, "
-                                 f"q_max {len(self.q_max)}")
-        if any(not 0 <= a < N_ACTIONS for a in self.actions):
-            raise RecordingError(f"actions must be in 0..{N_ACTIONS - 1}")
-        if any(not 0 <= b < len(BRANCH_NAMES) for b in self.branch):
-            raise RecordingError(f"branches must be in 0..{len(BRANCH_NAMES) - 1}")
-        if self.outcome not in OUTCOMES:
-            raise RecordingError(f"Recording.outcome must be one of {OUTCOMES}, got "
-                                 f"{self.outcome!r}")
-        if (self.outcome == "collision") != (self.collided_with in ("wall", "obstacle")):
-            raise RecordingError(f"outcome {self.outcome!r} does not go with collided_with "
-                                 f"{self.collided_with!r}")
+        n = len(self.actions)
+        for ok, problem in (
+            (self.kind in KINDS, f"kind must be one of {KINDS}, got {self.kind!r}"),
+            (self.episode >= 0 and self.frames >= 0, "episode and frames must be >= 0"),
+            (n > 0, "a recording needs at least one step"),
+            (len(self.epsilon) == len(self.branch) == len(self.q_max) == n,
+             f"per-step lists differ in length: actions {n}, epsilon {len(self.epsilon)}, "
+             f"branch {len(self.branch)}, q_max {len(self.q_max)}"),
+            (all(0 <= a < N_ACTIONS for a in self.actions), "actions must be in 0..6"),
+            (all(0 <= b < len(BRANCH_NAMES) for b in self.branch), "branches must be in 0..2"),
+            (self.outcome in OUTCOMES, f"outcome must be one of {OUTCOMES}, got {self.outcome!r}"),
+            ((self.outcome == "collision") == (self.collided_with in ("wall", "obstacle")),
+             f"outcome {self.outcome!r} does not go with collided_with {self.collided_with!r}"),
+        ):
+            if not ok:
+                raise RecordingError(f"Recording: {problem}")
 
     @property
     def steps(self) -> int:
@@ -121,8 +115,8 @@ def encode(recording: Recording) -> str:
                 branch="".join(map(str, r.branch)))
     if any(q is not None for q in r.q_max):
         line["q_max"] = [None if q is None else round(q, 4) for q in r.q_max]
-    line.update(outcome=r.outcome, collided_with=r.collided_with, steps=r.steps)
-    line["return"] = r.episode_return
+    line.update({"outcome": r.outcome, "collided_with": r.collided_with,
+                 "return": r.episode_return})
     return json.dumps(line, separators=(",", ":"))
 
 
@@ -130,44 +124,50 @@ def decode(text: str, where: str = "recording") -> Recording:
     """The recording in one JSON line; RecordingError naming ``where`` if it is not one."""
     try:
         d = json.loads(text)
-        version = d["version"]
-        if version != FORMAT_VERSION:
-            raise RecordingError(f"{where}: recording format version {version!r}; this code "
-                                 f"reads version {FORMAT_VERSION}")
+        version = d.get("version")
+    except (ValueError, AttributeError) as exc:
+        raise RecordingError(f"{where}: not a JSON object ({exc})") from None
+    if version != FORMAT_VERSION:
+        raise RecordingError(f"{where}: recording format version {version!r}; this code reads "
+                             f"version {FORMAT_VERSION}")
+    try:
         if "task_spec" in d:
-            spec = {k: tuple(v) if isinstance(v, list) else v for k, v in d["task_spec"].items()}
-            task = Task(**spec)
+            task = Task(**{k: tuple(v) if isinstance(v, list) else v
+                           for k, v in d["task_spec"].items()})
         else:
             task = get_task(d["task"])
-        steps = len(d["actions"])
-        q_max = d.get("q_max") or [None] * steps
-        recording = Recording(
+        return Recording(
             task=task, obs=d["obs"], n_rays=int(d["n_rays"]), episode=int(d["episode"]),
             frames=int(d["frames"]), kind=d["kind"],
             layout=Layout(np.array(d["layout"], dtype=np.float64).reshape(-1, 3)),
             actions=tuple(int(c) for c in d["actions"]),
             epsilon=tuple(float(e) for e in d["epsilon"]),
             branch=tuple(int(c) for c in d["branch"]),
-            q_max=tuple(None if q is None else float(q) for q in q_max),
+            q_max=tuple(None if q is None else float(q)
+                        for q in d.get("q_max") or [None] * len(d["actions"])),
             outcome=d["outcome"], collided_with=d["collided_with"],
             episode_return=float(d["return"]))
-    except RecordingError:
-        raise
-    except (ValueError, KeyError, TypeError, AttributeError) as exc:
-        raise RecordingError(f"{where}: not a valid recording ({type(exc).__name__}: {exc})") from None
-    if d.get("steps", steps) != steps:
-        raise RecordingError(f"{where}: says {d['steps']} steps but holds {steps} actions")
-    return recording
+    except KeyError as exc:
+        raise RecordingError(f"{where}: not a valid recording: no {exc} field") from None
+    except (ValueError, TypeError, AttributeError) as exc:
+        raise RecordingError(f"{where}: not a valid recording: {exc}") from None
 
 
 # ------------------------------------------------------------------------------- the recorder
 class EpisodeRecorder:
     """Records the game's episodes into ``directory/recordings/{train,eval}.jsonl``.
 
-    ``directory`` is the run directory. The game loop calls :meth:`start` at every reset,
-    :meth:`step` after every env step and :meth:`end` when the episode ends; an episode that is
-    not kept costs one attribute test per step. An episode started but never ended (the run
-    stopped mid-episode) is dropped.
+    ``directory`` is the run directory. The game loop calls, per episode::
+
+        obs, _ = env.reset()
+        recorder.start(episode, frames, "train", env.layout)    # frames acted before this one
+        ...  obs, reward, terminated, truncated, info = env.step(action)
+        recorder.step(action, reward, epsilon, branch, q_max)   # q_max None if not computed
+        ...  # when terminated or truncated:
+        recorder.end(info["outcome"], info["collided_with"], episode_return)
+
+    An episode that is not kept costs one attribute test per step. An episode started but never
+    ended (the run stopped mid-episode) is dropped.
     """
 
     def __init__(self, directory: Path, every: int, *, task: str | Task, obs: str,
@@ -195,11 +195,12 @@ class EpisodeRecorder:
         return kind == "eval" or episode % self.every == 0
 
     def start(self, episode: int, frames: int, kind: str, layout: Layout) -> None:
-        """A new episode (index ``episode`` of ``kind``) begins on ``layout``, ``frames`` into the run."""
+        """Episode ``episode`` of ``kind`` begins on ``layout``, ``frames`` into the run."""
         self._head = None
         if not self.wants(episode, kind):
             return
-        self._head = (int(episode), int(frames), kind, Layout(np.array(layout.obstacles, np.float64).reshape(-1, 3)))
+        obstacles = np.array(layout.obstacles, np.float64).reshape(-1, 3)  # a copy, kept as is
+        self._head = (int(episode), int(frames), kind, Layout(obstacles))
         self._actions, self._epsilon, self._branch, self._q_max = [], [], [], []
         self._reward_sum = 0.0
 
@@ -260,9 +261,11 @@ def _cut_torn_tail(path: Path) -> None:
     """Cut a last line that a crash left without its newline, so appends start on a fresh line."""
     if not path.exists() or path.stat().st_size == 0:
         return
-    data = path.read_bytes()
-    if not data.endswith(b"\n"):
-        path.write_bytes(data[: data.rfind(b"\n") + 1])
+    with path.open("rb+") as f:
+        f.seek(-1, 2)
+        if f.read(1) != b"\n":
+            f.seek(0)
+            f.truncate(f.read().rfind(b"\n") + 1)
 
 
 # ------------------------------------------------------------------------------- reading

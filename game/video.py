@@ -2,15 +2,16 @@
 
 Frames (:func:`render_frames`)
     One frame per step t = 0 .. N-1 showing the state in which action t was chosen, then the
-    final state held for ``hold_seconds`` with the outcome written large: ``N + round(hold_seconds
-    * fps)`` frames in all. The scene is :class:`game.render.Renderer`'s full-size colour picture
-    (window size × ``scale``, ``scale`` >= 1 so it is at least 400 × 400): black background, red
-    obstacles, orange goal, green agent with a white heading mark. Behind the agent its path so
-    far is drawn, each move in the colour of the branch that chose it. Below the scene a panel
-    of ``PANEL_HEIGHT`` × ``scale`` pixels reads: kind and episode, step and frame in the run;
-    action index with its (v, ω); the return so far; ε; the largest Q-value when recorded; and
-    the branch that chose the action, as a coloured tag. Frames are (H, W, 3) uint8 with H and
-    W even (what H.264 in yuv420p needs); the scene is the top-left W × H of the window's size.
+    final state held for ``hold_seconds`` with the outcome written large on a dark band (moved
+    off the agent): ``N + round(hold_seconds * fps)`` frames in all. The scene is
+    :class:`game.render.Renderer`'s full-size colour picture (window size × ``scale``, ``scale``
+    >= 1 so it is at least 400 × 400): black background, red obstacles, orange goal, green agent
+    with a white heading mark. Behind the agent its path so far is drawn, each move in the colour
+    of the branch that chose it. Below the scene a panel of ``PANEL_HEIGHT`` × ``scale`` pixels
+    reads: kind and episode, step and frame in the run; the action with its (v, ω); the return so
+    far; ε; the largest Q-value when recorded; the task; and the branch that chose the action, as
+    a coloured tag. Frames are (H, W, 3) uint8 with H and W even (what H.264 in yuv420p needs);
+    the scene fills their top left: world (x, y) is pixel (column, row) = (x, height - y) × scale.
 
 Colours of the branches (tag and path)
 
@@ -55,6 +56,7 @@ from game.world import ACTIONS, TASKS, Layout
 
 PANEL_HEIGHT = 64  # [px at scale 1] below the scene; 400 + 64 = 464 = 29 macro blocks of 16
 BRANCH_COLOURS = {EXPLOIT: (80, 190, 255), EXPLORE: (255, 225, 50), TRANSFER: (235, 95, 235)}
+PATH_SHADE = 0.85  # the path is drawn in the branch colours, a little darker than the tags
 OUTCOME_COLOURS = {"goal": GOAL, "collision": (255, 95, 95), "timeout": (210, 210, 210)}
 _SCENE_COLOURS = {"bg": BACKGROUND, "obstacle": OBSTACLE, "agent": AGENT, "goal": GOAL,
                   "heading": HEADING}
@@ -100,7 +102,9 @@ def render_frames(replay: Replay, scale: float = 1.0, hold_seconds: float = 1.0,
     panel = round(PANEL_HEIGHT * scale)
     width, height = _even(w), _even(h + panel)
     canvas = pygame.Surface((width, height), depth=24)
-    # The static scene is drawn once; the path is then added to it move by move.
+    # The static scene is drawn once; the path is then added to it move by move. The Renderer's
+    # own drawing steps are reused (not rgb_frame) so that the agent is drawn over the path and
+    # no frame is converted to an array and back.
     scene = pygame.Surface((w, h), depth=24)
     renderer._draw_static(scene, (w, h), replay.layout, _SCENE_COLOURS)
     text = _Text()
@@ -134,7 +138,8 @@ def render_frames(replay: Replay, scale: float = 1.0, hold_seconds: float = 1.0,
             return
         a = rec.actions[t]
         v, omega = ACTIONS[a]
-        canvas.blit(text(f"action {a}:  v {v:g}  ω {omega:+.2f}", small, _TEXT), (pad, rows[1]))
+        action = f"action {a} (a{a + 1}):  v {v:g}  ω {omega:+.2f}"  # Table 1's name in brackets
+        canvas.blit(text(action, small, _TEXT), (pad, rows[1]))
         detail = f"ε {rec.epsilon[t]:.3f}"
         if rec.q_max[t] is not None:
             detail += f"   max Q {rec.q_max[t]:.2f}"
@@ -148,11 +153,11 @@ def render_frames(replay: Replay, scale: float = 1.0, hold_seconds: float = 1.0,
     for t in range(rec.steps):
         draw(t)
         yield _pixels(canvas, width, height)
-        colour = tuple(int(0.75 * c) for c in BRANCH_COLOURS[rec.branch[t]])
+        colour = tuple(int(PATH_SHADE * c) for c in BRANCH_COLOURS[rec.branch[t]])
         pygame.draw.line(scene, colour, to_screen(replay.poses[t]), to_screen(replay.poses[t + 1]),
                          trail)
     draw(rec.steps)
-    _draw_outcome(canvas, text, rec, w, h, large, small)
+    _draw_outcome(canvas, text, rec, replay.poses[-1], w, h, large, small)
     last = _pixels(canvas, width, height)
     for _ in range(round(hold_seconds * fps)):
         yield last  # read-only, so handing out the same array is safe
@@ -166,9 +171,9 @@ def _blit_right(canvas: pygame.Surface, surface: pygame.Surface, right: int, top
     canvas.blit(surface, surface.get_rect(topright=(right, top)))
 
 
-def _draw_outcome(canvas: pygame.Surface, text: _Text, rec: Recording, w: int, h: int,
-                  large: int, small: int) -> None:
-    """The outcome, large, on a dark band across the middle of the scene."""
+def _draw_outcome(canvas: pygame.Surface, text: _Text, rec: Recording, pose: np.ndarray, w: int,
+                  h: int, large: int, small: int) -> None:
+    """The outcome, large, on a dark band across the scene."""
     colour = OUTCOME_COLOURS[rec.outcome]
     word = text(rec.outcome.upper(), large, colour)
     sub = (f"hit {'the wall' if rec.collided_with == 'wall' else 'an obstacle'}"
@@ -178,7 +183,12 @@ def _draw_outcome(canvas: pygame.Surface, text: _Text, rec: Recording, w: int, h
     band_h = word.get_height() + note.get_height() + small
     band = pygame.Surface((w, band_h), pygame.SRCALPHA)
     band.fill((0, 0, 0, 170))
-    top = (h - band_h) // 2
+    # In the middle, unless that would hide the agent's last position: then below or above it.
+    agent_y, reach = h - float(pose[1]) * h / rec.task.world_size[1], 2 * rec.task.agent_radius
+    for centre in (h // 2, h * 3 // 4, h // 4):
+        top = centre - band_h // 2
+        if not top - reach <= agent_y <= top + band_h + reach:
+            break
     canvas.blit(band, (0, top))
     canvas.blit(word, word.get_rect(midtop=(w // 2, top + small // 3)))
     canvas.blit(note, note.get_rect(midbottom=(w // 2, top + band_h - small // 3)))

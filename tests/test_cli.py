@@ -54,7 +54,7 @@ def test_game_process_never_imports_torch():
 
 
 def test_learner_process_never_imports_pygame():
-    code = ("import sys, learner.server, learner.backends.torch_dqn, experiment.run; "
+    code = ("import sys, launch, learner.server, learner.backends.torch_dqn, experiment.run; "
             "print('pygame' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
                          check=True)
