@@ -31,6 +31,8 @@ def config_options(f):  # type: ignore[no-untyped-def]
         click.option("--obs", type=click.Choice(["pixels", "rays"]), help="Observation mode."),
         click.option("--seed", type=click.IntRange(min=0), help="Seed of the whole run."),
         click.option("--frames", type=click.IntRange(min=1), help="Training budget [frames]."),
+        click.option("--games", type=click.IntRange(min=1),
+                     help="Games feeding the learner (one replay, Ape-X style)."),
         click.option("--async", "async_mode", is_flag=True, default=None,
                      help="Act with the latest weights (faster, not reproducible) instead of the "
                           "deterministic weight schedule."),
@@ -40,10 +42,11 @@ def config_options(f):  # type: ignore[no-untyped-def]
     return f
 
 
-def resolve_config(config_path, profile, task, obs, seed, frames, async_mode):  # type: ignore[no-untyped-def]
+def resolve_config(config_path, profile, task, obs, seed, frames, games, async_mode):  # type: ignore[no-untyped-def]
     from experiment.config import PROFILES, load_config, with_overrides
 
     overrides = {"env.task": task, "env.obs": obs, "seed": seed, "total_frames": frames,
+                 "learner.games": games,
                  "acting.mode": "async" if async_mode else None}
     overrides = {k: v for k, v in overrides.items() if v is not None}
     try:
@@ -80,13 +83,13 @@ def fail(message: str) -> None:
                                                "loopback TCP port).")
 @device_option
 @progress_option
-def train(config_path, profile, task, obs, seed, frames, async_mode, run_dir, endpoint, device,
+def train(config_path, profile, task, obs, seed, frames, games, async_mode, run_dir, endpoint, device,
           progress) -> None:  # type: ignore[no-untyped-def]
     """Train: start a learner and a game as two child processes, then evaluate the network."""
     from experiment.run import RunFailed
     from experiment.run import train as run_train
 
-    config = resolve_config(config_path, profile, task, obs, seed, frames, async_mode)
+    config = resolve_config(config_path, profile, task, obs, seed, frames, games, async_mode)
     run_dir = run_dir or default_run_dir(config)
     click.echo(f"run directory: {run_dir}")
     try:
@@ -113,14 +116,14 @@ def train(config_path, profile, task, obs, seed, frames, async_mode, run_dir, en
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
               help="torch threads (1 where game and learner share two cores).")
 @progress_option
-def learner(config_path, profile, task, obs, seed, frames, async_mode, run_dir, endpoint, device,
+def learner(config_path, profile, task, obs, seed, frames, games, async_mode, run_dir, endpoint, device,
             backend, threads, progress) -> None:  # type: ignore[no-untyped-def]
     """Start the learner process: bind, wait for a game, train, write the run directory."""
     from experiment.run import run_learner, watch_parent
     from learner.server import LearnerStopped
 
     watch_parent()
-    config = resolve_config(config_path, profile, task, obs, seed, frames, async_mode)
+    config = resolve_config(config_path, profile, task, obs, seed, frames, games, async_mode)
     run_dir = run_dir or default_run_dir(config)
     click.echo(f"learner: run directory {run_dir}, listening on {endpoint}", err=True)
     try:
@@ -138,22 +141,24 @@ def learner(config_path, profile, task, obs, seed, frames, async_mode, run_dir, 
 @config_options
 @click.option("--connect", default="tcp://127.0.0.1:5555", show_default=True,
               help="The learner's endpoint.")
-@click.option("--game-id", default="game-0", show_default=True, help="This game's name.")
+@click.option("--index", type=click.IntRange(min=0), default=0, show_default=True,
+              help="This game's number in a run with several games: its id is game-INDEX and "
+                   "its seed is derived from the run's seed and INDEX.")
 @click.option("--record-dir", type=click.Path(file_okay=False, path_type=Path),
               help="Record episodes for replays into this run directory (recordings/).")
 @click.option("--record-every", type=click.IntRange(min=1), default=100, show_default=True,
               help="Record every N-th training episode.")
 @progress_option
-def game(config_path, profile, task, obs, seed, frames, async_mode, connect, game_id, record_dir,
+def game(config_path, profile, task, obs, seed, frames, games, async_mode, connect, index, record_dir,
          record_every, progress) -> None:  # type: ignore[no-untyped-def]
     """Start the game process: play, stream transitions to the learner, act with its weights."""
     from experiment.run import run_game, watch_parent
     from protocol.transport import PeerTimeout, RemoteError
 
     watch_parent()
-    config = resolve_config(config_path, profile, task, obs, seed, frames, async_mode)
+    config = resolve_config(config_path, profile, task, obs, seed, frames, games, async_mode)
     try:
-        summary = run_game(config, connect, game_id=game_id, progress=progress,
+        summary = run_game(config, connect, index=index, progress=progress,
                            record_dir=record_dir, record_every=record_every)
     except (PeerTimeout, RemoteError, RuntimeError, ValueError) as exc:
         fail(f"game: {exc}")

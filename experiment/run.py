@@ -19,6 +19,8 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+
 from experiment.config import RunConfig, config_hash, save_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -86,23 +88,32 @@ def run_learner(config: RunConfig, run_dir: Path, endpoint: str, device: str = "
                            config_hash=config_hash(config), run_dir=run_dir, endpoint=endpoint,
                            weight_period=config.acting.weight_period,
                            weight_lag=config.acting.weight_lag, mode=config.acting.mode,
-                           total_frames=config.total_frames,
+                           total_frames=config.total_frames * config.learner.games,
                            progress=progress)
     server.serve()
     return json.loads((run_dir / "learner_summary.json").read_text())
 
 
-def run_game(config: RunConfig, endpoint: str, game_id: str = "game-0", progress: bool = True,
+def game_seed(seed: int, index: int) -> int:
+    """Game ``index``'s seed: the run's seed for game 0, an independent stream for the others."""
+    if index == 0:
+        return seed
+    return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
+
+
+def run_game(config: RunConfig, endpoint: str, index: int = 0, progress: bool = True,
              record_dir: Path | None = None, record_every: int = 100) -> dict:
-    """The game process: play the run's frames against the learner at ``endpoint``; with
-    ``record_dir``, every ``record_every``-th training episode is recorded there for replays."""
+    """Game ``index`` of the run (id ``game-INDEX``): play the run's frames against the learner
+    at ``endpoint``; with ``record_dir``, every ``record_every``-th training episode is recorded
+    there for replays."""
     from game.client import GameClient
     from game.recording import EpisodeRecorder
 
     recorder = EpisodeRecorder(record_dir, record_every, task=config.env.task, obs=config.env.obs,
                                n_rays=config.env.n_rays) if record_dir else None
-    client = GameClient(config.env, config.acting, seed=config.seed,
-                        config_hash=config_hash(config), endpoint=endpoint, game_id=game_id,
+    client = GameClient(config.env, config.acting, seed=game_seed(config.seed, index),
+                        config_hash=config_hash(config), endpoint=endpoint,
+                        game_id=f"game-{index}",
                         reply_timeout=config.learner.idle_timeout, progress=progress,
                         recorder=recorder)
     return client.run(config.total_frames)
@@ -140,9 +151,13 @@ def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str 
                            "--endpoint", endpoint, "--device", device, "--backend", backend,
                            "--progress" if progress else "--no-progress"]),
     }
-    procs["game"] = _child(["game", "--config", str(config_path), "--connect", endpoint,
-                            "--no-progress", "--record-dir", str(run_dir),
-                            "--record-every", str(record_every)])
+    for index in range(config.learner.games):
+        # Game 0 records the replays: one writer per recordings file.
+        recording = ["--record-dir", str(run_dir), "--record-every", str(record_every)] \
+            if index == 0 else []
+        procs[f"game-{index}" if index else "game"] = _child(
+            ["game", "--config", str(config_path), "--connect", endpoint, "--no-progress",
+             "--index", str(index), *recording])
     try:
         while all(p.poll() is None for p in procs.values()):
             time.sleep(0.1)

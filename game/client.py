@@ -70,7 +70,7 @@ class _Outbox:
         return len(self.actions)
 
     def message(self, game_id: str, seq: int, frame_shape: tuple[int, ...],
-                dtype: np.dtype) -> Transitions:
+                dtype: np.dtype, blocked_seconds: float = 0.0) -> Transitions:
         return Transitions(
             game_id=game_id, seq=seq, frames=np.stack(self.frames).astype(dtype, copy=False),
             actions=np.array(self.actions, np.uint8), rewards=np.array(self.rewards, np.float32),
@@ -79,14 +79,14 @@ class _Outbox:
             first_frames=(np.stack(self.first_frames).astype(dtype, copy=False) if self.first_frames
                           else np.zeros((0, *frame_shape), dtype)),
             branch=np.array(self.branch, np.uint8), epsilon=np.array(self.epsilon, np.float32),
-            outcome=np.array(self.outcome, np.uint8))
+            outcome=np.array(self.outcome, np.uint8), blocked_seconds=blocked_seconds)
 
 
 class GameClient:
     """Plays ``total_frames`` frames against a learner at ``endpoint``."""
 
     def __init__(self, env_config: EnvConfig, acting: ActingConfig, *, seed: int, config_hash: str,
-                 endpoint: str, game_id: str = "game-0", handshake_timeout: float = 10.0,
+                 endpoint: str, game_id: str = "game-0", handshake_timeout: float = 60.0,
                  reply_timeout: float = 120.0, progress: bool = True,
                  recorder: EpisodeRecorder | None = None) -> None:
         self.env_config = env_config
@@ -106,6 +106,7 @@ class GameClient:
         self.frames = 0  # transitions acted (= the next transition's seq)
         self.sent = 0  # transitions sent
         self.credit = 0
+        self.blocked_seconds = 0.0  # [s] waiting for credit
         self.episodes = 0
         self.goals: list[bool] = []
         self.received: dict[int, Weights] = {}
@@ -250,9 +251,13 @@ class GameClient:
         n = len(self._outbox)
         if not n:
             return
-        self._wait(lambda: self.sent + n <= self.credit, f"credit for frames {self.sent}..")
+        if self.sent + n > self.credit:
+            waited = time.monotonic()
+            self._wait(lambda: self.sent + n <= self.credit, f"credit for frames {self.sent}..")
+            self.blocked_seconds += time.monotonic() - waited
         self.channel.send(self._outbox.message(self.game_id, self.sent, self.spec.frame_shape,
-                                               np.dtype(self.spec.obs_dtype)))
+                                               np.dtype(self.spec.obs_dtype),
+                                               self.blocked_seconds))
         self.sent += n
         self._outbox = _Outbox()
 

@@ -57,7 +57,8 @@ class LearnerConfig:
 
     dqn: DQNConfig = field(default_factory=DQNConfig)
     init_from: str = ""  # checkpoint whose weights start the network ("" : random, from the seed)
-    replay_capacity: int = 50_000  # [frames] (paper)
+    replay_capacity: int = 50_000  # [frames] (paper), shared by the games in equal shards
+    games: int = 1  # games the learner serves; the run ends when all of them have ended
     learning_starts: int = 1_000  # [frames] stored before the first update
     train_period: int = 1  # [frames] an update round every this many received frames
     updates_per_train: int = 1  # [updates] per round
@@ -68,7 +69,8 @@ class LearnerConfig:
     max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES  # [bytes] larger messages are rejected
 
     def __post_init__(self) -> None:
-        for name in ("replay_capacity", "train_period", "updates_per_train", "credit_window"):
+        for name in ("replay_capacity", "train_period", "updates_per_train", "credit_window",
+                     "games"):
             value = getattr(self, name)
             if type(value) is not int or value < 1:
                 raise ValueError(f"LearnerConfig.{name} must be an int >= 1, got {value!r}")

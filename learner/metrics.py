@@ -4,10 +4,12 @@ The learner writes them (not the game) because it owns the run directory and see
 transition whichever machine the game runs on. One line per finished episode:
 
     {"episode": 0, "return": -923.0, "length": 24, "outcome": "collision", "collided_with": "wall",
-     "epsilon": 0.99, "frames": 24, "branches": {"exploit": 0, "explore": 24, "transfer": 0}}
+     "epsilon": 0.99, "frames": 24, "game": "game-0",
+     "branches": {"exploit": 0, "explore": 24, "transfer": 0}}
 
 ``return`` is the undiscounted sum of the game's rewards; ``epsilon`` is ε at the episode's last
-step; ``frames`` is the run's frame count when the episode ended.
+step; ``frames`` is the learner's frame count (all games together) when the episode ended;
+``game`` is the id of the game that played it.
 """
 
 from __future__ import annotations
@@ -24,39 +26,51 @@ from protocol.messages import OUTCOME_CODES
 BRANCH_NAMES = ("exploit", "explore", "transfer")
 
 
+class _Open:
+    """The running episode of one game."""
+
+    def __init__(self) -> None:
+        self.ret = 0.0
+        self.length = 0
+        self.branches = np.zeros(len(BRANCH_NAMES), dtype=np.int64)
+
+
 class EpisodeLog:
-    """Accumulates episodes from transitions and appends each finished one to ``path``."""
+    """Accumulates each game's episodes from its transitions; appends finished ones to ``path``.
+
+    Episodes are numbered in the order they finish, across games; each record names its game.
+    """
 
     def __init__(self, path: Path | None, window: int = 100) -> None:
         self._file: IO[str] | None = path.open("a", encoding="utf-8") if path else None
         self.episodes = 0
         self.recent_goals: deque[bool] = deque(maxlen=window)
         self.recent_returns: deque[float] = deque(maxlen=window)
-        self._return = 0.0
-        self._length = 0
-        self._branches = np.zeros(len(BRANCH_NAMES), dtype=np.int64)
+        self._open: dict[str, _Open] = {}
 
-    def start(self) -> None:
-        """A new episode begins (an unfinished one before it is dropped: it has no outcome)."""
-        self._return, self._length = 0.0, 0
-        self._branches[:] = 0
+    def start(self, game: str = "game-0") -> None:
+        """A new episode of ``game`` begins (an unfinished one before it is dropped: it has no
+        outcome, and a partial episode is not an episode)."""
+        self._open[game] = _Open()
 
-    def step(self, reward: float, branch: int, epsilon: float, outcome: int, frames: int) -> None:
-        self._return += reward
-        self._length += 1
-        self._branches[branch] += 1
+    def step(self, reward: float, branch: int, epsilon: float, outcome: int, frames: int,
+             game: str = "game-0") -> None:
+        episode = self._open.setdefault(game, _Open())
+        episode.ret += reward
+        episode.length += 1
+        episode.branches[branch] += 1
         if outcome:
             name, collided_with = OUTCOME_CODES[outcome]
-            record = {"episode": self.episodes, "return": self._return, "length": self._length,
+            record = {"episode": self.episodes, "return": episode.ret, "length": episode.length,
                       "outcome": name, "collided_with": collided_with,
-                      "epsilon": round(float(epsilon), 6), "frames": frames,
-                      "branches": dict(zip(BRANCH_NAMES, map(int, self._branches)))}
+                      "epsilon": round(float(epsilon), 6), "frames": frames, "game": game,
+                      "branches": dict(zip(BRANCH_NAMES, map(int, episode.branches)))}
             if self._file:
                 self._file.write(json.dumps(record) + "\n")
             self.episodes += 1
             self.recent_goals.append(name == "goal")
-            self.recent_returns.append(self._return)
-            self.start()
+            self.recent_returns.append(episode.ret)
+            self.start(game)
 
     @property
     def success_rate(self) -> float:

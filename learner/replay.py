@@ -294,3 +294,51 @@ def td_target(rewards: np.ndarray, next_q_online: np.ndarray, next_q_target: np.
     # Easy to miss: only a true terminal stops bootstrapping. A truncated (time-limit) step is
     # not an end of the MDP, so it still bootstraps; that is why `truncated` is not an argument.
     return rewards + gamma * (1.0 - terminated) * next_value
+
+
+class ShardedReplay:
+    """One replay for several games: a FrameReplay shard per game, sampled as one.
+
+    Each game's stream goes to its own shard, so stacks never mix games or episodes however the
+    games' messages interleave. A mini-batch is uniform over all stored transitions: the number
+    drawn from each shard is multinomial in the shards' sizes, with shards taken in sorted game-id
+    order, so sampling is deterministic for a given rng state and insertion history. With one
+    shard it is exactly that shard's sampling.
+    """
+
+    def __init__(self, capacity: int, shards: int, frame_shape: tuple[int, ...],
+                 frame_dtype: np.dtype | type, stack: int) -> None:
+        if shards < 1 or capacity // shards < 2:
+            raise ValueError(f"ShardedReplay: capacity {capacity} cannot be split {shards} ways")
+        self.shard_capacity = capacity // shards
+        self.max_shards = shards
+        self._args = (frame_shape, frame_dtype, stack)
+        self.shards: dict[str, FrameReplay] = {}
+
+    def shard(self, game: str) -> FrameReplay:
+        """The shard of ``game``, created at its first use."""
+        if game not in self.shards:
+            if len(self.shards) == self.max_shards:
+                raise ValueError(f"ShardedReplay: already {self.max_shards} games")
+            self.shards[game] = FrameReplay(self.shard_capacity, *self._args)
+        return self.shards[game]
+
+    def __len__(self) -> int:
+        return sum(len(shard) for shard in self.shards.values())
+
+    @property
+    def nbytes(self) -> int:
+        return sum(shard.nbytes for shard in self.shards.values())
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
+        shards = [self.shards[game] for game in sorted(self.shards) if len(self.shards[game])]
+        if len(shards) == 1:
+            return shards[0].sample(batch_size, rng)
+        if not shards:
+            raise ValueError("cannot sample from a replay with no valid transitions")
+        sizes = np.array([len(shard) for shard in shards], dtype=np.float64)
+        counts = rng.multinomial(batch_size, sizes / sizes.sum())
+        parts = [shard.sample(int(c), rng) for shard, c in zip(shards, counts) if c]
+        return Batch(*(np.concatenate([getattr(p, name) for p in parts])
+                       for name in ("obs", "actions", "rewards", "next_obs", "terminated",
+                                    "truncated")))

@@ -227,6 +227,7 @@ class Transitions(Message):
     branch: np.ndarray = rule(dtypes=("uint8",), ndim=1, max=2)  # 0 exploit, 1 explore, 2 transfer
     epsilon: np.ndarray = rule(dtypes=("float32",), ndim=1, min=0.0, max=1.0)
     outcome: np.ndarray = rule(dtypes=("uint8",), ndim=1, max=max(OUTCOME_CODES))
+    blocked_seconds: float = rule(min=0.0)  # [s] the game's total time blocked on credits so far
 
     def _invariants(self) -> None:
         n = len(self.actions)

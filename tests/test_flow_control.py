@@ -129,7 +129,7 @@ def test_learner_answers_bad_messages_and_keeps_serving(tmp_path):
     assert ask(encode(GetWeights(version=100))).code == "out_of_order"  # before any hello
     thread, result = _start_game(endpoint, 3000)
     for _ in range(100):
-        if server.session is not None:
+        if server.sessions:
             break
         time.sleep(0.05)
     other = Hello(game_id="rogue", seed=0, config_hash="h", mode="deterministic", env=spec)

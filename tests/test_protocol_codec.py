@@ -72,7 +72,7 @@ def transitions(env: EnvSpec = RAYS, seq: int = 0, n: int = 5, starts: tuple[int
         rewards=rng.standard_normal(n).astype(np.float32),
         terminated=terminated, truncated=truncated, episode_start=start,
         first_frames=frames(len(starts)), branch=rng.integers(0, 3, n, dtype=np.uint8),
-        epsilon=rng.uniform(0, 1, n).astype(np.float32), outcome=outcome)
+        epsilon=rng.uniform(0, 1, n).astype(np.float32), outcome=outcome, blocked_seconds=0.25)
     fields.update(overrides)
     return Transitions(**fields)
 

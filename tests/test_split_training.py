@@ -190,3 +190,36 @@ def test_pixels_run_end_to_end_on_the_cpu(tmp_path):
     arch, params, _ = load_weights(tmp_path / "px" / "checkpoints" / "final.safetensors")
     assert arch.name == "nature_dueling_cnn" and params["conv1.weight"].shape == (32, 4, 8, 8)
     assert np.isfinite(summary["eval"]["mean_return"])
+
+
+def test_async_mode_trains_end_to_end(tmp_path):
+    config = short_config(**{"acting.mode": "async", "total_frames": 1_500})
+    summary = train(config, tmp_path / "async", device="cpu", progress=False, evaluate_after=False)
+    # The update ratio holds in async mode too; only the acting weights' versions float.
+    assert summary["frames"] == 1_500 and summary["updates"] == len(range(500, 1_501, 2))
+
+
+def test_ctrl_c_stops_both_processes_with_a_readable_message(tmp_path):
+    import signal
+
+    config = short_config(total_frames=500_000)
+    save_config(config, tmp_path / "c.json")
+    parent = subprocess.Popen([sys.executable, str(ROOT / "launch.py"), "train", "--config",
+                               str(tmp_path / "c.json"), "--run-dir", str(tmp_path / "int"),
+                               "--device", "cpu", "--no-progress"], cwd=ROOT,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                              start_new_session=True)
+    children: list[int] = []
+    for _ in range(100):
+        time.sleep(0.2)
+        children = _children(parent.pid)
+        if len(children) == 2:
+            break
+    assert len(children) == 2
+    time.sleep(3.0)
+    os.killpg(parent.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole group
+    out, _ = parent.communicate(timeout=60)
+    assert parent.returncode == 1
+    assert "interrupted" in out and "Traceback" not in out
+    time.sleep(0.5)
+    assert all(not Path(f"/proc/{pid}").exists() or _is_zombie(pid) for pid in children)
