@@ -82,9 +82,11 @@ def fail(message: str) -> None:
 @click.option("--endpoint", default=None, help="Endpoint the learner binds (default: a free "
                                                "loopback TCP port).")
 @device_option
+@click.option("--backend", default="torch-dqn", show_default=True,
+              help="Learner backend (launch.py learner --list-backends).")
 @progress_option
 def train(config_path, profile, task, obs, seed, frames, games, async_mode, run_dir, endpoint, device,
-          progress) -> None:  # type: ignore[no-untyped-def]
+          backend, progress) -> None:  # type: ignore[no-untyped-def]
     """Train: start a learner and a game as two child processes, then evaluate the network."""
     from experiment.run import RunFailed
     from experiment.run import train as run_train
@@ -93,7 +95,8 @@ def train(config_path, profile, task, obs, seed, frames, games, async_mode, run_
     run_dir = run_dir or default_run_dir(config)
     click.echo(f"run directory: {run_dir}")
     try:
-        summary = run_train(config, run_dir, device=device, endpoint=endpoint, progress=progress)
+        summary = run_train(config, run_dir, device=device, endpoint=endpoint, backend=backend,
+                            progress=progress)
     except RunFailed as exc:
         fail(str(exc))
     click.echo(f"trained {summary['frames']:,} frames, {summary['updates']:,} updates, "
@@ -112,15 +115,26 @@ def train(config_path, profile, task, obs, seed, frames, games, async_mode, run_
 @click.option("--endpoint", default="tcp://127.0.0.1:5555", show_default=True,
               help="ZeroMQ endpoint to bind.")
 @device_option
-@click.option("--backend", default="torch-dqn", show_default=True, help="Learner backend.")
+@click.option("--backend", default="torch-dqn", show_default=True,
+              help="Learner backend (see --list-backends).")
+@click.option("--list-backends", is_flag=True, help="List the learner backends and exit.")
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
               help="torch threads (1 where game and learner share two cores).")
 @progress_option
 def learner(config_path, profile, task, obs, seed, frames, games, async_mode, run_dir, endpoint, device,
-            backend, threads, progress) -> None:  # type: ignore[no-untyped-def]
+            backend, list_backends, threads, progress) -> None:  # type: ignore[no-untyped-def]
     """Start the learner process: bind, wait for a game, train, write the run directory."""
     from experiment.run import run_learner, watch_parent
+    from learner.backends import BACKENDS
     from learner.server import LearnerStopped
+
+    if list_backends:
+        for name, target in sorted(BACKENDS.items()):
+            click.echo(f"{name:12s} {target}")
+        return
+    if backend not in BACKENDS:
+        raise click.BadParameter(f"unknown backend {backend!r}; known backends: "
+                                 f"{', '.join(sorted(BACKENDS))}", param_hint="--backend")
 
     watch_parent()
     config = resolve_config(config_path, profile, task, obs, seed, frames, games, async_mode)
@@ -280,6 +294,51 @@ def report(exp_dir) -> None:  # type: ignore[no-untyped-def]
 
 
 @cli.group()
+def conformance() -> None:
+    """Check a learner or a game endpoint (yours, in any language) against the protocol."""
+
+
+@conformance.command("learner")
+@click.option("--endpoint", default="tcp://127.0.0.1:5555", show_default=True,
+              help="The learner's endpoint.")
+@click.option("--config", "config_path", required=True,
+              type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="The config.json the learner was started with.")
+def conformance_learner(endpoint: str, config_path: Path) -> None:
+    """Drive the learner at ENDPOINT as a scripted game and print each check."""
+    from experiment.config import config_hash, load_config
+    from game.client import env_spec
+    from protocol.conformance import check_learner, format_checks
+
+    config = load_config(config_path)
+    checks = check_learner(endpoint, env_spec(config.env), config_hash(config),
+                           mode=config.acting.mode)
+    click.echo(format_checks(checks))
+    if not all(c.passed for c in checks):
+        sys.exit(1)
+
+
+@conformance.command("game")
+@click.option("--endpoint", default="tcp://127.0.0.1:5555", show_default=True,
+              help="The endpoint to bind; start the game with --connect to it.")
+@click.option("--config", "config_path", required=True,
+              type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="The config.json the game is started with.")
+def conformance_game(endpoint: str, config_path: Path) -> None:
+    """Act as a scripted learner on ENDPOINT and check the game that connects."""
+    from experiment.config import load_config
+    from game.client import env_spec
+    from protocol.conformance import check_game, format_checks
+
+    config = load_config(config_path)
+    checks = check_game(endpoint, env_spec(config.env), config.acting.weight_period,
+                        config.acting.weight_lag, config.total_frames)
+    click.echo(format_checks(checks))
+    if not all(c.passed for c in checks):
+        sys.exit(1)
+
+
+@cli.group()
 def bench() -> None:
     """Benchmarks that print figures (medians of several runs), not pass/fail tests."""
 
@@ -332,6 +391,16 @@ def bench_replay() -> None:
     from benchmarks.replay_memory import main
 
     main()
+
+
+@bench.command("games")
+@click.option("--frames", type=click.IntRange(min=10_000), default=30_000, show_default=True)
+@click.option("--repeats", type=click.IntRange(min=1), default=3, show_default=True)
+def bench_games(frames: int, repeats: int) -> None:
+    """Total frames/s with 2 rays games against 1; pixel bytes per transition on the wire."""
+    from benchmarks.many_games import main
+
+    main(frames, repeats)
 
 
 @bench.command("video")

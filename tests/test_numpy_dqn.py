@@ -1,0 +1,333 @@
+"""Numpy dueling double DQN: hand-written backward, parity with TorchDQN, targets, state, imports.
+
+Parity tolerance (TorchDQN vs NumpyDQN from the same seed and batches): elementwise
+rtol 1e-4 + atol 3e-5 after 1 and 10 updates, atol 5e-5 after 100, and 99.9% of all elements
+within 1e-6. Why: the gradients agree to float32 rounding (~1e-9 absolute: other summation
+orders in the GEMMs, the bias added inside torch's addmm, one forward over cat(obs, next_obs)).
+Adam's first step is lr * g / (|g| + eps), i.e. +-lr to one ulp for |g| >> eps = 1e-8, but for
+the odd element whose gradient is within a few eps of 0 the step follows g's last bits: a 1e-9
+gradient difference can move it by up to lr * 1e-9 / eps = 0.1 lr. Seen over 20 seeds: <= 8e-6
+(0.8% of lr) at 1, 10 and 100 updates, 99.9% of elements <= 3e-8. The small extra room at 100
+is for rounding carried through 100 steps. Beyond rounding, two float32 runs part for good
+when a pre-activation falls within rounding of the ReLU kink (the gradient jumps) or two Q(s', .)
+nearly tie (the argmax flips); a quarter of unscreened 100-update runs hit one. The batches
+are therefore screened: none puts a pre-activation of the online net within 1e-5 of 0 or its
+top two Q(s', .) within 1e-5 of each other. Both trajectories are correct; only rounding differs.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from safetensors.numpy import load_file, save_file
+
+from learner.backends.numpy_dqn import (NumpyDQN, backward, dueling, flat_layout, forward, huber,
+                                        layer_views)
+from learner.config import DQNConfig
+from learner.replay import Batch
+from protocol.models import ArchSpec, init_params, param_shapes, q_values
+
+RAYS = ArchSpec("dueling_mlp", (27,), 7, (256, 256))
+SMALL = ArchSpec("dueling_mlp", (5,), 3, (12, 8))
+PIXELS = ArchSpec("nature_dueling_cnn", (4, 84, 84), 7)
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def one_torch_thread() -> Iterator[object]:
+    """The reference backend, on one thread (see tests/test_torch_dqn.py for why)."""
+    torch = pytest.importorskip("torch")
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield torch
+    torch.set_num_threads(before)
+
+
+def random_batch(arch: ArchSpec, n: int, rng: np.random.Generator) -> Batch:
+    d = arch.in_shape[0]
+    return Batch(obs=rng.normal(size=(n, d)).astype(np.float32),
+                 actions=rng.integers(0, arch.n_actions, n),
+                 rewards=rng.choice(np.array([200.0, -900.0, -1.0], np.float32), n),
+                 next_obs=rng.normal(size=(n, d)).astype(np.float32),
+                 terminated=(rng.random(n) < 0.2).astype(np.float32),
+                 truncated=(rng.random(n) < 0.1).astype(np.float32))
+
+
+def params_bytes(params: dict[str, np.ndarray]) -> list[tuple[str, bytes]]:
+    return [(name, value.tobytes()) for name, value in params.items()]
+
+
+def target_params(agent: NumpyDQN) -> dict[str, np.ndarray]:
+    state = agent.state_dict()
+    return {name: state[f"target.{name}"] for name, _ in param_shapes(agent.arch)}
+
+
+# --------------------------------------------------------------------------- the math
+@pytest.mark.parametrize("hidden", [(6,), (6, 4)])
+def test_backward_matches_finite_differences(hidden: tuple[int, ...]) -> None:
+    """The backend's own forward/backward, run in float64 on a tiny net, against central differences."""
+    arch = ArchSpec("dueling_mlp", (4,), 3, hidden)
+    rng = np.random.default_rng(0)
+    flat = np.concatenate([v.ravel() for v in init_params(arch, rng).values()]).astype(np.float64)
+    shapes = flat_layout(arch)  # same element count as the protocol layout, other order: irrelevant
+    n = 5
+    both = rng.normal(size=(2 * n, 4))  # obs rows [:n], next_obs rows [n:] as in update()
+    actions = rng.integers(0, 3, n)
+    offsets = np.array([-2.5, -0.4, 0.3, 1.7, 0.8])  # both Huber regions (delta 1)
+
+    def loss_of(theta: np.ndarray) -> float:
+        layers = layer_views(theta, shapes)
+        acts = [np.empty((2 * n, w.shape[0])) for w, _ in layers]
+        q = dueling(forward(layers, both, acts))[:n]
+        return huber(q[np.arange(n), actions] - targets, 1.0)[0]
+
+    layers = layer_views(flat, shapes)
+    acts = [np.empty((2 * n, w.shape[0])) for w, _ in layers]
+    q_sa = dueling(forward(layers, both, acts))[np.arange(n), actions]
+    targets = q_sa - offsets
+    assert (acts[0][:n] == 0).any() and (acts[0][:n] > 0).any()  # the ReLU mask matters
+    _, dq_sa = huber(q_sa - targets, 1.0)
+    grad = np.zeros_like(flat)
+    backward(layers, layer_views(grad, shapes), both, acts, dq_sa, actions)
+    eps = 1e-6
+    numeric = np.array([(loss_of(flat + eps * e) - loss_of(flat - eps * e)) / (2 * eps)
+                        for e in np.eye(flat.size)])
+    assert np.abs(grad).max() > 1e-2
+    np.testing.assert_allclose(grad, numeric, rtol=1e-6, atol=1e-9)
+
+
+def test_initial_weights_forward_and_params_follow_the_protocol() -> None:
+    agent = NumpyDQN(RAYS, DQNConfig(), seed=11)
+    expected = init_params(RAYS, np.random.default_rng(11))
+    params = agent.params()
+    assert [(k, v.shape) for k, v in params.items()] == param_shapes(RAYS)
+    assert params_bytes(params) == params_bytes(expected)
+    assert all(v.dtype == np.float32 and v.flags.c_contiguous for v in params.values())
+    params["fc1.weight"][:] = 0.0  # a copy: the agent is not changed through it
+    assert params_bytes(agent.params()) == params_bytes(expected)
+    obs = np.random.default_rng(1).normal(size=(16, 27)).astype(np.float32)
+    q = agent.q_values(obs)
+    assert q.shape == (16, 7) and q.dtype == np.float32
+    np.testing.assert_allclose(q, q_values(RAYS, expected, obs), rtol=0, atol=1e-6)
+
+
+def test_huber_value_and_gradient_table() -> None:
+    diff = np.array([-3.0, -1.0, -0.5, 0.0, 0.25, 2.0], np.float32)
+    loss, grad = huber(diff, 1.0)
+    expected = np.array([2.5, 0.5, 0.125, 0.0, 0.03125, 1.5]).mean()
+    assert loss == pytest.approx(expected, rel=1e-6)
+    np.testing.assert_array_equal(grad, np.array([-1.0, -1.0, -0.5, 0.0, 0.25, 1.0], np.float32) / 6)
+
+
+# --------------------------------------------------------------------------- parity with torch
+def screened_batch(arch: ArchSpec, params: dict[str, np.ndarray], rng: np.random.Generator,
+                   margin: float = 1e-5) -> Batch:
+    """A batch with no pre-activation within `margin` of the ReLU kink and no near-tied argmax."""
+    while True:
+        batch = random_batch(arch, 32, rng)
+        x, closest = batch.obs, np.inf
+        for i in range(1, len(arch.hidden) + 1):
+            z = x @ params[f"fc{i}.weight"].T + params[f"fc{i}.bias"]
+            closest, x = min(closest, float(np.abs(z).min())), np.maximum(z, 0)
+        q = np.sort(q_values(arch, params, batch.next_obs), axis=1)
+        if min(closest, float((q[:, -1] - q[:, -2]).min())) > margin:
+            return batch
+
+
+@pytest.mark.parametrize("grad_clip_norm", [10.0, 0.25], ids=["clip-idle", "clip-binds"])
+def test_matches_torch_dqn_after_1_10_100_updates(one_torch_thread: object,
+                                                   grad_clip_norm: float) -> None:
+    from learner.backends.torch_dqn import TorchDQN
+
+    config = DQNConfig(target_update_period=25, grad_clip_norm=grad_clip_norm)  # 4 syncs by 100
+    ours, reference = NumpyDQN(RAYS, config, seed=0), TorchDQN(RAYS, config, seed=0)
+    rng = np.random.default_rng(0)
+    for n in range(1, 101):
+        batch = screened_batch(RAYS, ours.params(), rng)
+        got, want = ours.update(batch), reference.update(batch)
+        assert got.keys() == want.keys()
+        for key in want:
+            # q_mean is in reward units (/ reward_scale) and may be near 0: an absolute floor too
+            assert got[key] == pytest.approx(want[key], rel=1e-5, abs=1e-3 * (key == "q_mean")), key
+        if grad_clip_norm < 1:
+            assert want["grad_norm"] > grad_clip_norm  # the clipped branch is what is compared
+        if n in (1, 10, 100):
+            atol = 5e-5 if n == 100 else 3e-5
+            mine, theirs = ours.params(), reference.params()
+            for name in theirs:
+                np.testing.assert_allclose(mine[name], theirs[name], rtol=1e-4, atol=atol,
+                                           err_msg=f"{name} after {n} updates")
+            gaps = np.concatenate([np.abs(mine[k] - theirs[k]).ravel() for k in theirs])
+            assert np.quantile(gaps, 0.999) <= 1e-6, n
+    assert ours.n_updates == reference.n_updates == 100
+
+
+def test_state_dict_is_interchangeable_with_torch_dqn(one_torch_thread: object) -> None:
+    from learner.backends.torch_dqn import TorchDQN
+
+    config = DQNConfig(target_update_period=3)
+    batches = [random_batch(RAYS, 32, np.random.default_rng(k)) for k in range(5)]
+    reference = TorchDQN(RAYS, config, seed=1)
+    for batch in batches[:2]:
+        reference.update(batch)
+    ours = NumpyDQN(RAYS, config, seed=7)
+    ours.load_state_dict(reference.state_dict())
+    assert ours.state_dict().keys() == reference.state_dict().keys()
+    for batch in batches[2:]:  # crosses the sync at update 3 with Adam's moments carried over
+        ours.update(batch)
+        reference.update(batch)
+    for name, value in reference.params().items():
+        np.testing.assert_allclose(ours.params()[name], value, rtol=1e-4, atol=3e-5)
+    back = TorchDQN(RAYS, config, seed=9)
+    back.load_state_dict(ours.state_dict())  # and the other way round
+    assert params_bytes(back.params()) == params_bytes(ours.params())
+
+
+# --------------------------------------------------------------------------- TD target
+def test_double_dqn_target_online_selects_target_evaluates() -> None:
+    """The reported loss equals the spec's, computed here from protocol q_values."""
+    # rewards scaled to <= 0.9, so most TD errors sit in Huber's quadratic part, where y shows
+    config = DQNConfig(reward_scale=0.001, gamma=0.9, target_update_period=1000)
+    agent = NumpyDQN(SMALL, config, seed=3)
+    other = init_params(SMALL, np.random.default_rng(4))  # a target unlike the online net
+    agent.load_state_dict({**agent.state_dict(), **{f"target.{k}": v for k, v in other.items()}})
+    online, target = agent.params(), target_params(agent)
+    assert params_bytes(target) == params_bytes(other)
+    rng = np.random.default_rng(3)
+    batch = random_batch(SMALL, 64, rng)
+    q_next_online, q_next_target = (q_values(SMALL, p, batch.next_obs) for p in (online, target))
+    assert (q_next_online.argmax(1) != q_next_target.argmax(1)).any()  # the choice is visible
+    q_sa = q_values(SMALL, online, batch.obs)[np.arange(64), batch.actions]
+
+    def loss_with(next_value: np.ndarray) -> float:
+        y = 0.001 * batch.rewards + 0.9 * (1.0 - batch.terminated) * next_value
+        return huber(q_sa - y, config.huber_delta)[0]
+
+    double = np.take_along_axis(q_next_target, q_next_online.argmax(1)[:, None], 1)[:, 0]
+    expected, vanilla = loss_with(double), loss_with(q_next_target.max(1))
+    got = agent.update(batch)["loss"]
+    assert got == pytest.approx(expected, rel=1e-5)
+    assert abs(vanilla - expected) > 0.01 * expected  # a vanilla-DQN target would have failed
+
+
+def test_terminated_stops_bootstrap_truncated_does_not() -> None:
+    base = random_batch(SMALL, 32, np.random.default_rng(4))
+    flags = {"none": (0.0, 0.0), "truncated": (0.0, 1.0), "terminated": (1.0, 0.0)}
+    losses = {}
+    for name, (term, trunc) in flags.items():
+        agent = NumpyDQN(SMALL, DQNConfig(reward_scale=1.0), seed=0)
+        q_sa = agent.q_values(base.obs)[np.arange(32), base.actions]
+        losses[name] = agent.update(Batch(base.obs, base.actions, base.rewards, base.next_obs,
+                                          np.full(32, term, np.float32), np.full(32, trunc, np.float32)))["loss"]
+    assert losses["truncated"] == losses["none"] != losses["terminated"]
+    assert losses["terminated"] == pytest.approx(huber(q_sa - base.rewards, 1.0)[0], rel=1e-6)
+
+
+def test_bootstraps_through_the_target_network() -> None:
+    """s0 -> s1 pays 0 and is truncated (still bootstrapped); s1 -> end pays 1: Q = (0.9, 1)."""
+    arch = ArchSpec("dueling_mlp", (2,), 1, (16,))
+    agent = NumpyDQN(arch, DQNConfig(reward_scale=1.0, gamma=0.9, target_update_period=10), seed=0)
+    eye = np.eye(2, dtype=np.float32)
+    first = np.arange(32) % 2 == 0
+    batch = Batch(eye[np.where(first, 0, 1)], np.zeros(32, np.int64),
+                  np.where(first, 0.0, 1.0).astype(np.float32), eye[np.ones(32, np.int64)],
+                  np.where(first, 0.0, 1.0).astype(np.float32), first.astype(np.float32))
+    for _ in range(400):
+        agent.update(batch)
+    np.testing.assert_allclose(agent.q_values(eye)[:, 0], [0.9, 1.0], atol=0.05)
+
+
+# --------------------------------------------------------------------------- sync, determinism, state
+def test_target_syncs_every_period() -> None:
+    agent = NumpyDQN(SMALL, DQNConfig(target_update_period=3), seed=0)
+    rng = np.random.default_rng(4)
+    start = params_bytes(target_params(agent))
+    for n in range(1, 7):
+        agent.update(random_batch(SMALL, 32, rng))
+        target = params_bytes(target_params(agent))
+        assert (target == params_bytes(agent.params())) == (n % 3 == 0)
+        assert (target == start) == (n < 3)
+    assert agent.n_updates == 6
+
+
+def test_same_seed_same_batches_bit_identical() -> None:
+    config = DQNConfig(target_update_period=2)
+    batches = [random_batch(RAYS, 32, np.random.default_rng(k)) for k in range(5)]
+    agents = [NumpyDQN(RAYS, config, seed=5) for _ in range(2)]
+    for batch in batches:
+        stats = [agent.update(batch) for agent in agents]
+        assert stats[0] == stats[1]
+    assert params_bytes(agents[0].params()) == params_bytes(agents[1].params())
+    assert params_bytes(target_params(agents[0])) == params_bytes(target_params(agents[1]))
+    other = NumpyDQN(RAYS, config, seed=6)
+    assert params_bytes(other.params()) != params_bytes(NumpyDQN(RAYS, config, seed=5).params())
+
+
+def test_load_params_sets_online_and_target_and_checks_them() -> None:
+    expert = init_params(SMALL, np.random.default_rng(8))
+    student = NumpyDQN(SMALL, DQNConfig(), seed=0)
+    student.load_params(expert)
+    assert params_bytes(student.params()) == params_bytes(expert)
+    assert params_bytes(target_params(student)) == params_bytes(expert)
+    bad = [({**expert, "value.bias": np.zeros(2, np.float32)}, "value.bias"),
+           ({**expert, "fc1.bias": expert["fc1.bias"].astype(np.float64)}, "fc1.bias"),
+           ({**expert, "fc2.weight": np.full((8, 12), np.nan, np.float32)}, "non-finite"),
+           ({k: v for k, v in expert.items() if k != "advantage.bias"}, "names")]
+    for params, match in bad:
+        with pytest.raises(ValueError, match=match):
+            student.load_params(params)
+
+
+def test_state_dict_round_trip_resumes_identically(tmp_path: Path) -> None:
+    config = DQNConfig(target_update_period=4)
+    batches = [random_batch(SMALL, 32, np.random.default_rng(k)) for k in range(6)]
+    original = NumpyDQN(SMALL, config, seed=0)
+    for batch in batches[:3]:
+        original.update(batch)
+    state = original.state_dict()
+    arrays = {k: v for k, v in state.items() if isinstance(v, np.ndarray)}
+    assert set(state) - set(arrays) == {"n_updates"}
+    save_file(arrays, str(tmp_path / "dqn.safetensors"))  # no pickle anywhere
+    restored = NumpyDQN(SMALL, config, seed=99)
+    restored.load_state_dict({**load_file(str(tmp_path / "dqn.safetensors")), "n_updates": state["n_updates"]})
+    for batch in batches[3:]:  # crosses a target sync at update 4
+        assert original.update(batch) == restored.update(batch)
+    assert params_bytes(original.params()) == params_bytes(restored.params())
+    assert params_bytes(target_params(original)) == params_bytes(target_params(restored))
+    assert restored.n_updates == 6
+    with pytest.raises(ValueError, match="missing"):
+        restored.load_state_dict({k: v for k, v in state.items() if k != "n_updates"})
+    with pytest.raises(ValueError, match="Adam steps"):
+        restored.load_state_dict({**state, "adam.fc1.bias.step": np.array(7.0, np.float32)})
+
+
+# --------------------------------------------------------------------------- validation, imports
+def test_rejects_pixels_and_devices_other_than_cpu() -> None:
+    with pytest.raises(ValueError, match="dueling_mlp only; use torch-dqn for pixels"):
+        NumpyDQN(PIXELS, DQNConfig(), seed=0)
+    with pytest.raises(ValueError, match="device.*'cuda'"):
+        NumpyDQN(SMALL, DQNConfig(), seed=0, device="cuda")
+    assert NumpyDQN(SMALL, DQNConfig(), seed=0, device="auto").device == "cpu"
+
+
+def test_rejects_batches_and_obs_that_do_not_fit() -> None:
+    agent = NumpyDQN(SMALL, DQNConfig(), seed=0)
+    with pytest.raises(ValueError, match="obs"):
+        agent.update(random_batch(ArchSpec("dueling_mlp", (6,), 3, (12, 8)), 32, np.random.default_rng(0)))
+    bad = random_batch(SMALL, 4, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="actions"):
+        agent.update(Batch(bad.obs, np.full(4, 3), bad.rewards, bad.next_obs, bad.terminated, bad.truncated))
+    with pytest.raises(ValueError, match="obs"):
+        agent.q_values(np.zeros((2, 5), np.float64))
+    assert agent.n_updates == 0
+
+
+def test_module_imports_no_torch() -> None:
+    code = "import sys, learner.backends.numpy_dqn; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False"]
