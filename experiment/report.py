@@ -446,7 +446,7 @@ def _definitions(a: Analysis, resamples: int, variance_fraction: float) -> str:
   in units of {b} episodes), then exponentially smoothed with damping factor 0.9:
   s₀ = x₀, sₜ = 0.9·sₜ₋₁ + 0.1·xₜ.
 - **Mean curve and band.** Mean over seeds of the smoothed curves; the 95% band is a percentile
-  bootstrap over seeds (seeds resampled with replacement, {{n}} resamples, seeded Generator), per x.
+  bootstrap over seeds (seeds resampled with replacement, {resamples} resamples, seeded Generator), per x.
 - **Competence** c = (smoothed return − random_return) / (expert_return − random_return): 0 at
   the uniform-random policy's mean return on the target task, 1 at the greedy expert's.
 - **Jumpstart.** Mean return over the first block ({b} episodes), configuration minus bootstrap.
