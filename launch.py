@@ -3,11 +3,16 @@
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from pathlib import Path
 
-import click
+# One BLAS thread per process: a game and a learner share two cores, and numpy's default of one
+# thread per core collapses when they are busy (numpy reads this when it is first imported).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import click  # noqa: E402
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -278,19 +283,21 @@ def experiment(profile, exp_dir, seeds, parallel, expert, student_init, print_co
     _write_report(exp_dir)
 
 
-def _write_report(exp_dir: Path) -> None:
+def _write_report(exp_dir: Path, block: int = 100) -> None:
     from experiment.report import write_report
 
-    path = write_report(exp_dir)
+    path = write_report(exp_dir, block=block)
     click.echo(f"report: {path}")
 
 
 @cli.command()
 @click.argument("exp_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
-def report(exp_dir) -> None:  # type: ignore[no-untyped-def]
+@click.option("--block", type=click.IntRange(min=1), default=100, show_default=True,
+              help="Episodes per point of the curves (the paper's x axis is in units of 100).")
+def report(exp_dir, block) -> None:  # type: ignore[no-untyped-def]
     """Figures 6 to 8, transfer metrics with confidence intervals and the claims table, from
     whatever run directories EXP_DIR holds (REPORT.md)."""
-    _write_report(exp_dir)
+    _write_report(exp_dir, block)
 
 
 @cli.group()

@@ -73,13 +73,15 @@ def build_backend(config: RunConfig, arch, backend: str = "torch-dqn", device: s
 def run_learner(config: RunConfig, run_dir: Path, endpoint: str, device: str = "auto",
                 backend: str = "torch-dqn", threads: int = 1, progress: bool = True) -> dict:
     """The learner process: serve one game until it says Bye; returns the learner's summary."""
-    import torch
-
     from game.client import env_spec  # pure: builds the EnvSpec, imports no pygame
+    from learner.backends import BACKENDS
     from learner.server import LearnerServer
     from protocol.models import arch_for
 
-    torch.set_num_threads(threads)
+    if "torch" in BACKENDS.get(backend, ""):  # a numpy backend's process never loads torch
+        import torch
+
+        torch.set_num_threads(threads)
     spec = env_spec(config.env)
     arch = arch_for(spec, hidden=config.learner.dqn.hidden)
     save_config(config, run_dir / "config.json")

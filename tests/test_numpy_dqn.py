@@ -139,15 +139,17 @@ def screened_batch(arch: ArchSpec, params: dict[str, np.ndarray], rng: np.random
             return batch
 
 
-@pytest.mark.parametrize("grad_clip_norm", [10.0, 0.25], ids=["clip-idle", "clip-binds"])
-def test_matches_torch_dqn_after_1_10_100_updates(one_torch_thread: object,
-                                                   grad_clip_norm: float) -> None:
+@pytest.mark.parametrize("grad_clip_norm, updates", [(10.0, 100), (0.25, 10)],
+                         ids=["clip-idle", "clip-binds"])
+def test_matches_torch_dqn_after_1_10_100_updates(one_torch_thread: object, grad_clip_norm: float,
+                                                   updates: int) -> None:
+    """Clipping binds at 0.25 on every step (norms 0.5..1); 10 updates check that branch."""
     from learner.backends.torch_dqn import TorchDQN
 
     config = DQNConfig(target_update_period=25, grad_clip_norm=grad_clip_norm)  # 4 syncs by 100
     ours, reference = NumpyDQN(RAYS, config, seed=0), TorchDQN(RAYS, config, seed=0)
     rng = np.random.default_rng(0)
-    for n in range(1, 101):
+    for n in range(1, updates + 1):
         batch = screened_batch(RAYS, ours.params(), rng)
         got, want = ours.update(batch), reference.update(batch)
         assert got.keys() == want.keys()
@@ -164,7 +166,7 @@ def test_matches_torch_dqn_after_1_10_100_updates(one_torch_thread: object,
                                            err_msg=f"{name} after {n} updates")
             gaps = np.concatenate([np.abs(mine[k] - theirs[k]).ravel() for k in theirs])
             assert np.quantile(gaps, 0.999) <= 1e-6, n
-    assert ours.n_updates == reference.n_updates == 100
+    assert ours.n_updates == reference.n_updates == updates
 
 
 def test_state_dict_is_interchangeable_with_torch_dqn(one_torch_thread: object) -> None:

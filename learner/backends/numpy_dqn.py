@@ -47,7 +47,7 @@ from protocol.models import init_params, param_shapes
 
 
 class ArchLike(Protocol):
-    """What the backend reads of `protocol.models.ArchSpec` (torch_dqn's twin, which imports torch)."""
+    """What the backend reads of `protocol.models.ArchSpec` (torch_dqn's, without torch)."""
 
     name: str
     in_shape: tuple[int, ...]
@@ -55,7 +55,8 @@ class ArchLike(Protocol):
     hidden: tuple[int, ...]
 
 
-Layers = list[tuple[np.ndarray, np.ndarray]]
+Layer = tuple[np.ndarray, np.ndarray]
+Layers = Sequence[Layer]
 """[(W_1, b_1), ..., (W_L, b_L), (H, c)]: the trunk, then the stacked value/advantage head."""
 
 _BETA1, _BETA2, _ADAM_EPS = 0.9, 0.999, 1e-8  # torch's Adam defaults, as TorchDQN uses them
@@ -65,9 +66,8 @@ _DEVICES = ("cpu", "auto")
 
 
 # --------------------------------------------------------------------------- the math
-def forward(layers: Sequence[tuple[np.ndarray, np.ndarray]], x: np.ndarray,
-            acts: Sequence[np.ndarray]) -> np.ndarray:
-    """Fill `acts` with the hidden activations x_1..x_L and the head (len(x), 1+A); return the head.
+def forward(layers: Layers, x: np.ndarray, acts: Sequence[np.ndarray]) -> np.ndarray:
+    """Fill `acts` with the activations x_1..x_L and the head (len(x), 1+A); return the head.
 
     `acts` are preallocated (rows, width) buffers of x's dtype, one per layer including the head.
     """
@@ -97,9 +97,9 @@ def huber(diff: np.ndarray, delta: float) -> tuple[float, np.ndarray]:
     return float(losses.mean()), np.clip(diff, -delta_, delta_) * diff.dtype.type(1.0 / diff.size)
 
 
-def backward(layers: Sequence[tuple[np.ndarray, np.ndarray]], grads: Sequence[tuple[np.ndarray, np.ndarray]],
-             x: np.ndarray, acts: Sequence[np.ndarray], dq_sa: np.ndarray, actions: np.ndarray) -> None:
-    """Write dloss/dparams into `grads` (same shapes as `layers`), given dloss/dQ(s, a) = dq_sa (B,).
+def backward(layers: Layers, grads: Layers, x: np.ndarray, acts: Sequence[np.ndarray],
+             dq_sa: np.ndarray, actions: np.ndarray) -> None:
+    """Write dloss/dparams into `grads` (shaped as `layers`), given dloss/dQ(s, a) = dq_sa (B,).
 
     x and acts are what `forward` saw and filled; only their first B rows are used, so a forward
     over cat(obs, next_obs) serves. Overwrites the activation buffers' first B rows.
@@ -111,7 +111,7 @@ def backward(layers: Sequence[tuple[np.ndarray, np.ndarray]], grads: Sequence[tu
     dhead[:, 0] = dq_sa
     dhead[:, 1:] = (-dq_sa / dq_sa.dtype.type(n_actions))[:, None]
     dhead[np.arange(n), 1 + actions] += dq_sa
-    upstream, d_out = dhead, None
+    upstream = dhead
     for i in range(len(layers) - 1, -1, -1):
         w = layers[i][0]
         gw, gb = grads[i]
@@ -135,7 +135,7 @@ def flat_layout(arch: ArchLike) -> list[tuple[int, ...]]:
     return shapes + [(1 + arch.n_actions, sizes[-1]), (1 + arch.n_actions,)]
 
 
-def layer_views(flat: np.ndarray, shapes: Sequence[tuple[int, ...]]) -> Layers:
+def layer_views(flat: np.ndarray, shapes: Sequence[tuple[int, ...]]) -> list[Layer]:
     """(weight, bias) views into `flat` for the shapes of `flat_layout`."""
     views, start = [], 0
     for shape in shapes:
@@ -215,7 +215,8 @@ class NumpyDQN:
                 "grad_norm": grad_norm}
 
     def _clip_grad_norm(self) -> float:
-        """Scale the gradient to L2 norm <= grad_clip_norm, as torch's clip_grad_norm_; the norm before."""
+        """Scale the gradient to L2 norm <= grad_clip_norm as torch's clip_grad_norm_ does;
+        returns the norm before clipping."""
         norm = np.sqrt(np.dot(self._grad, self._grad))
         coef = np.float32(self.config.grad_clip_norm) / (norm + np.float32(_CLIP_EPS))
         if coef < 1:
@@ -253,7 +254,7 @@ class NumpyDQN:
         return dueling(forward(self._layers, obs, acts))
 
     def params(self) -> dict[str, np.ndarray]:
-        """Online weights, float32 C-contiguous copies in protocol order (what the game acts with)."""
+        """Online weights, float32 C-contiguous copies in protocol order (the game acts with them)."""
         return {k: v.copy() for k, v in protocol_views(self._layers).items()}
 
     def load_params(self, params: Mapping[str, np.ndarray]) -> None:
@@ -265,12 +266,13 @@ class NumpyDQN:
         np.copyto(self._target, self._online)
 
     def state_dict(self) -> dict[str, np.ndarray | int]:
-        """Everything to resume training: TorchDQN's keys and layout (numpy arrays, int n_updates)."""
+        """Everything to resume training, in TorchDQN's keys and layout (arrays, int n_updates)."""
         state: dict[str, np.ndarray | int] = {}
         for prefix, flat in (("online", self._online), ("target", self._target)):
             views = protocol_views(layer_views(flat, self._shapes))
             state.update({f"{prefix}.{k}": v.copy() for k, v in views.items()})
-        moments = [protocol_views(layer_views(f, self._shapes)) for f in (self._exp_avg, self._exp_avg_sq)]
+        moments = [protocol_views(layer_views(flat, self._shapes))
+                   for flat in (self._exp_avg, self._exp_avg_sq)]
         for name in self._names:
             state[f"adam.{name}.exp_avg"] = moments[0][name].copy()
             state[f"adam.{name}.exp_avg_sq"] = moments[1][name].copy()
@@ -303,10 +305,11 @@ class NumpyDQN:
         self.n_updates = n_updates
 
     def _write(self, layers: Layers, params: Mapping[str, np.ndarray], what: str) -> None:
-        """Copy protocol-named arrays into `layers`; names, shapes, float32 and finiteness checked."""
+        """Copy protocol-named arrays into `layers`, checking names, shapes, float32, finiteness."""
         own = protocol_views(layers)
         if set(params) != set(own):
-            raise ValueError(f"{what}: names {sorted(params)} do not match the network's {sorted(own)}")
+            raise ValueError(f"{what}: names {sorted(params)} do not match the network's "
+                             f"{sorted(own)}")
         for name, view in own.items():
             value = np.asarray(params[name])
             if value.shape != view.shape or value.dtype != np.float32:
@@ -329,6 +332,7 @@ class NumpyDQN:
     def _check(self, batch: Batch) -> None:
         want = (batch.batch_size, *self.arch.in_shape)
         if batch.obs.shape != want or batch.obs.dtype != np.float32:
-            raise ValueError(f"batch.obs: expected {want} float32, got {batch.obs.shape} {batch.obs.dtype}")
+            raise ValueError(f"batch.obs: expected {want} float32, "
+                             f"got {batch.obs.shape} {batch.obs.dtype}")
         if batch.actions.min() < 0 or batch.actions.max() >= self.arch.n_actions:
             raise ValueError(f"batch.actions: must lie in [0, {self.arch.n_actions})")
