@@ -59,3 +59,12 @@ def test_learner_process_never_imports_pygame():
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
                          check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_unknown_backend_lists_the_known_ones():
+    result = CliRunner().invoke(cli, ["learner", "--backend", "tensorflow"])
+    assert result.exit_code == 2
+    assert "unknown backend 'tensorflow'" in result.output
+    assert "numpy-dqn" in result.output and "torch-dqn" in result.output
+    listed = CliRunner().invoke(cli, ["learner", "--list-backends"])
+    assert listed.exit_code == 0 and "numpy-dqn" in listed.output

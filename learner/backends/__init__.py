@@ -31,7 +31,16 @@ class Backend(Protocol):
         """The online weights, float32, in the protocol's order for the architecture."""
         ...
 
-    def load_params(self, params: Mapping[str, np.ndarray]) -> None: ...
+    def load_params(self, params: Mapping[str, np.ndarray]) -> None:
+        """Set the online and target weights (a student starting from an expert)."""
+        ...
+
+    def state_dict(self) -> dict[str, np.ndarray | int]:
+        """Everything needed to resume: weights, optimiser state, counters; numpy and ints only,
+        so that a checkpoint needs no pickle."""
+        ...
+
+    def load_state_dict(self, state: Mapping[str, np.ndarray | int]) -> None: ...
 
 
 #: name -> "module:class"; the class is called as cls(arch, config, seed=..., device=...).
