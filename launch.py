@@ -258,8 +258,11 @@ def demo(task: str, obs: str, episodes: int, seed: int) -> None:
 @click.option("--print-commands", is_flag=True,
               help="Write every run's config and print one command per run not yet complete, "
                    "for a scheduler; train nothing.")
+@click.option("--backend", default=None,
+              help="Learner backend of every run (default: the profile's: numpy-dqn for quick, "
+                   "torch-dqn for paper).")
 @progress_option
-def experiment(profile, exp_dir, seeds, parallel, expert, student_init, print_commands,
+def experiment(profile, exp_dir, seeds, parallel, expert, student_init, print_commands, backend,
                progress) -> None:  # type: ignore[no-untyped-def]
     """The paper's experiment: the expert, then bootstrap, copy expert and ε_T-greedy with four
     transfer periods on the target task, then the report. Rerun to resume."""
@@ -268,8 +271,8 @@ def experiment(profile, exp_dir, seeds, parallel, expert, student_init, print_co
     exp_dir = exp_dir or Path("runs") / f"experiment-{profile}"
     started = time.monotonic()
     try:
-        failed = run_experiment(exp_dir, profile, seeds, parallel, expert, student_init,
-                                print_commands, progress)
+        failed = run_experiment(exp_dir, profile, seeds, backend, parallel, expert,
+                                student_init, print_commands, progress)
     except KeyboardInterrupt:
         fail(f"interrupted; rerun the same command to resume ({exp_dir})")
     except FileNotFoundError as exc:

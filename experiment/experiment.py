@@ -58,11 +58,14 @@ class ExperimentProfile:
     frame_scale: float  # every schedule's frame count is the paper's times this
     seeds: int  # target-task runs per configuration
     base: RunConfig  # the source-task (expert) run's config; target runs derive from it
+    backend: str = "torch-dqn"  # the learner backend of every run
 
 
 PROFILES = {
-    "quick": ExperimentProfile("quick", 0.015, 5, quick_profile()),
-    "paper": ExperimentProfile("paper", 1.0, 10, paper_profile()),
+    # numpy-dqn: the same dueling double DQN (a parity test holds it to torch's), about twice as
+    # many updates/s as torch for the rays MLP on one CPU thread.
+    "quick": ExperimentProfile("quick", 0.015, 5, quick_profile(), "numpy-dqn"),
+    "paper": ExperimentProfile("paper", 1.0, 10, paper_profile(), "torch-dqn"),
 }
 
 
@@ -108,6 +111,7 @@ class Run:
     name: str  # "configuration/seed_s"
     config: RunConfig
     run_dir: Path
+    backend: str = "torch-dqn"
 
     @property
     def done(self) -> bool:
@@ -122,7 +126,8 @@ class Run:
     def command(self, python: str = sys.executable, device: str = "cpu") -> list[str]:
         """``launch.py train`` for this run (from the repository root)."""
         return [python, "launch.py", "train", "--config", str(self.run_dir / "config.json"),
-                "--run-dir", str(self.run_dir), "--device", device, "--no-progress"]
+                "--run-dir", str(self.run_dir), "--device", device, "--backend", self.backend,
+                "--no-progress"]
 
 
 def plan(exp_dir: Path, profile: ExperimentProfile, seeds: int, expert: Path,
@@ -133,7 +138,8 @@ def plan(exp_dir: Path, profile: ExperimentProfile, seeds: int, expert: Path,
         for seed in range(seeds):
             run_dir = exp_dir / "runs" / configuration.name / f"seed_{seed}"
             config = target_config(profile, configuration, seed, expert, student_init)
-            runs.append(Run(f"{configuration.name}/seed_{seed}", config, run_dir))
+            runs.append(Run(f"{configuration.name}/seed_{seed}", config, run_dir,
+                            profile.backend))
     return runs
 
 
@@ -224,7 +230,7 @@ def write_manifest(exp_dir: Path, profile: ExperimentProfile, seeds: int, expert
                    student_init: str, levels: dict[str, float] | None) -> None:
     manifest = {
         "profile": profile.name, "frame_scale": profile.frame_scale, "seeds": list(range(seeds)),
-        "student_init": student_init, "expert": str(expert),
+        "student_init": student_init, "expert": str(expert), "backend": profile.backend,
         "transfer_belief": TRANSFER_BELIEF,
         "configurations": [
             {"name": c.name, "label": c.label, "kind": c.kind,
@@ -240,11 +246,11 @@ def write_manifest(exp_dir: Path, profile: ExperimentProfile, seeds: int, expert
 
 def expert_run(exp_dir: Path, profile: ExperimentProfile) -> Run:
     base = profile.base
-    return Run("expert", base, exp_dir / "expert")
+    return Run("expert", base, exp_dir / "expert", profile.backend)
 
 
 def run_experiment(exp_dir: Path, profile_name: str | ExperimentProfile = "quick",
-                   seeds: int | None = None,
+                   seeds: int | None = None, backend: str | None = None,
                    parallel: int = 2, expert: Path | None = None, student_init: str = "expert",
                    print_commands: bool = False, progress: bool = True) -> list[str]:
     """Train (or reuse) the expert, then every target run not yet complete; returns failures.
@@ -252,6 +258,8 @@ def run_experiment(exp_dir: Path, profile_name: str | ExperimentProfile = "quick
     With ``print_commands`` nothing is trained: the configs are written and one command is
     printed per run not yet complete (the expert's first, when it is to be trained here)."""
     profile = PROFILES[profile_name] if isinstance(profile_name, str) else profile_name
+    if backend:
+        profile = replace(profile, backend=backend)
     seeds = profile.seeds if seeds is None else seeds
     exp_dir.mkdir(parents=True, exist_ok=True)
     line = ProgressLine(progress)
