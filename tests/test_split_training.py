@@ -142,13 +142,7 @@ def test_train_reports_a_dead_child_and_leaves_no_orphan(tmp_path):
     save_config(config, tmp_path / "c.json")
     parent = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, stdout=subprocess.PIPE,
                               stderr=subprocess.STDOUT, text=True)
-    children: list[int] = []
-    for _ in range(100):
-        time.sleep(0.2)
-        children = _children(parent.pid)
-        if len(children) == 2:
-            break
-    assert len(children) == 2
+    children = _wait_for_children(parent.pid, 2)
     time.sleep(2.0)
     game_pid = next(pid for pid in children if b" game " in Path(f"/proc/{pid}/cmdline")
                     .read_bytes().replace(b"\0", b" "))
@@ -158,6 +152,18 @@ def test_train_reports_a_dead_child_and_leaves_no_orphan(tmp_path):
     assert "game process exited with code -9" in out
     time.sleep(0.5)
     assert all(not Path(f"/proc/{pid}").exists() or _is_zombie(pid) for pid in children)
+
+
+def _wait_for_children(pid: int, count: int, seconds: float = 20.0) -> list[int]:
+    """The child pids of ``pid`` once there are ``count`` of them (asserts they come)."""
+    children: list[int] = []
+    for _ in range(int(seconds / 0.2)):
+        time.sleep(0.2)
+        children = _children(pid)
+        if len(children) == count:
+            break
+    assert len(children) == count
+    return children
 
 
 def _children(pid: int) -> list[int]:
@@ -209,13 +215,7 @@ def test_ctrl_c_stops_both_processes_with_a_readable_message(tmp_path):
                                "--device", "cpu", "--no-progress"], cwd=ROOT,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                               start_new_session=True)
-    children: list[int] = []
-    for _ in range(100):
-        time.sleep(0.2)
-        children = _children(parent.pid)
-        if len(children) == 2:
-            break
-    assert len(children) == 2
+    children = _wait_for_children(parent.pid, 2)
     time.sleep(3.0)
     os.killpg(parent.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole group
     out, _ = parent.communicate(timeout=60)
