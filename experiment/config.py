@@ -42,6 +42,10 @@ class RunConfig:
             raise ValueError(f"RunConfig.total_frames must be an int >= 1, got {self.total_frames!r}")
         if type(self.eval_episodes) is not int or self.eval_episodes < 0:
             raise ValueError(f"RunConfig.eval_episodes must be an int >= 0, got {self.eval_episodes!r}")
+        if self.learner.credit_window < self.acting.send_batch:
+            # A message larger than the credit window could never be sent: the game would stall.
+            raise ValueError(f"RunConfig: learner.credit_window ({self.learner.credit_window}) "
+                             f"must be >= acting.send_batch ({self.acting.send_batch})")
 
 
 def quick_profile() -> RunConfig:

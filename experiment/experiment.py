@@ -119,8 +119,10 @@ class Run:
         if not marker.is_file():
             return False
         try:
-            return json.loads(marker.read_text())["config_hash"] == config_hash(self.config)
-        except (ValueError, KeyError):
+            done = json.loads(marker.read_text())
+            return (done["config_hash"] == config_hash(self.config)
+                    and done.get("backend", self.backend) == self.backend)
+        except (ValueError, KeyError, TypeError):
             return False
 
     def command(self, python: str = sys.executable, device: str = "cpu") -> list[str]:
@@ -179,8 +181,8 @@ def _start(run: Run) -> subprocess.Popen:
     _clear(run.run_dir)
     run.run_dir.mkdir(parents=True, exist_ok=True)
     save_config(run.config, run.run_dir / "config.json")
-    log = (run.run_dir / "train.log").open("w")
-    return subprocess.Popen(run.command(), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    with (run.run_dir / "train.log").open("w") as log:  # the child keeps its own descriptor
+        return subprocess.Popen(run.command(), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
 
 
 def execute(runs: list[Run], parallel: int, progress: ProgressLine) -> list[str]:
@@ -220,7 +222,11 @@ def execute(runs: list[Run], parallel: int, progress: ProgressLine) -> list[str]
         for _, proc, _ in running.values():
             proc.terminate()
         for _, proc, _ in running.values():
-            proc.wait()
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
         raise
     progress.close()
     return failed
@@ -261,6 +267,10 @@ def run_experiment(exp_dir: Path, profile_name: str | ExperimentProfile = "quick
     if backend:
         profile = replace(profile, backend=backend)
     seeds = profile.seeds if seeds is None else seeds
+    # Absolute paths: the expert's path is part of every target run's config (and hash), so the
+    # same directory spelled another way must not make complete runs look incomplete.
+    exp_dir = Path(exp_dir).resolve()
+    expert = Path(expert).resolve() if expert is not None else None
     exp_dir.mkdir(parents=True, exist_ok=True)
     line = ProgressLine(progress)
     own_expert = expert is None

@@ -116,7 +116,9 @@ def run_game(config: RunConfig, endpoint: str, index: int = 0, progress: bool = 
     client = GameClient(config.env, config.acting, seed=game_seed(config.seed, index),
                         config_hash=config_hash(config), endpoint=endpoint,
                         game_id=f"game-{index}",
-                        reply_timeout=config.learner.idle_timeout, progress=progress,
+                        # Longer than the learner's idle timeout: with several games, the
+                        # learner must drop a dead one before the others give up on it.
+                        reply_timeout=2 * config.learner.idle_timeout, progress=progress,
                         recorder=recorder)
     return client.run(config.total_frames)
 
@@ -169,9 +171,14 @@ def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str 
             name, code = next(iter(failed.items()))
             raise RunFailed(f"the {name} process exited with code {code} (its messages are above); "
                             f"the other process was stopped. Run directory: {run_dir}")
+        # The rest may take a while yet (a slower game, the learner's last updates); each child
+        # has timeouts of its own, so waiting for all of them ends.
+        while any(p.poll() is None for p in procs.values()):
+            time.sleep(0.1)
         for name, proc in procs.items():
-            if proc.wait(timeout=max(config.learner.idle_timeout, 10.0)) != 0:
-                raise RunFailed(f"the {name} process exited with code {proc.returncode}")
+            if proc.returncode != 0:
+                raise RunFailed(f"the {name} process exited with code {proc.returncode} (its "
+                                f"messages are above). Run directory: {run_dir}")
     except KeyboardInterrupt:
         raise RunFailed(f"interrupted; both processes were stopped. Run directory: {run_dir}") from None
     finally:
@@ -186,5 +193,6 @@ def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str 
         (run_dir / "eval.json").write_text(json.dumps(result, indent=2) + "\n")
         summary["eval"] = result
     # Written last: a run directory with DONE is complete (experiments skip it when resumed).
-    (run_dir / DONE).write_text(json.dumps({"config_hash": config_hash(config)}) + "\n")
+    (run_dir / DONE).write_text(json.dumps({"config_hash": config_hash(config),
+                                            "backend": backend}) + "\n")
     return summary

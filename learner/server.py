@@ -237,6 +237,8 @@ class LearnerServer:
                     self._ingest(session, session.queue.popleft())
                 self._snapshot_if_due()
         for identity, session in list(self.sessions.items()):
+            if identity not in self.sessions:  # ended meanwhile, by a nested _process
+                continue
             if session.bye and not session.queue:
                 self.channel.send(identity, Ack(next_seq=session.next_seq,
                                                 credit=session.next_seq))
@@ -298,7 +300,7 @@ class LearnerServer:
     def _drop_silent(self) -> None:
         now = time.monotonic()
         for identity, session in list(self.sessions.items()):
-            if now - session.last_seen > self.config.idle_timeout:
+            if identity in self.sessions and now - session.last_seen > self.config.idle_timeout:
                 self.progress.close()
                 print(f"learner: game {session.game_id} silent for {now - session.last_seen:.0f} s"
                       f" (limit {self.config.idle_timeout:g} s): treated as dead; its unfinished "

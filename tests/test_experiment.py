@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 import time
+from pathlib import Path
 
 import pytest
 
@@ -44,7 +46,9 @@ def test_every_run_is_complete_with_its_branches(tiny):
 def test_rerun_skips_complete_runs_and_redoes_an_incomplete_one(tiny):
     started = time.monotonic()
     assert run_experiment(tiny, TINY, parallel=2, progress=False) == []
-    assert time.monotonic() - started < 5  # nothing to train
+    spelled_otherwise = Path(os.path.relpath(tiny)) / "runs" / ".."  # the same directory
+    assert run_experiment(spelled_otherwise, TINY, parallel=2, progress=False) == []
+    assert time.monotonic() - started < 10  # nothing to train, either way
     victim = tiny / "runs" / "copy_expert" / "seed_1"
     before = (victim / "episodes.jsonl").read_text()
     (victim / "DONE").unlink()

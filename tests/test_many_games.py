@@ -46,6 +46,15 @@ def test_two_games_are_deterministic_and_keep_the_update_ratio(tmp_path):
     assert all(g["weight_lag"] >= 0 and g["blocked_seconds"] >= 0 for g in last["games"].values())
 
 
+def test_three_deterministic_games_end_cleanly(tmp_path):
+    # Two games that said Bye wait for the third's last round: each must be acked and ended once.
+    config = short_config(**{"learner.games": 3, "total_frames": 600,
+                             "learner.learning_starts": 300})
+    summary = train(config, tmp_path / "three", device="cpu", progress=False,
+                    evaluate_after=False)
+    assert summary["frames"] == 1_800 and summary["games"] == 3
+
+
 def _learner(config_path: Path, run_dir: Path, endpoint: str) -> subprocess.Popen:
     return subprocess.Popen([*LAUNCH, "learner", "--config", str(config_path), "--run-dir",
                              str(run_dir), "--endpoint", endpoint, "--device", "cpu",

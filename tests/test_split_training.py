@@ -223,3 +223,8 @@ def test_ctrl_c_stops_both_processes_with_a_readable_message(tmp_path):
     assert "interrupted" in out and "Traceback" not in out
     time.sleep(0.5)
     assert all(not Path(f"/proc/{pid}").exists() or _is_zombie(pid) for pid in children)
+
+
+def test_a_credit_window_smaller_than_a_message_is_refused():
+    with pytest.raises(ValueError, match="credit_window"):
+        short_config(**{"learner.credit_window": 10})
