@@ -318,14 +318,11 @@ def conformance_learner(endpoint: str, config_path: Path) -> None:
     """Drive the learner at ENDPOINT as a scripted game and print each check."""
     from experiment.config import config_hash, load_config
     from game.client import env_spec
-    from protocol.conformance import check_learner, format_checks
+    from protocol.conformance import check_learner
 
     config = load_config(config_path)
-    checks = check_learner(endpoint, env_spec(config.env), config_hash(config),
-                           mode=config.acting.mode)
-    click.echo(format_checks(checks))
-    if not all(c.passed for c in checks):
-        sys.exit(1)
+    _print_checks(check_learner(endpoint, env_spec(config.env), config_hash(config),
+                                mode=config.acting.mode))
 
 
 @conformance.command("game")
@@ -338,11 +335,16 @@ def conformance_game(endpoint: str, config_path: Path) -> None:
     """Act as a scripted learner on ENDPOINT and check the game that connects."""
     from experiment.config import load_config
     from game.client import env_spec
-    from protocol.conformance import check_game, format_checks
+    from protocol.conformance import check_game
 
     config = load_config(config_path)
-    checks = check_game(endpoint, env_spec(config.env), config.acting.weight_period,
-                        config.acting.weight_lag, config.total_frames)
+    _print_checks(check_game(endpoint, env_spec(config.env), config.acting.weight_period,
+                             config.acting.weight_lag, config.total_frames))
+
+
+def _print_checks(checks) -> None:  # type: ignore[no-untyped-def]
+    from protocol.conformance import format_checks
+
     click.echo(format_checks(checks))
     if not all(c.passed for c in checks):
         sys.exit(1)

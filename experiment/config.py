@@ -21,7 +21,7 @@ from typing import Any
 
 from game.config import ActingConfig, EnvConfig
 from game.policy import EpsilonSchedule
-from learner.config import DQNConfig, LearnerConfig
+from learner.config import LearnerConfig
 
 
 @dataclass(frozen=True)

@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from experiment.config import (
-    RunConfig, config_hash, load_config, paper_profile, quick_profile, save_config, with_overrides,
+    RunConfig, config_hash, paper_profile, quick_profile, save_config, with_overrides,
 )
 from experiment.run import DONE, ROOT
 from game.policy import EpsilonSchedule, TransferSchedule

@@ -163,22 +163,19 @@ def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str 
             ["game", "--config", str(config_path), "--connect", endpoint, "--no-progress",
              "--index", str(index), *recording])
     try:
-        while all(p.poll() is None for p in procs.values()):
+        # Until every child has exited (each has timeouts of its own, so this ends), stopping
+        # the others as soon as one fails.
+        while True:
+            codes = {name: p.poll() for name, p in procs.items()}
+            failed = {name: code for name, code in codes.items() if code not in (None, 0)}
+            if failed:
+                name, code = next(iter(failed.items()))
+                raise RunFailed(f"the {name} process exited with code {code} (its messages are "
+                                f"above); the other processes were stopped. Run directory: "
+                                f"{run_dir}")
+            if all(code == 0 for code in codes.values()):
+                break
             time.sleep(0.1)
-        failed = {name: p.returncode for name, p in procs.items()
-                  if p.poll() is not None and p.returncode != 0}
-        if failed:
-            name, code = next(iter(failed.items()))
-            raise RunFailed(f"the {name} process exited with code {code} (its messages are above); "
-                            f"the other process was stopped. Run directory: {run_dir}")
-        # The rest may take a while yet (a slower game, the learner's last updates); each child
-        # has timeouts of its own, so waiting for all of them ends.
-        while any(p.poll() is None for p in procs.values()):
-            time.sleep(0.1)
-        for name, proc in procs.items():
-            if proc.returncode != 0:
-                raise RunFailed(f"the {name} process exited with code {proc.returncode} (its "
-                                f"messages are above). Run directory: {run_dir}")
     except KeyboardInterrupt:
         raise RunFailed(f"interrupted; both processes were stopped. Run directory: {run_dir}") from None
     finally:

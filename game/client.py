@@ -29,11 +29,11 @@ import numpy as np
 
 from game.config import ActingConfig, EnvConfig
 from game.env import CollisionAvoidanceEnv, observation_shape
-from game.policy import BRANCH_NAMES, epsilon_t_greedy
+from game.policy import epsilon_t_greedy
 from game.recording import EpisodeRecorder
 from protocol.messages import (
-    OUTCOME_CODE, Ack, Bye, EnvSpec, Hello, Message, Transitions, Weights, WeightsMsg, Welcome,
-    check_weights,
+    OUTCOME_CODE, Ack, Bye, EnvSpec, GetWeights, Hello, Message, Transitions, Weights, WeightsMsg,
+    Welcome, check_weights,
 )
 from protocol.checkpoint import CheckpointError, load_weights
 from protocol.models import ArchSpec, q_values
@@ -107,6 +107,7 @@ class GameClient:
         self.sent = 0  # transitions sent
         self.credit = 0
         self.blocked_seconds = 0.0  # [s] waiting for credit
+        self._acked = 0  # every seq below it is processed by the learner
         self.episodes = 0
         self.goals: list[bool] = []
         self.received: dict[int, Weights] = {}
@@ -206,8 +207,6 @@ class GameClient:
         box.outcome.append(outcome)
 
     # ------------------------------------------------------------------------------- protocol
-    _acked = 0
-
     def _handshake(self) -> None:
         self.channel.send(Hello(game_id=self.game_id, seed=self.seed, config_hash=self.config_hash,
                                 mode=self.acting.mode, env=self.spec))
@@ -231,8 +230,6 @@ class GameClient:
         self.acting_version = weights.version
 
     def _refresh_weights(self) -> None:
-        from protocol.messages import GetWeights
-
         self._flush()
         t, lag = self.frames, self.acting.weight_lag
         if self.acting.mode == "async":
@@ -289,4 +286,4 @@ class GameClient:
             f"frames/s | weights v{self.acting_version:,}", force)
 
 
-__all__ = ["BRANCH_NAMES", "GameClient", "env_spec"]
+__all__ = ["GameClient", "env_spec"]

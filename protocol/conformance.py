@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import msgpack
 import numpy as np
 
-from protocol.codec import decode, encode
+from protocol.codec import decode
 from protocol.messages import (
     Ack, Bye, EnvSpec, Error, GetWeights, Hello, Message, Transitions, Weights, WeightsMsg,
     Welcome, check_weights,
