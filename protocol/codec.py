@@ -37,7 +37,7 @@ import numpy as np
 if TYPE_CHECKING:  # messages builds on this module; the registry links them at run time
     from protocol.messages import Message
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2  # 2: resume fields in Hello, Welcome and Ack
 DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024  # [bytes] checked before unpacking
 ERROR_CODES = ("bad_encoding", "bad_version", "unknown_kind", "bad_field", "too_large",
                "mismatch", "out_of_order", "internal")
@@ -89,9 +89,17 @@ class Rule:
     ndim: int | None = None       # arrays: exact number of dimensions (else at least 1)
 
 
-def rule(**constraints: Any) -> Any:
-    """A dataclass field carrying a Rule (typed Any so it can stand in for any field type)."""
-    return field(metadata={"rule": Rule(**constraints)})
+_NO_DEFAULT: Any = object()
+
+
+def rule(default: Any = _NO_DEFAULT, **constraints: Any) -> Any:
+    """A dataclass field carrying a Rule (typed Any so it can stand in for any field type).
+
+    ``default`` only spares Python callers a keyword: on the wire every field is always present.
+    """
+    if default is _NO_DEFAULT:
+        return field(metadata={"rule": Rule(**constraints)})
+    return field(default=default, metadata={"rule": Rule(**constraints)})
 
 
 HintKind = Literal["int", "float", "str", "shape", "array", "params", "struct"]

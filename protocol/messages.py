@@ -4,12 +4,15 @@
 message, kind   direction       fields: type [unit]                                 reply
 ==============  ==============  ==================================================  =================
 Hello           game → learner  game_id: str; seed: int; config_hash: str;          Welcome or Error
-"hello"                         mode: "deterministic" | "async"; env: EnvSpec
+"hello"                         mode: "deterministic" | "async"; env: EnvSpec;
+                                next_seq: int [frames] (sent so far); held_from:
+                                int [frames] (it can resend [held_from, next_seq))
 Welcome         learner → game  run_id: str; arch: ArchSpec; weights: Weights       —
 "welcome"                       (version 0); weight_period K: int [frames];
                                 weight_lag: int [frames], a multiple of K (from
                                 frame m*K the game acts with version m*K - lag);
-                                credit: int [frames], >= 1
+                                credit: int [frames], > resume_seq; resume_seq:
+                                int [frames] (the learner holds [0, resume_seq))
 Transitions     game → learner  game_id: str; seq: int [frames] (number of the      Ack
 "transitions"                   batch's first transition); per transition:
                                 frames (n, *frame_shape) uint8|float32;
@@ -19,8 +22,9 @@ Transitions     game → learner  game_id: str; seq: int [frames] (number of the
                                 2 transfer); epsilon (n,) float32 in [0, 1];
                                 outcome (n,) uint8 (0 running, else OUTCOME_CODES);
                                 first_frames (k, *frame_shape), k = sum(episode_start)
-Ack             learner → game  next_seq: int [frames]; credit: int [frames]        —
-"ack"
+Ack             learner → game  next_seq: int [frames]; credit: int [frames];       —
+"ack"                           durable_seq: int [frames] (seqs below it are in a
+                                durable learner checkpoint)
 GetWeights      game → learner  version: int [frames] (-1: latest, don't wait)      WeightsMsg, when
 "get_weights"                                                                       it is available
 WeightsMsg      learner → game  weights: Weights                                    —
@@ -189,6 +193,14 @@ class Hello(Message):
     config_hash: str = rule(nonempty=True)
     mode: str = rule(choices=("deterministic", "async"))
     env: EnvSpec = rule()
+    # Resuming (PROTOCOL.md, "Reconnecting"): the game has sent transitions [0, next_seq) and
+    # can still send [held_from, next_seq) again. A fresh game: 0 and 0.
+    next_seq: int = rule(default=0, min=0)  # [frames]
+    held_from: int = rule(default=0, min=0)  # [frames]
+
+    def _invariants(self) -> None:
+        if self.held_from > self.next_seq:
+            fail("Hello.held_from", f"expected <= next_seq {self.next_seq}, got {self.held_from}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -202,8 +214,13 @@ class Welcome(Message):
     weight_period: int = rule(min=1)  # [frames] K: the game refreshes its weights every K frames
     weight_lag: int = rule(min=0)     # [frames] from frame m*K the game acts with m*K - lag
     credit: int = rule(min=1)         # [frames] the game may send transitions with seq < credit
+    # [frames] the learner holds this game's transitions [0, resume_seq): the game sends from
+    # there (0 for a new game; more after a learner restart or when a game comes back).
+    resume_seq: int = rule(default=0, min=0)
 
     def _invariants(self) -> None:
+        if self.credit <= self.resume_seq:
+            fail("Welcome.credit", f"expected > resume_seq {self.resume_seq}, got {self.credit}")
         if self.weight_lag % self.weight_period:  # the learner only snapshots multiples of K
             fail("Welcome.weight_lag", f"expected a multiple of weight_period "
                  f"{self.weight_period}, got {self.weight_lag}")
@@ -294,10 +311,14 @@ class Ack(Message):
     kind: ClassVar[str] = "ack"
     next_seq: int = rule(min=0)  # [frames]
     credit: int = rule(min=0)    # [frames] the game may send transitions with seq < credit
+    # [frames] every seq below it is in a durable learner checkpoint: the game may forget it
+    durable_seq: int = rule(default=0, min=0)
 
     def _invariants(self) -> None:
         if self.credit < self.next_seq:
             fail("Ack.credit", f"expected >= next_seq {self.next_seq}, got {self.credit}")
+        if self.durable_seq > self.next_seq:
+            fail("Ack.durable_seq", f"expected <= next_seq {self.next_seq}, got {self.durable_seq}")
 
 
 @dataclass(frozen=True, eq=False)
