@@ -71,8 +71,10 @@ def build_backend(config: RunConfig, arch, backend: str = "torch-dqn", device: s
 
 
 def run_learner(config: RunConfig, run_dir: Path, endpoint: str, device: str = "auto",
-                backend: str = "torch-dqn", threads: int = 1, progress: bool = True) -> dict:
-    """The learner process: serve one game until it says Bye; returns the learner's summary."""
+                backend: str = "torch-dqn", threads: int = 1, progress: bool = True,
+                resume: bool = False) -> dict:
+    """The learner process: serve the games until they say Bye; returns the learner's summary.
+    ``resume``: go on from the newest state in ``run_dir`` (``learner/state.py``)."""
     from game.client import env_spec  # pure: builds the EnvSpec, imports no pygame
     from learner.backends import BACKENDS
     from learner.server import LearnerServer
@@ -84,14 +86,15 @@ def run_learner(config: RunConfig, run_dir: Path, endpoint: str, device: str = "
         torch.set_num_threads(threads)
     spec = env_spec(config.env)
     arch = arch_for(spec, hidden=config.learner.dqn.hidden)
-    save_config(config, run_dir / "config.json")
+    if not resume:
+        save_config(config, run_dir / "config.json")
     model = build_backend(config, arch, backend, device)
     server = LearnerServer(config.learner, spec, arch, model, seed=config.seed,
                            config_hash=config_hash(config), run_dir=run_dir, endpoint=endpoint,
                            weight_period=config.acting.weight_period,
                            weight_lag=config.acting.weight_lag, mode=config.acting.mode,
                            total_frames=config.total_frames * config.learner.games,
-                           progress=progress)
+                           progress=progress, backend_name=backend, resume=resume)
     server.serve()
     return json.loads((run_dir / "learner_summary.json").read_text())
 
