@@ -14,6 +14,7 @@ import zmq
 
 from protocol.codec import decode, encode
 from protocol.messages import DEFAULT_MAX_MESSAGE_BYTES, Error, Message, ProtocolError
+from protocol.security import Security, secure_client, secure_server
 
 DEFAULT_ENDPOINT = "tcp://127.0.0.1:5555"
 
@@ -54,8 +55,8 @@ def is_loopback(endpoint: str) -> bool:
         return False
 
 
-def _socket(kind: int, max_bytes: int) -> zmq.Socket:
-    sock = zmq.Context.instance().socket(kind)
+def _socket(kind: int, max_bytes: int, context: zmq.Context | None = None) -> zmq.Socket:
+    sock = (context or zmq.Context.instance()).socket(kind)
     sock.setsockopt(zmq.LINGER, 0)  # closing never blocks on a dead peer
     # zmq drops (and disconnects) anything far past the protocol's limit before it reaches memory;
     # messages just over the limit still arrive so that the codec can answer with a clear error.
@@ -64,13 +65,24 @@ def _socket(kind: int, max_bytes: int) -> zmq.Socket:
 
 
 class LearnerChannel:
-    """The learner's ROUTER socket, bound to ``endpoint``."""
+    """The learner's ROUTER socket, bound to ``endpoint``; beyond loopback it needs ``security``
+    (CURVE keys, or insecure: ``protocol/security.py``)."""
 
-    def __init__(self, endpoint: str, max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> None:
+    def __init__(self, endpoint: str, max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+                 security: Security | None = None) -> None:
         self.max_bytes = max_bytes
-        self.sock = _socket(zmq.ROUTER, max_bytes)
+        check_endpoint(endpoint)
+        # With keys, a context of its own: a context has at most one ZAP authenticator.
+        self._context = zmq.Context() if security and security.keys else None
+        self._auth = None
+        self.sock = _socket(zmq.ROUTER, max_bytes, self._context)
         self.sock.setsockopt(zmq.ROUTER_MANDATORY, 1)  # sending to a vanished game raises
-        self.sock.bind(check_endpoint(endpoint))
+        try:
+            self._auth = secure_server(self.sock, endpoint, security)  # before any peer can come
+            self.sock.bind(endpoint)
+        except BaseException:
+            self.close()
+            raise
         self.endpoint = self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
         self.bytes_in = 0
         self.bytes_out = 0
@@ -103,17 +115,33 @@ class LearnerChannel:
 
     def close(self) -> None:
         self.sock.close(linger=0)
+        if self._auth is not None:
+            self._auth.stop()
+            self._auth = None
+        if self._context is not None:
+            self._context.destroy(linger=0)
+            self._context = None
 
 
 class GameChannel:
-    """A game's DEALER socket, connected to the learner's endpoint with ``game_id`` as routing id."""
+    """A game's DEALER socket, connected to the learner's endpoint with ``game_id`` as routing id;
+    beyond loopback it needs ``security`` (``protocol/security.py``). A refused handshake raises
+    HandshakeRefused from ``poll``/``recv`` at once."""
 
     def __init__(self, endpoint: str, game_id: str,
-                 max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> None:
+                 max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+                 security: Security | None = None) -> None:
         self.max_bytes = max_bytes
+        check_endpoint(endpoint)
         self.sock = _socket(zmq.DEALER, max_bytes)
         self.sock.setsockopt(zmq.ROUTING_ID, game_id.encode())
-        self.sock.connect(check_endpoint(endpoint))
+        self._handshake = None
+        try:
+            self._handshake = secure_client(self.sock, endpoint, security)
+            self.sock.connect(endpoint)
+        except BaseException:
+            self.close()
+            raise
         self.bytes_in = 0
         self.bytes_out = 0
 
@@ -123,6 +151,11 @@ class GameChannel:
         self.bytes_out += len(data)
 
     def poll(self, timeout_s: float) -> bool:
+        if self._handshake is not None:  # watched until the handshake succeeds (security.py)
+            ready = self._handshake.poll(timeout_s)
+            if self._handshake.done:
+                self._handshake = None
+            return ready
         return bool(self.sock.poll(int(timeout_s * 1000), zmq.POLLIN))
 
     def recv(self, timeout_s: float, waiting_for: str) -> Message:
@@ -138,4 +171,7 @@ class GameChannel:
         return msg
 
     def close(self) -> None:
+        if self._handshake is not None:
+            self._handshake.close()
+            self._handshake = None
         self.sock.close(linger=0)
