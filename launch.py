@@ -80,6 +80,52 @@ def fail(message: str) -> None:
     sys.exit(1)
 
 
+# ------------------------------------------------------------------------------- security
+key_path = click.Path(exists=True, dir_okay=False, path_type=Path)
+insecure_option = click.option(
+    "--insecure", is_flag=True,
+    help="Allow a non-loopback address without CURVE keys (prints a warning): anyone who can "
+         "reach the port can join the run and read its weights, unencrypted.")
+
+
+def build_security(role: str, keys: Path | None, peer: tuple[Path, ...] | Path | None,
+                   insecure: bool, peer_option: str):  # type: ignore[no-untyped-def]
+    """The Security of a learner (role "bind") or a game ("connect") from its options."""
+    from protocol.security import ClientKeys, Security, ServerKeys
+
+    if (keys is None) != (not peer):
+        given, missing = ("--keys", peer_option) if keys is not None else (peer_option, "--keys")
+        raise click.UsageError(f"{given} needs {missing} too")
+    if keys is None:
+        return Security(insecure=insecure)
+    return Security(ServerKeys(keys, tuple(peer)) if role == "bind" else ClientKeys(keys, peer),
+                    insecure=insecure)
+
+
+@cli.command()
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
+              default=Path("keys"), show_default=True, help="Directory to write the pair into.")
+@click.option("--name", required=True, help="Name of the pair, e.g. learner or game-0.")
+@click.option("--force", is_flag=True, help="Overwrite an existing pair of that name.")
+def keys(out_dir: Path, name: str, force: bool) -> None:
+    """Write a CURVE key pair for running across machines: OUT/NAME.key (public, give it to the
+    other side) and OUT/NAME.key_secret (secret, mode 0600, stays on this machine)."""
+    from protocol.security import write_key_pair
+
+    try:
+        public, secret = write_key_pair(out_dir, name, force)
+    except (FileExistsError, ValueError) as exc:
+        fail(str(exc))
+    click.echo(f"public key: {public}   (copy it to the other side)\n"
+               f"secret key: {secret}   (mode 0600; keep it on this machine)\n"
+               f"as the learner's pair: python launch.py learner --endpoint tcp://0.0.0.0:5555 "
+               f"--keys {secret} --allow-keys GAME_KEYS_DIR\n"
+               f"                       and each game: --server-key {public}\n"
+               f"as a game's pair:      python launch.py game --connect tcp://LEARNER_HOST:5555 "
+               f"--keys {secret} --server-key LEARNER.key\n"
+               f"                       and the learner: --allow-keys {public} (or its directory)")
+
+
 @cli.command()
 @config_options
 @click.option("--run-dir", type=click.Path(file_okay=False, path_type=Path),
@@ -125,9 +171,18 @@ def train(config_path, profile, task, obs, seed, frames, games, async_mode, run_
 @click.option("--list-backends", is_flag=True, help="List the learner backends and exit.")
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
               help="torch threads (1 where game and learner share two cores).")
+@click.option("--keys", "keys_file", type=key_path,
+              help="The learner's secret key (NAME.key_secret from `launch.py keys`): serve CURVE, "
+                   "encrypted, and admit only the games of --allow-keys.")
+@click.option("--allow-keys", multiple=True,
+              type=click.Path(exists=True, path_type=Path),
+              help="A game's public key file (NAME.key), or a directory whose every *.key is "
+                   "allowed; repeatable. Required with --keys.")
+@insecure_option
 @progress_option
 def learner(config_path, profile, task, obs, seed, frames, games, async_mode, run_dir, endpoint, device,
-            backend, list_backends, threads, progress) -> None:  # type: ignore[no-untyped-def]
+            backend, list_backends, threads, keys_file, allow_keys, insecure,
+            progress) -> None:  # type: ignore[no-untyped-def]
     """Start the learner process: bind, wait for a game, train, write the run directory."""
     from experiment.run import run_learner, watch_parent
     from learner.backends import BACKENDS
@@ -141,13 +196,21 @@ def learner(config_path, profile, task, obs, seed, frames, games, async_mode, ru
         raise click.BadParameter(f"unknown backend {backend!r}; known backends: "
                                  f"{', '.join(sorted(BACKENDS))}", param_hint="--backend")
 
+    from protocol.security import check
+
     watch_parent()
     config = resolve_config(config_path, profile, task, obs, seed, frames, games, async_mode)
+    security = build_security("bind", keys_file, allow_keys, insecure, "--allow-keys")
+    try:
+        check(endpoint, security, "bind")  # before the slow start-up
+    except ValueError as exc:
+        fail(f"learner: {exc}")
     run_dir = run_dir or default_run_dir(config)
-    click.echo(f"learner: run directory {run_dir}, listening on {endpoint}", err=True)
+    click.echo(f"learner: run directory {run_dir}, listening on {endpoint}"
+               f"{' (CURVE)' if security.keys else ''}", err=True)
     try:
         run_learner(config, run_dir, endpoint, device=device, backend=backend, threads=threads,
-                    progress=progress)
+                    progress=progress, security=security)
     except LearnerStopped as exc:
         fail(f"learner: {exc}")
     except KeyboardInterrupt:
@@ -167,18 +230,26 @@ def learner(config_path, profile, task, obs, seed, frames, games, async_mode, ru
               help="Record episodes for replays into this run directory (recordings/).")
 @click.option("--record-every", type=click.IntRange(min=1), default=100, show_default=True,
               help="Record every N-th training episode.")
+@click.option("--keys", "keys_file", type=key_path,
+              help="This game's secret key (NAME.key_secret from `launch.py keys`): connect with "
+                   "CURVE, encrypted; its NAME.key must be in the learner's --allow-keys.")
+@click.option("--server-key", type=key_path,
+              help="The learner's public key (NAME.key). Required with --keys.")
+@insecure_option
 @progress_option
 def game(config_path, profile, task, obs, seed, frames, games, async_mode, connect, index, record_dir,
-         record_every, progress) -> None:  # type: ignore[no-untyped-def]
+         record_every, keys_file, server_key, insecure,
+         progress) -> None:  # type: ignore[no-untyped-def]
     """Start the game process: play, stream transitions to the learner, act with its weights."""
     from experiment.run import run_game, watch_parent
     from protocol.transport import PeerTimeout, RemoteError
 
     watch_parent()
     config = resolve_config(config_path, profile, task, obs, seed, frames, games, async_mode)
+    security = build_security("connect", keys_file, server_key, insecure, "--server-key")
     try:
         summary = run_game(config, connect, index=index, progress=progress,
-                           record_dir=record_dir, record_every=record_every)
+                           record_dir=record_dir, record_every=record_every, security=security)
     except (PeerTimeout, RemoteError, RuntimeError, ValueError) as exc:
         fail(f"game: {exc}")
     except KeyboardInterrupt:

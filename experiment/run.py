@@ -72,7 +72,7 @@ def build_backend(config: RunConfig, arch, backend: str = "torch-dqn", device: s
 
 def run_learner(config: RunConfig, run_dir: Path, endpoint: str, device: str = "auto",
                 backend: str = "torch-dqn", threads: int = 1, progress: bool = True,
-                resume: bool = False) -> dict:
+                resume: bool = False, security=None) -> dict:
     """The learner process: serve the games until they say Bye; returns the learner's summary.
     ``resume``: go on from the newest state in ``run_dir`` (``learner/state.py``)."""
     from game.client import env_spec  # pure: builds the EnvSpec, imports no pygame
@@ -94,7 +94,8 @@ def run_learner(config: RunConfig, run_dir: Path, endpoint: str, device: str = "
                            weight_period=config.acting.weight_period,
                            weight_lag=config.acting.weight_lag, mode=config.acting.mode,
                            total_frames=config.total_frames * config.learner.games,
-                           progress=progress, backend_name=backend, resume=resume)
+                           progress=progress, backend_name=backend, resume=resume,
+                           security=security)
     server.serve()
     return json.loads((run_dir / "learner_summary.json").read_text())
 
@@ -107,7 +108,7 @@ def game_seed(seed: int, index: int) -> int:
 
 
 def run_game(config: RunConfig, endpoint: str, index: int = 0, progress: bool = True,
-             record_dir: Path | None = None, record_every: int = 100) -> dict:
+             record_dir: Path | None = None, record_every: int = 100, security=None) -> dict:
     """Game ``index`` of the run (id ``game-INDEX``): play the run's frames against the learner
     at ``endpoint``; with ``record_dir``, every ``record_every``-th training episode is recorded
     there for replays."""
@@ -122,7 +123,7 @@ def run_game(config: RunConfig, endpoint: str, index: int = 0, progress: bool = 
                         # Longer than the learner's idle timeout: with several games, the
                         # learner must drop a dead one before the others give up on it.
                         reply_timeout=2 * config.learner.idle_timeout, progress=progress,
-                        recorder=recorder)
+                        recorder=recorder, security=security)
     return client.run(config.total_frames)
 
 

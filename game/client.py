@@ -88,7 +88,7 @@ class GameClient:
     def __init__(self, env_config: EnvConfig, acting: ActingConfig, *, seed: int, config_hash: str,
                  endpoint: str, game_id: str = "game-0", handshake_timeout: float = 60.0,
                  reply_timeout: float = 120.0, progress: bool = True,
-                 recorder: EpisodeRecorder | None = None) -> None:
+                 recorder: EpisodeRecorder | None = None, security=None) -> None:
         self.env_config = env_config
         self.acting = acting
         self.seed = seed
@@ -101,7 +101,7 @@ class GameClient:
         layout_seed, action_seed = np.random.SeedSequence(seed).generate_state(2)
         self._layout_seed = int(layout_seed)
         self.rng = np.random.default_rng(int(action_seed))
-        self.channel = GameChannel(endpoint, game_id)
+        self.channel = GameChannel(endpoint, game_id, security=security)
         self.progress = ProgressLine(progress)
         self.frames = 0  # transitions acted (= the next transition's seq)
         self.sent = 0  # transitions sent

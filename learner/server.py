@@ -78,7 +78,7 @@ class LearnerServer:
     def __init__(self, config: LearnerConfig, spec: EnvSpec, arch: ArchSpec, backend: Backend, *,
                  seed: int, config_hash: str, run_dir: Path, endpoint: str, weight_period: int,
                  weight_lag: int, mode: str = "deterministic", total_frames: int | None = None,
-                 progress: bool = True) -> None:
+                 progress: bool = True, security=None) -> None:
         self.config, self.spec, self.arch, self.backend = config, spec, arch, backend
         self.config_hash, self.run_dir, self.mode = config_hash, run_dir, mode
         self.weight_period, self.weight_lag = weight_period, weight_lag
@@ -88,7 +88,7 @@ class LearnerServer:
                                     np.dtype(spec.obs_dtype), spec.stack)
         # Sampling randomness is separate from the network's initialisation stream.
         self.rng = np.random.default_rng(np.random.SeedSequence([seed, 1]))
-        self.channel = LearnerChannel(endpoint, config.max_message_bytes)
+        self.channel = LearnerChannel(endpoint, config.max_message_bytes, security=security)
         self.endpoint = self.channel.endpoint
         run_dir.mkdir(parents=True, exist_ok=True)
         self.episodes = EpisodeLog(run_dir / "episodes.jsonl")
