@@ -48,7 +48,8 @@ MESSAGE_TYPES: dict[str, type[Message]] = {}
 
 _INT_RANGE = (-(2**63), 2**64 - 1)  # what a msgpack int can carry
 _MAX_NDIM = 32    # numpy's own limit is 64; no message comes close
-_MAX_DIM = 2**32  # keeps numpy's size arithmetic clear of overflow for empty arrays
+_MAX_DIM = 2**32  # per dimension; _MAX_SPAN bounds their product
+_MAX_SPAN = np.iinfo(np.intp).max  # [bytes] numpy refuses larger shapes, even empty ones
 
 
 class ProtocolError(Exception):
@@ -303,7 +304,13 @@ def decode_array(obj: object, where: str) -> np.ndarray:
              f"expected a list of at most {_MAX_NDIM} non-negative ints, got {shape!r:.80}")
     if type(data) is not bytes:
         fail(f"{where}.data", f"expected bin, got {_name(data)}")
-    expected = math.prod(shape) * np.dtype(dtype).itemsize
+    itemsize = np.dtype(dtype).itemsize
+    # numpy checks the product of the non-zero dimensions even for an empty array: an empty
+    # (0, 2**32, 2**32, 2**32) would fail inside numpy ("internal") rather than here.
+    if math.prod(d for d in shape if d) * itemsize > _MAX_SPAN:
+        fail(f"{where}.shape",
+             f"expected at most {_MAX_SPAN} bytes in all, got shape {shape!r:.80}")
+    expected = math.prod(shape) * itemsize
     if len(data) != expected:
         fail(f"{where}.data",
              f"expected {expected} bytes for shape {shape} {dtype}, got {len(data)}")
