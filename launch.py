@@ -73,6 +73,30 @@ device_option = click.option("--device", type=click.Choice(["auto", "cpu", "cuda
                              show_default=True, help="Where the learner trains.")
 progress_option = click.option("--progress/--no-progress", default=True, show_default=True,
                                help="Show a live progress line on stderr.")
+resume_option = click.option(
+    "--resume", "resume_dir", type=click.Path(exists=True, file_okay=False, path_type=Path),
+    help="Go on from the newest learner state in this run directory (its config.json is the "
+         "config; no config options then).")
+backend_option = click.option("--backend", default=None,
+                              help="Learner backend (launch.py learner --list-backends; default "
+                                   "torch-dqn, or the resumed state's).")
+
+
+def resumed(resume_dir, config_path, profile, task, obs, seed, frames, games, async_mode,
+            run_dir, backend):  # type: ignore[no-untyped-def]
+    """(config, run_dir, backend) for a --resume, or the usual ones without it."""
+    if resume_dir is None:
+        config = resolve_config(config_path, profile, task, obs, seed, frames, games, async_mode)
+        return config, run_dir or default_run_dir(config), backend or "torch-dqn"
+    given = [name for name, v in (("--config", config_path), ("--task", task), ("--obs", obs),
+                                  ("--seed", seed), ("--frames", frames), ("--games", games),
+                                  ("--async", async_mode), ("--run-dir", run_dir)) if v]
+    if given:
+        raise click.UsageError(f"--resume takes the run's own config; drop {', '.join(given)}")
+    from learner.state import peek
+
+    config = resolve_config(resume_dir / "config.json", "quick", *[None] * 6)
+    return config, resume_dir, backend or peek(resume_dir).get("backend") or "torch-dqn"
 
 
 def fail(message: str) -> None:
@@ -133,21 +157,24 @@ def keys(out_dir: Path, name: str, force: bool) -> None:
 @click.option("--endpoint", default=None, help="Endpoint the learner binds (default: a free "
                                                "loopback TCP port).")
 @device_option
-@click.option("--backend", default="torch-dqn", show_default=True,
-              help="Learner backend (launch.py learner --list-backends).")
+@backend_option
+@resume_option
 @progress_option
 def train(config_path, profile, task, obs, seed, frames, games, async_mode, run_dir, endpoint, device,
-          backend, progress) -> None:  # type: ignore[no-untyped-def]
-    """Train: start a learner and a game as two child processes, then evaluate the network."""
+          backend, resume_dir, progress) -> None:  # type: ignore[no-untyped-def]
+    """Train: start a learner and a game as two child processes, then evaluate the network.
+
+    With --resume RUN_DIR the learner goes on from its newest state and new game processes go on
+    from its count, each with a new episode."""
     from experiment.run import RunFailed
     from experiment.run import train as run_train
 
-    config = resolve_config(config_path, profile, task, obs, seed, frames, games, async_mode)
-    run_dir = run_dir or default_run_dir(config)
-    click.echo(f"run directory: {run_dir}")
+    config, run_dir, backend = resumed(resume_dir, config_path, profile, task, obs, seed, frames,
+                                       games, async_mode, run_dir, backend)
+    click.echo(f"run directory: {run_dir}" + (" (resumed)" if resume_dir else ""))
     try:
         summary = run_train(config, run_dir, device=device, endpoint=endpoint, backend=backend,
-                            progress=progress)
+                            progress=progress, resume=resume_dir is not None)
     except RunFailed as exc:
         fail(str(exc))
     click.echo(f"trained {summary['frames']:,} frames, {summary['updates']:,} updates, "
@@ -166,8 +193,8 @@ def train(config_path, profile, task, obs, seed, frames, games, async_mode, run_
 @click.option("--endpoint", default="tcp://127.0.0.1:5555", show_default=True,
               help="ZeroMQ endpoint to bind.")
 @device_option
-@click.option("--backend", default="torch-dqn", show_default=True,
-              help="Learner backend (see --list-backends).")
+@backend_option
+@resume_option
 @click.option("--list-backends", is_flag=True, help="List the learner backends and exit.")
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
               help="torch threads (1 where game and learner share two cores).")
@@ -181,7 +208,7 @@ def train(config_path, profile, task, obs, seed, frames, games, async_mode, run_
 @insecure_option
 @progress_option
 def learner(config_path, profile, task, obs, seed, frames, games, async_mode, run_dir, endpoint, device,
-            backend, list_backends, threads, keys_file, allow_keys, insecure,
+            backend, resume_dir, list_backends, threads, keys_file, allow_keys, insecure,
             progress) -> None:  # type: ignore[no-untyped-def]
     """Start the learner process: bind, wait for a game, train, write the run directory."""
     from experiment.run import run_learner, watch_parent
@@ -192,6 +219,8 @@ def learner(config_path, profile, task, obs, seed, frames, games, async_mode, ru
         for name, target in sorted(BACKENDS.items()):
             click.echo(f"{name:12s} {target}")
         return
+    config, run_dir, backend = resumed(resume_dir, config_path, profile, task, obs, seed, frames,
+                                       games, async_mode, run_dir, backend)
     if backend not in BACKENDS:
         raise click.BadParameter(f"unknown backend {backend!r}; known backends: "
                                  f"{', '.join(sorted(BACKENDS))}", param_hint="--backend")
@@ -199,18 +228,16 @@ def learner(config_path, profile, task, obs, seed, frames, games, async_mode, ru
     from protocol.security import check
 
     watch_parent()
-    config = resolve_config(config_path, profile, task, obs, seed, frames, games, async_mode)
     security = build_security("bind", keys_file, allow_keys, insecure, "--allow-keys")
     try:
         check(endpoint, security, "bind")  # before the slow start-up
     except ValueError as exc:
         fail(f"learner: {exc}")
-    run_dir = run_dir or default_run_dir(config)
     click.echo(f"learner: run directory {run_dir}, listening on {endpoint}"
                f"{' (CURVE)' if security.keys else ''}", err=True)
     try:
         run_learner(config, run_dir, endpoint, device=device, backend=backend, threads=threads,
-                    progress=progress, security=security)
+                    progress=progress, security=security, resume=resume_dir is not None)
     except LearnerStopped as exc:
         fail(f"learner: {exc}")
     except KeyboardInterrupt:
@@ -242,6 +269,7 @@ def game(config_path, profile, task, obs, seed, frames, games, async_mode, conne
          progress) -> None:  # type: ignore[no-untyped-def]
     """Start the game process: play, stream transitions to the learner, act with its weights."""
     from experiment.run import run_game, watch_parent
+    from protocol.messages import ProtocolError
     from protocol.transport import PeerTimeout, RemoteError
 
     watch_parent()
@@ -250,12 +278,13 @@ def game(config_path, profile, task, obs, seed, frames, games, async_mode, conne
     try:
         summary = run_game(config, connect, index=index, progress=progress,
                            record_dir=record_dir, record_every=record_every, security=security)
-    except (PeerTimeout, RemoteError, RuntimeError, ValueError) as exc:
+    except (PeerTimeout, RemoteError, RuntimeError, ValueError, ProtocolError) as exc:
         fail(f"game: {exc}")
     except KeyboardInterrupt:
         fail("game: interrupted")
     click.echo(f"game: {summary['frames']:,} frames, {summary['episodes']:,} episodes in "
-               f"{summary['seconds']:.0f} s", err=True)
+               f"{summary['seconds']:.0f} s; reconnected {summary['reconnects']} time(s), "
+               f"{summary['resent']:,} transitions sent again", err=True)
 
 
 @cli.command()
@@ -484,6 +513,20 @@ def bench_games(frames: int, repeats: int) -> None:
     from benchmarks.many_games import main
 
     main(frames, repeats)
+
+
+@bench.command("soak")
+@click.option("--frames", type=click.IntRange(min=60_000), default=500_000, show_default=True)
+@click.option("--backend", default="torch-dqn", show_default=True)
+@click.option("--run-dir", type=click.Path(file_okay=False, path_type=Path),
+              default=Path("runs/soak"), show_default=True)
+@click.option("--interval", type=click.FloatRange(min=0.5), default=5.0, show_default=True,
+              help="[s] between memory samples.")
+def bench_soak(frames: int, backend: str, run_dir: Path, interval: float) -> None:
+    """Resident memory of a long quick-profile train run: start, replay full, end, slope."""
+    from benchmarks.soak import main
+
+    main(frames, backend, run_dir, interval)
 
 
 @bench.command("video")

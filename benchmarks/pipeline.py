@@ -51,13 +51,14 @@ def null_learner(endpoint: str, config_json: str) -> None:
                                            weight_period=config.acting.weight_period,
                                            weight_lag=config.acting.weight_lag, credit=big))
         elif isinstance(msg, Transitions):
-            channel.send(identity, Ack(next_seq=msg.seq + len(msg.actions), credit=big))
+            channel.send(identity, Ack(next_seq=msg.seq + len(msg.actions), credit=big,
+                                       durable_seq=msg.seq + len(msg.actions)))
         elif isinstance(msg, GetWeights):
             version = max(msg.version, 0)
             channel.send(identity, WeightsMsg(weights=Weights(version=version, arch_name=arch.name,
                                                               params=params)))
         elif isinstance(msg, Bye):
-            channel.send(identity, Ack(next_seq=msg.frames, credit=big))
+            channel.send(identity, Ack(next_seq=msg.frames, credit=big, durable_seq=msg.frames))
             return
 
 

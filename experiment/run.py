@@ -146,18 +146,34 @@ def _stop(procs: dict[str, subprocess.Popen], grace: float = 5.0) -> None:
             proc.wait()
 
 
+def _resume_hint(run_dir: Path, backend: str) -> str:
+    from learner.state import list_states
+
+    if not list_states(run_dir):
+        return ""
+    return (f". To go on from the learner's last state: launch.py train --resume {run_dir} "
+            f"--backend {backend}")
+
+
 def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str | None = None,
           backend: str = "torch-dqn", progress: bool = True, evaluate_after: bool = True,
-          record_every: int = 100) -> dict:
-    """Train through two child processes; returns the learner summary plus the evaluation."""
+          record_every: int = 100, resume: bool = False) -> dict:
+    """Train through two child processes; returns the learner summary plus the evaluation.
+
+    ``resume``: the learner goes on from the newest state in ``run_dir`` and the games start
+    as new processes that go on from the learner's count (``learner/server.py``, "Faults"):
+    nothing is lost or counted twice, but the rest of the run differs from an uninterrupted one.
+    """
     run_dir.mkdir(parents=True, exist_ok=True)
     config_path = run_dir / "config.json"
-    save_config(config, config_path)
+    if not resume:
+        save_config(config, config_path)
     endpoint = endpoint or free_endpoint()
+    where = ["--resume", str(run_dir)] if resume else ["--config", str(config_path), "--run-dir",
+                                                         str(run_dir)]
     procs = {
-        "learner": _child(["learner", "--config", str(config_path), "--run-dir", str(run_dir),
-                           "--endpoint", endpoint, "--device", device, "--backend", backend,
-                           "--progress" if progress else "--no-progress"]),
+        "learner": _child(["learner", *where, "--endpoint", endpoint, "--device", device,
+                           "--backend", backend, "--progress" if progress else "--no-progress"]),
     }
     for index in range(config.learner.games):
         # Game 0 records the replays: one writer per recordings file.
@@ -166,6 +182,7 @@ def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str 
         procs[f"game-{index}" if index else "game"] = _child(
             ["game", "--config", str(config_path), "--connect", endpoint, "--no-progress",
              "--index", str(index), *recording])
+    failure = ""
     try:
         # Until every child has exited (each has timeouts of its own, so this ends), stopping
         # the others as soon as one fails.
@@ -174,16 +191,18 @@ def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str 
             failed = {name: code for name, code in codes.items() if code not in (None, 0)}
             if failed:
                 name, code = next(iter(failed.items()))
-                raise RunFailed(f"the {name} process exited with code {code} (its messages are "
-                                f"above); the other processes were stopped. Run directory: "
-                                f"{run_dir}")
+                failure = (f"the {name} process exited with code {code} (its messages are "
+                           f"above); the other processes were stopped")
+                break
             if all(code == 0 for code in codes.values()):
                 break
             time.sleep(0.1)
     except KeyboardInterrupt:
-        raise RunFailed(f"interrupted; both processes were stopped. Run directory: {run_dir}") from None
+        failure = "interrupted; the processes were stopped"
     finally:
-        _stop(procs)
+        _stop(procs)  # a learner stopped by SIGTERM writes its state first
+    if failure:
+        raise RunFailed(f"{failure}. Run directory: {run_dir}{_resume_hint(run_dir, backend)}")
     summary = json.loads((run_dir / "learner_summary.json").read_text())
     if evaluate_after and config.eval_episodes:
         from experiment.evaluate import evaluate

@@ -17,11 +17,19 @@ Async mode
 Flow control: the game never sends a transition with seq >= the learner's last credit; it blocks
 (with a timeout) on the learner's Acks instead. Every wait has a timeout: a silent learner is a
 dead one, and the game exits with a message saying so.
+
+A learner that dies (PROTOCOL.md, "Reconnecting"): the game keeps every message the learner has
+not yet made durable (Ack.durable_seq). When the connection breaks, it opens a new one and says
+Hello again with what it has sent and what it still holds; it sends again, as the very same
+messages, everything from the restarted learner's resume_seq, asks again for the weights it was
+waiting for, and plays on. A game that is itself new (nothing sent) but finds the learner holding
+transitions of its id goes on from there with a new episode.
 """
 
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,13 +40,13 @@ from game.env import CollisionAvoidanceEnv, observation_shape
 from game.policy import epsilon_t_greedy
 from game.recording import EpisodeRecorder
 from protocol.messages import (
-    OUTCOME_CODE, Ack, Bye, EnvSpec, GetWeights, Hello, Message, Transitions, Weights, WeightsMsg,
-    Welcome, check_weights,
+    OUTCOME_CODE, Ack, Bye, EnvSpec, Error, GetWeights, Hello, Message, ProtocolError, Transitions,
+    Weights, WeightsMsg, Welcome, check_weights,
 )
 from protocol.checkpoint import CheckpointError, load_weights
 from protocol.models import ArchSpec, q_values
 from protocol.progress import ProgressLine, rate
-from protocol.transport import GameChannel
+from protocol.transport import GameChannel, PeerLost
 
 
 def env_spec(env_config: EnvConfig) -> EnvSpec:
@@ -101,6 +109,7 @@ class GameClient:
         layout_seed, action_seed = np.random.SeedSequence(seed).generate_state(2)
         self._layout_seed = int(layout_seed)
         self.rng = np.random.default_rng(int(action_seed))
+        self.endpoint, self.security = endpoint, security
         self.channel = GameChannel(endpoint, game_id, security=security)
         self.progress = ProgressLine(progress)
         self.frames = 0  # transitions acted (= the next transition's seq)
@@ -108,6 +117,12 @@ class GameClient:
         self.credit = 0
         self.blocked_seconds = 0.0  # [s] waiting for credit
         self._acked = 0  # every seq below it is processed by the learner
+        self._durable = 0  # every seq below it is in a durable learner state
+        self._held: deque[Transitions] = deque()  # sent, not yet durable: sent again if need be
+        self._requested: set[int] = set()  # weight versions asked for and not yet received
+        self._bye: Bye | None = None
+        self.reconnects = 0
+        self.resent = 0  # [frames] transitions sent again after reconnecting
         self.episodes = 0
         self.goals: list[bool] = []
         self.received: dict[int, Weights] = {}
@@ -132,7 +147,7 @@ class GameClient:
         """Play, stream and refresh until ``total_frames``; returns a summary."""
         started = time.monotonic()
         try:
-            self._handshake()
+            self._handshake(self.handshake_timeout)
             obs, _ = self.env.reset(seed=self._layout_seed)
             start_frame: np.ndarray | None = self._frame(obs)  # the next transition starts here
             self._start_recording()
@@ -170,8 +185,10 @@ class GameClient:
                     self._flush()
                 self._show_progress(total_frames, started)
             self._flush()
-            self.channel.send(Bye(game_id=self.game_id, frames=self.frames, episodes=self.episodes))
-            self._wait(lambda: self._acked >= self.frames, "the final ack")
+            self._bye = Bye(game_id=self.game_id, frames=self.frames, episodes=self.episodes)
+            self._send(self._bye)
+            # Durable, not just processed: only then may the game forget its transitions.
+            self._wait(lambda: self._durable >= self.frames, "the final ack")
             self._show_progress(total_frames, started, force=True)
         finally:
             self.progress.close()
@@ -180,6 +197,7 @@ class GameClient:
                 self.recorder.close()
         elapsed = time.monotonic() - started
         return {"frames": self.frames, "episodes": self.episodes, "seconds": elapsed,
+                "reconnects": self.reconnects, "resent": self.resent,
                 "success_rate_last_100": float(np.mean(self.goals[-100:])) if self.goals else 0.0}
 
     def _start_recording(self) -> None:
@@ -207,21 +225,81 @@ class GameClient:
         box.outcome.append(outcome)
 
     # ------------------------------------------------------------------------------- protocol
-    def _handshake(self) -> None:
+    def _handshake(self, timeout: float) -> int:
+        """Hello, Welcome; returns the seq the stream goes on from (Welcome.resume_seq)."""
+        held_from = self._held[0].seq if self._held else self.sent
         self.channel.send(Hello(game_id=self.game_id, seed=self.seed, config_hash=self.config_hash,
-                                mode=self.acting.mode, env=self.spec))
-        welcome = self.channel.recv(self.handshake_timeout, "the learner's welcome")
-        if not isinstance(welcome, Welcome):
-            raise RuntimeError(f"expected a welcome from the learner, got {welcome.kind}")
+                                mode=self.acting.mode, env=self.spec, next_seq=self.sent,
+                                held_from=held_from))
+        deadline = time.monotonic() + timeout
+        while True:
+            welcome = self._recv(max(deadline - time.monotonic(), 0.0), "the learner's welcome")
+            if isinstance(welcome, Welcome):
+                break
+            if not isinstance(welcome, (Ack, WeightsMsg)):
+                raise RuntimeError(f"expected a welcome from the learner, got {welcome.kind}")
+            # Easy to miss: a game that takes over its routing id from a dead process can get
+            # the replies to that process's last messages before its own Welcome: not ours.
         if (welcome.weight_period, welcome.weight_lag) != (self.acting.weight_period,
                                                            self.acting.weight_lag):
             raise RuntimeError(
                 f"the learner refreshes weights every {welcome.weight_period} frames with lag "
                 f"{welcome.weight_lag}; this game is configured for {self.acting.weight_period} "
                 f"and {self.acting.weight_lag}")
+        start = welcome.resume_seq
+        if self.arch is not None and welcome.arch != self.arch:
+            raise RuntimeError(f"the learner came back with another network ({welcome.arch})")
+        if tuple(welcome.arch.in_shape) != self.spec.obs_shape or \
+                welcome.arch.n_actions != self.spec.n_actions:
+            problem = (f"the learner's network {welcome.arch} does not fit this game's "
+                       f"observations {self.spec.obs_shape} and {self.spec.n_actions} actions")
+            self.channel.send(Error(code="mismatch", message=problem, in_reply_to="welcome"))
+            raise RuntimeError(problem)
         self.arch = welcome.arch
-        self.credit = welcome.credit
-        self._use(welcome.weights)
+        self.credit, self._acked = welcome.credit, start
+        if self.sent == 0:  # a new game: from 0, or where the learner holds this game up to
+            self.frames = self.sent = self._durable = start
+            self._use(welcome.weights)
+            if start and self.acting.mode == "deterministic":
+                # Going on at `start`, it will wait for the versions that a game playing from 0
+                # would have asked for in the last lag frames: ask for them now.
+                K = self.acting.weight_period
+                for version in range(-(-(start - self.acting.weight_lag) // K) * K, start, K):
+                    if version > 0:
+                        self._requested.add(version)
+                        self.channel.send(GetWeights(version=version))
+            return start
+        if not held_from <= start <= self.sent or (
+                start < self.sent and not any(m.seq == start for m in self._held)):
+            raise RuntimeError(f"the learner goes on from transition {start}, but this game can "
+                               f"send only [{held_from}, {self.sent}) again")
+        self.resent += self.sent - start
+        self.sent = start  # _send_held sends the rest again, the very same messages
+        self._send_held()
+        for version in sorted(self._requested):
+            self.channel.send(GetWeights(version=version))
+        if self._bye is not None:
+            self.channel.send(self._bye)
+        return start
+
+    def _reconnect(self, lost: PeerLost) -> None:
+        """The learner is gone: wait for it to come back (a restart with --resume)."""
+        self.progress.close()
+        self.reconnects += 1
+        print(f"game {self.game_id}: {lost}; waiting up to {self.reply_timeout:g} s for the learner "
+              f"to come back (launch.py learner --resume RUN_DIR), holding transitions "
+              f"{self._held[0].seq if self._held else self.sent:,}..{self.sent:,}", flush=True)
+        deadline = time.monotonic() + self.reply_timeout
+        while True:
+            self.channel.close()
+            self.channel = GameChannel(self.endpoint, self.game_id, security=self.security)
+            try:
+                start = self._handshake(max(deadline - time.monotonic(), 0.0))
+                break
+            except PeerLost:  # lost again in the middle of the handshake: try once more
+                continue
+        print(f"game {self.game_id}: the learner is back; going on from transition {start:,}",
+              flush=True)
 
     def _use(self, weights: Weights) -> None:
         assert self.arch is not None
@@ -237,46 +315,88 @@ class GameClient:
             if self.received:
                 self._use(self.received.pop(max(self.received)))
                 self.received.clear()
-            self.channel.send(GetWeights(version=-1))
+            self._send(GetWeights(version=-1))
             return
-        self.channel.send(GetWeights(version=t))  # acts from frame t + lag
+        self._requested.add(t)
+        self._send(GetWeights(version=t))  # acts from frame t + lag
         if t - lag > 0:
             self._wait(lambda: t - lag in self.received, f"weights version {t - lag}")
             self._use(self.received.pop(t - lag))
 
     def _flush(self) -> None:
-        n = len(self._outbox)
-        if not n:
+        if not len(self._outbox):
             return
-        if self.sent + n > self.credit:
-            waited = time.monotonic()
-            self._wait(lambda: self.sent + n <= self.credit, f"credit for frames {self.sent}..")
-            self.blocked_seconds += time.monotonic() - waited
-        self.channel.send(self._outbox.message(self.game_id, self.sent, self.spec.frame_shape,
+        self._held.append(self._outbox.message(self.game_id, self.frames - len(self._outbox),
+                                               self.spec.frame_shape,
                                                np.dtype(self.spec.obs_dtype),
                                                self.blocked_seconds))
-        self.sent += n
         self._outbox = _Outbox()
+        self._send_held()
+
+    def _send_held(self) -> None:
+        """Send the held messages from seq ``sent`` on, each once its credit has come."""
+        while self._held and self.sent < self._held[-1].seq + len(self._held[-1].actions):
+            msg = next(m for m in self._held if m.seq == self.sent)
+            n, at = len(msg.actions), self.sent
+            if at + n > self.credit:
+                waited = time.monotonic()
+                # Re-checked after the wait: a reconnection inside it may have sent msg already.
+                self._wait(lambda: self.sent != at or at + n <= self.credit,
+                           f"credit for frames {at}..")
+                self.blocked_seconds += time.monotonic() - waited
+                continue
+            self.sent += n
+            self._send(msg)
+
+    def _send(self, msg: Message) -> None:
+        try:
+            self.channel.send(msg)
+        except PeerLost as lost:
+            self._reconnect(lost)
 
     def _handle(self, msg: Message) -> None:
         if isinstance(msg, Ack):
+            if msg.next_seq > self.sent:
+                raise RuntimeError(f"the learner acknowledged transitions up to {msg.next_seq}, "
+                                   f"but this game has sent only {self.sent}")
             self.credit = max(self.credit, msg.credit)
             self._acked = max(self._acked, msg.next_seq)
+            self._durable = max(self._durable, msg.durable_seq)
+            while self._held and self._held[0].seq + len(self._held[0].actions) <= self._durable:
+                self._held.popleft()
         elif isinstance(msg, WeightsMsg):
-            self.received[msg.weights.version] = msg.weights
+            version = msg.weights.version
+            if self.acting.mode == "async" or version in self._requested:  # else: not asked for
+                self.received[version] = msg.weights
+                self._requested.discard(version)
         else:
             raise RuntimeError(f"unexpected {msg.kind} message from the learner")
 
+    def _recv(self, timeout: float, what: str) -> Message:
+        try:
+            return self.channel.recv(timeout, what)
+        except ProtocolError as exc:  # answered, then the game stops: its learner is broken
+            self.channel.send(Error.about(exc))
+            raise RuntimeError(f"the learner sent a bad message while the game waited for "
+                               f"{what}: {exc}") from None
+
     def _drain(self) -> None:
-        while self.channel.poll(0):
-            self._handle(self.channel.recv(0, "a message"))
+        try:
+            while self.channel.poll(0):
+                self._handle(self._recv(0, "a message"))
+        except PeerLost as lost:
+            self._reconnect(lost)
 
     def _wait(self, ready, what: str) -> None:  # type: ignore[no-untyped-def]
         self._drain()
         deadline = time.monotonic() + self.reply_timeout
         while not ready():
             left = deadline - time.monotonic()
-            self._handle(self.channel.recv(max(left, 0.0), what))
+            try:
+                self._handle(self._recv(max(left, 0.0), what))
+            except PeerLost as lost:
+                self._reconnect(lost)
+                deadline = time.monotonic() + self.reply_timeout
 
     def _show_progress(self, total: int, started: float, force: bool = False) -> None:
         success = f"{np.mean(self.goals[-100:]):.0%}" if self.goals else "-"

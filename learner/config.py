@@ -64,6 +64,11 @@ class LearnerConfig:
     updates_per_train: int = 1  # [updates] per round
     credit_window: int = 2_000  # [frames] how far past the learner the game may run
     checkpoint_period: int = 0  # [frames] a weights checkpoint every this many (0: final only)
+    # [frames] a full resumable state (weights, optimiser, replay, generators, counters) at the
+    # end of the message that reaches each multiple (0: only when a game finishes). With one
+    # update every train_period frames, that is every state_period / train_period updates.
+    state_period: int = 5_000
+    states_kept: int = 2  # newest state files kept (>= 2: the one before a damaged one survives)
     idle_timeout: float = 120.0  # [s] a connected game silent this long is treated as dead
     join_timeout: float = 120.0  # [s] waiting for the first game
     max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES  # [bytes] larger messages are rejected
@@ -74,7 +79,10 @@ class LearnerConfig:
             value = getattr(self, name)
             if type(value) is not int or value < 1:
                 raise ValueError(f"LearnerConfig.{name} must be an int >= 1, got {value!r}")
-        for name in ("learning_starts", "checkpoint_period"):
+        if type(self.states_kept) is not int or self.states_kept < 2:
+            raise ValueError(f"LearnerConfig.states_kept must be an int >= 2, got "
+                             f"{self.states_kept!r}")
+        for name in ("learning_starts", "checkpoint_period", "state_period"):
             value = getattr(self, name)
             if type(value) is not int or value < 0:
                 raise ValueError(f"LearnerConfig.{name} must be an int >= 0, got {value!r}")

@@ -72,6 +72,29 @@ class EpisodeLog:
             self.recent_returns.append(episode.ret)
             self.start(game)
 
+    def state(self) -> dict[str, object]:
+        """What a resumed learner needs to go on counting (JSON-ready)."""
+        return {"episodes": self.episodes, "recent_goals": list(self.recent_goals),
+                "recent_returns": list(self.recent_returns),
+                "open": {game: [e.ret, e.length, e.branches.tolist()]
+                         for game, e in self._open.items()}}
+
+    def load_state(self, state: dict) -> None:  # type: ignore[type-arg]
+        self.episodes = int(state["episodes"])
+        self.recent_goals.clear()
+        self.recent_goals.extend(bool(g) for g in state["recent_goals"])
+        self.recent_returns.clear()
+        self.recent_returns.extend(float(r) for r in state["recent_returns"])
+        self._open = {}
+        for game, (ret, length, branches) in state["open"].items():
+            episode = self._open[game] = _Open()
+            episode.ret, episode.length = float(ret), int(length)
+            episode.branches[:] = branches
+
+    def flush(self) -> None:
+        if self._file:
+            self._file.flush()
+
     @property
     def success_rate(self) -> float:
         """Share of goals over the last ``window`` episodes (nan before the first)."""

@@ -24,18 +24,38 @@ they flush at the same frame counts). What deterministic mode cannot keep: a gam
 mid-run (the others go on in rounds without it, and the result then depends on when it died).
 Async mode processes messages as they arrive.
 
-A bad message gets an Error reply and is otherwise ignored; the learner keeps running. A game that
-dies mid-episode leaves its open episode unfinished: it is never sampled past its last stored
-transition and never counted as an episode.
+A bad message gets an Error reply and is otherwise ignored; the learner keeps running.
+
+Faults (PROTOCOL.md, "Reconnecting"):
+
+* Durable state. Every ``state_period`` frames (at the end of the message, or round, that reaches a
+  multiple) and whenever a game has finished, the learner writes its whole state atomically
+  (``learner/state.py``): weights, optimiser, replay, the sampling generator, every counter and
+  each game's stream position. Acks carry ``durable_seq``: the game may forget what lies below it
+  and keeps the rest to send again. SIGTERM or SIGINT stops the learner at the next message
+  boundary, with a state written. ``resume=True`` starts from the newest state of ``run_dir``.
+* A game reconnecting (its Hello says it has sent [0, next_seq) and holds [held_from, next_seq))
+  goes on from the learner's count for it, resume_seq in the Welcome: the game sends again what
+  the learner lacks, so nothing is lost or counted twice, and in deterministic mode the run is the
+  same as an uninterrupted one.
+* A game that comes back as a new process (next_seq 0) for a game id the learner already holds
+  goes on from resume_seq with a new episode. Its unfinished episode ends where its last stored
+  transition ends: it is never sampled past it and never counted as an episode (no line in
+  episodes.jsonl). A run with such a rejoin is not reproducible.
+* A new Hello for a game id that is still connected replaces the old connection (the old process
+  is taken to be dead); a game silent for ``idle_timeout`` is dropped and may come back the same
+  way, while the others go on.
 """
 
 from __future__ import annotations
 
 import json
+import signal
+import threading
 import time
 import uuid
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -45,12 +65,13 @@ from learner.backends import Backend
 from learner.config import LearnerConfig
 from learner.metrics import EpisodeLog
 from learner.replay import FrameReplay, ShardedReplay
-from protocol.checkpoint import save_weights
+from learner.state import latest_state, rng_state, save_state, set_rng_state, split
+from protocol.checkpoint import CheckpointError, save_weights
 from protocol.messages import (
     Ack, Bye, EnvSpec, Error, GetWeights, Hello, Message, ProtocolError, Transitions, Weights,
     WeightsMsg, Welcome,
 )
-from protocol.models import ArchSpec
+from protocol.models import ArchSpec, param_shapes
 from protocol.progress import ProgressLine
 from protocol.transport import LearnerChannel
 
@@ -60,12 +81,24 @@ class LearnerStopped(RuntimeError):
 
 
 @dataclass
+class _Stream:
+    """One game's transitions as processed: outlives its connections and a learner restart."""
+
+    next_seq: int = 0  # [frames] transitions processed
+    episode_open: bool = False  # the last one processed did not end its episode
+    durable_seq: int = 0  # [frames] transitions in the last state file
+    status: str = "active"  # "active" (connected or expected), "dropped" or "finished"
+    since: float = field(default_factory=time.monotonic, compare=False)  # of the status
+
+
+@dataclass
 class _Session:
     identity: bytes
     game_id: str
     replay: FrameReplay
-    next_seq: int = 0  # transitions processed
-    received_seq: int = 0  # transitions received and checked (>= next_seq while queued)
+    stream: _Stream
+    received_seq: int = 0  # transitions received and checked (>= stream.next_seq while queued)
+    credit: int = 0  # [frames] the game may send seqs below it (the last credit granted)
     episode_open: bool = False  # the last transition received did not end its episode
     queue: deque[Transitions] = field(default_factory=deque)  # received, not yet processed
     bye: bool = False  # said Bye; ends once its queue is processed
@@ -78,11 +111,13 @@ class LearnerServer:
     def __init__(self, config: LearnerConfig, spec: EnvSpec, arch: ArchSpec, backend: Backend, *,
                  seed: int, config_hash: str, run_dir: Path, endpoint: str, weight_period: int,
                  weight_lag: int, mode: str = "deterministic", total_frames: int | None = None,
-                 progress: bool = True, security=None) -> None:
+                 progress: bool = True, backend_name: str = "", resume: bool = False,
+                 security=None) -> None:
         self.config, self.spec, self.arch, self.backend = config, spec, arch, backend
         self.config_hash, self.run_dir, self.mode = config_hash, run_dir, mode
         self.weight_period, self.weight_lag = weight_period, weight_lag
         self.total_frames = total_frames
+        self.backend_name = backend_name
         self.run_id = f"{run_dir.name}-{uuid.uuid4().hex[:8]}"
         self.replay = ShardedReplay(config.replay_capacity, config.games, spec.frame_shape,
                                     np.dtype(spec.obs_dtype), spec.stack)
@@ -91,10 +126,13 @@ class LearnerServer:
         self.channel = LearnerChannel(endpoint, config.max_message_bytes, security=security)
         self.endpoint = self.channel.endpoint
         run_dir.mkdir(parents=True, exist_ok=True)
+        restored = latest_state(run_dir) if resume else None
+        if restored:  # before the logs are opened: they are cut back to the state's point
+            self._check_resumable(*restored)
         self.episodes = EpisodeLog(run_dir / "episodes.jsonl")
         self.frames = 0  # transitions processed, all games together
         self.sessions: dict[bytes, _Session] = {}
-        self.ended = 0  # sessions that said Bye or went silent
+        self.streams: dict[str, _Stream] = {}  # game id -> its stream, in order of arrival
         self.snapshots: dict[int, Weights] = {0: self._weights(0)}
         self.pending: list[tuple[bytes, int]] = []
         self.done = False
@@ -104,25 +142,33 @@ class LearnerServer:
         # A line of counters about once a second: rates over any window can be read off later.
         self._metrics = (run_dir / "learner_metrics.jsonl").open("a", encoding="utf-8")
         self._metrics_at = 0.0
+        self._state_frames = 0  # frames at the last state written
+        self._stop_signal: int | None = None
+        self.state_path: Path | None = None
+        if restored:
+            self._restore(*restored)
 
     # ------------------------------------------------------------------------------- loop
     def serve(self) -> None:
-        """Run until every game has ended; LearnerStopped on a dead or incompatible run."""
+        """Run until every game has ended; LearnerStopped on a dead or incompatible run, or on
+        SIGTERM/SIGINT (after writing a state to resume from)."""
         last_message = time.monotonic()
+        restore_signals = self._catch_signals()
         try:
-            while not self.done:
+            while not self.done and self._stop_signal is None:
                 if not self.channel.poll(0.2):
                     self._drop_silent()
                     if not self.sessions and time.monotonic() - last_message > \
                             self.config.join_timeout:
-                        if not self.ended:
+                        if not self.streams:
                             raise LearnerStopped(
                                 f"no game connected for {self.config.join_timeout:g} s on "
                                 f"{self.endpoint}; stopping")
-                        # Some games came and went; the others never came: finish with theirs.
-                        print(f"learner: {self.ended} of {self.config.games} games came; no "
-                              f"other joined within {self.config.join_timeout:g} s; finishing",
-                              flush=True)
+                        # Some games came and went; the others never came (back): finish.
+                        finished = sum(s.status == "finished" for s in self.streams.values())
+                        print(f"learner: {finished} of {self.config.games} games finished; no "
+                              f"other (re)joined within {self.config.join_timeout:g} s; "
+                              "finishing", flush=True)
                         self.done = True
                         continue
                     self._show_progress()
@@ -135,30 +181,55 @@ class LearnerServer:
                     self._dispatch(identity, msg)
                 except ProtocolError as exc:
                     self._reply_error(identity, exc)
-                    if isinstance(msg, Hello) and not self.sessions and not self.ended:
+                    if isinstance(msg, Hello) and not self.streams:
                         # A refused first handshake is a configuration error: it ends the run
                         # on both sides with the same message, not a wait for a game that fits.
                         raise LearnerStopped(f"handshake refused: {exc.message}") from None
                 self._show_progress()
+            if self._stop_signal is not None:
+                path = self._save_state()
+                raise LearnerStopped(
+                    f"stopped by signal {signal.Signals(self._stop_signal).name} after "
+                    f"{self.frames:,} frames; state written to {path}; go on with "
+                    f"launch.py learner --resume {self.run_dir}")
             self._finish()
         finally:
+            restore_signals()
             self.progress.close()
             self.episodes.close()
             self._metrics.close()
             self.channel.close()
 
+    def _catch_signals(self):  # type: ignore[no-untyped-def]
+        """SIGTERM and SIGINT stop the loop between messages (main thread only); returns the
+        function that puts the previous handlers back."""
+        if threading.current_thread() is not threading.main_thread():
+            return lambda: None
+
+        def stop(signum, frame):  # type: ignore[no-untyped-def]
+            self._stop_signal = signum
+
+        old = {sig: signal.signal(sig, stop) for sig in (signal.SIGTERM, signal.SIGINT)}
+        return lambda: [signal.signal(sig, handler) for sig, handler in old.items()]
+
     def _dispatch(self, identity: bytes, msg: Message) -> None:
+        if isinstance(msg, Error):  # never answered (PROTOCOL.md): logged, and that is all
+            self._say(f"a peer sent an error: {msg.code}: {msg.message}")
+            return
         if isinstance(msg, Hello):
+            self._check_sender(identity, msg.game_id, msg)
             self._hello(identity, msg)
             return
         session = self.sessions.get(identity)
         if session is None:
             raise ProtocolError("out_of_order", f"{msg.kind} before a successful hello", msg.kind)
+        if isinstance(msg, (Transitions, Bye)):
+            self._check_sender(identity, msg.game_id, msg)
         session.last_seen = time.monotonic()
         if isinstance(msg, Transitions):
             self._receive(session, msg)
         elif isinstance(msg, GetWeights):
-            self._get_weights(identity, msg.version)
+            self._get_weights(session, msg.version)
         elif isinstance(msg, Bye):
             if msg.frames != session.received_seq:
                 raise ProtocolError("mismatch", f"Bye.frames: the learner received "
@@ -169,15 +240,16 @@ class LearnerServer:
             raise ProtocolError("unknown_kind", f"a learner does not accept {msg.kind!r}", msg.kind)
         self._process()
 
+    @staticmethod
+    def _check_sender(identity: bytes, game_id: str, msg: Message) -> None:
+        """A game speaks only for itself: game_id must be its socket's routing id."""
+        if game_id.encode() != identity:
+            raise ProtocolError("mismatch", f"{type(msg).__name__}.game_id {game_id!r} is not "
+                                f"the sender's routing id {identity[:64]!r}", msg.kind)
+
     # ------------------------------------------------------------------------------- handshake
     def _hello(self, identity: bytes, hello: Hello) -> None:
-        if identity in self.sessions or any(s.game_id == hello.game_id
-                                            for s in self.sessions.values()):
-            raise ProtocolError("out_of_order", f"game {hello.game_id} is already connected",
-                                hello.kind)
-        if len(self.sessions) + self.ended >= self.config.games:
-            raise ProtocolError("out_of_order", f"this learner serves {self.config.games} "
-                                f"game(s) and has no place left for {hello.game_id}", hello.kind)
+        game = hello.game_id
         if hello.env != self.spec:
             raise ProtocolError("mismatch", f"environment differs: the game runs {hello.env}, "
                                 f"the learner expects {self.spec}", hello.kind)
@@ -188,16 +260,41 @@ class LearnerServer:
             raise ProtocolError("mismatch", f"config hash differs: game {hello.config_hash}, "
                                 f"learner {self.config_hash}; start both from the same config",
                                 hello.kind)
-        try:
-            shard = self.replay.shard(hello.game_id)
-        except ValueError as exc:
-            raise ProtocolError("out_of_order", str(exc), hello.kind) from None
-        self.sessions[identity] = _Session(identity, hello.game_id, shard)
-        self.accounting.game(hello.game_id)
+        stream = self.streams.get(game)
+        if stream is None and len(self.streams) >= self.config.games:
+            raise ProtocolError("out_of_order", f"this learner serves {self.config.games} "
+                                f"game(s) and has no place left for {game}", hello.kind)
+        if stream is not None and stream.status == "finished":
+            raise ProtocolError("out_of_order", f"game {game} has already finished this run",
+                                hello.kind)
+        held = stream.next_seq if stream else 0  # what the learner holds of this game
+        rejoin = False
+        if not hello.held_from <= held <= hello.next_seq:
+            if hello.next_seq:
+                raise ProtocolError("mismatch", f"the learner holds transitions [0, {held}) of "
+                                    f"{game}, but the game can send only [{hello.held_from}, "
+                                    f"{hello.next_seq}) again, so transitions would be lost or "
+                                    "counted twice", hello.kind)
+            rejoin = True  # a new process for a game that was here: a new episode from `held`
+        for old in [s for s in self.sessions.values() if s.game_id == game]:
+            self._say(f"game {game} connected again: its previous connection is dropped")
+            self._end(old.identity, finished=False)
+        shard = self.replay.shard(game)
+        stream = self.streams.setdefault(game, _Stream())
+        if rejoin:
+            self._say(f"game {game} came back as a new process: it goes on from transition "
+                      f"{held:,}" + (" and its unfinished episode is dropped"
+                                     if stream.episode_open else ""))
+        stream.status, stream.since = "active", time.monotonic()
+        self.sessions[identity] = _Session(identity, game, shard, stream, received_seq=held,
+                                           episode_open=stream.episode_open and not rejoin,
+                                           credit=held + self.config.credit_window)
+        self.accounting.game(game).frames = held
+        weights = self.snapshots.get(0) if held == 0 else None
         self.channel.send(identity, Welcome(
-            run_id=self.run_id, arch=self.arch, weights=self.snapshots[0],
+            run_id=self.run_id, arch=self.arch, weights=weights or self._weights(self.frames),
             weight_period=self.weight_period, weight_lag=self.weight_lag,
-            credit=self.config.credit_window))
+            credit=held + self.config.credit_window, resume_seq=held))
 
     # ------------------------------------------------------------------------------- ingest
     def _receive(self, session: _Session, batch: Transitions) -> None:
@@ -207,6 +304,9 @@ class LearnerServer:
             raise ProtocolError("bad_field", f"Transitions.episode_start: transition {batch.seq} "
                                 f"must {want}", batch.kind)
         end = batch.seq + len(batch.actions)
+        if end > session.credit:
+            raise ProtocolError("out_of_order", f"Transitions: {batch.seq}..{end - 1} run past "
+                                f"the credit {session.credit} granted", batch.kind)
         if self._lockstep and (batch.seq // self.weight_period !=
                                (end - 1) // self.weight_period):
             raise ProtocolError("bad_field", f"Transitions: in deterministic mode with several "
@@ -222,30 +322,44 @@ class LearnerServer:
     def _lockstep(self) -> bool:
         return self.mode == "deterministic" and self.config.games > 1
 
+    def _round_ready(self) -> bool:
+        """Lockstep: every game the run expects has joined, and each active one has a message."""
+        if len(self.streams) < self.config.games or not self.sessions:
+            return False
+        queued = {s.game_id for s in self.sessions.values() if s.queue}
+        return all(game in queued for game, stream in self.streams.items()
+                   if stream.status == "active")
+
     def _process(self) -> None:
         """Ingest what may be ingested now, in the mode's order; Ack, serve, end sessions."""
         if not self._lockstep:
             for session in list(self.sessions.values()):
                 while session.queue:
                     self._ingest(session, session.queue.popleft())
+                    self._save_state_if_due()
         else:
             # Rounds: one message per game in game-id order, once every game has one waiting
             # and all the games the run expects have joined.
-            while (len(self.sessions) + self.ended == self.config.games and self.sessions
-                   and all(s.queue for s in self.sessions.values())):
+            while self._round_ready():
                 for session in sorted(self.sessions.values(), key=lambda s: s.game_id):
                     self._ingest(session, session.queue.popleft())
                 self._snapshot_if_due()
+                self._save_state_if_due()
         for identity, session in list(self.sessions.items()):
             if identity not in self.sessions:  # ended meanwhile, by a nested _process
                 continue
             if session.bye and not session.queue:
-                self.channel.send(identity, Ack(next_seq=session.next_seq,
-                                                credit=session.next_seq))
-                self._end(identity)
+                session.stream.status = "finished"
+                self._save_state()  # a clean stop for this game: all it sent is durable
+                self.channel.send(identity, self._ack(session.stream, credit=0))
+                self._end(identity, finished=True)
+
+    def _ack(self, stream: _Stream, credit: int) -> Ack:
+        return Ack(next_seq=stream.next_seq, credit=stream.next_seq + credit,
+                   durable_seq=stream.durable_seq)
 
     def _ingest(self, session: _Session, batch: Transitions) -> None:
-        cfg, game = self.config, session.game_id
+        cfg, game, stream = self.config, session.game_id, session.stream
         first = iter(batch.first_frames)
         for i in range(len(batch.actions)):
             if batch.episode_start[i]:
@@ -255,7 +369,7 @@ class LearnerServer:
                                     bool(batch.terminated[i]), bool(batch.truncated[i]),
                                     batch.frames[i])
             self.frames += 1
-            session.next_seq += 1
+            stream.next_seq += 1
             self.episodes.step(float(batch.rewards[i]), int(batch.branch[i]),
                                float(batch.epsilon[i]), int(batch.outcome[i]), self.frames, game)
             if self.frames >= cfg.learning_starts and self.frames % cfg.train_period == 0:
@@ -265,14 +379,15 @@ class LearnerServer:
                 self._snapshot_if_due()
             if cfg.checkpoint_period and self.frames % cfg.checkpoint_period == 0:
                 self._save(f"frames_{self.frames:09d}")
-        self.channel.send(session.identity, Ack(next_seq=session.next_seq,
-                                                credit=session.next_seq + cfg.credit_window))
+        stream.episode_open = not bool(batch.terminated[-1] or batch.truncated[-1])
+        session.credit = stream.next_seq + cfg.credit_window
+        self.channel.send(session.identity, self._ack(stream, cfg.credit_window))
 
     def _version(self) -> int:
         """Frames per game that every game has reached (= all frames with one game)."""
         if self.mode == "async" or len(self.sessions) <= 1:
             return self.frames
-        return min(s.next_seq for s in self.sessions.values())
+        return min(s.stream.next_seq for s in self.sessions.values())
 
     def _snapshot_if_due(self) -> None:
         version = self._version()
@@ -288,33 +403,47 @@ class LearnerServer:
     def _weights(self, version: int) -> Weights:
         return Weights(version=version, arch_name=self.arch.name, params=self.backend.params())
 
-    def _end(self, identity: bytes) -> None:
-        del self.sessions[identity]
-        self.ended += 1
+    def _end(self, identity: bytes, finished: bool) -> None:
+        """Close a session: the game finished, or it is gone (dropped; it may come back)."""
+        session = self.sessions.pop(identity)
+        if not finished and session.stream.status == "active":
+            session.stream.status, session.stream.since = "dropped", time.monotonic()
         self.pending = [(i, v) for i, v in self.pending if i != identity]
-        if self.ended >= self.config.games and not self.sessions:
+        if len(self.streams) >= self.config.games and all(
+                s.status == "finished" for s in self.streams.values()):
             self.done = True
         elif self._lockstep:
             self._process()  # the others may now have full rounds
 
     def _drop_silent(self) -> None:
-        now = time.monotonic()
+        now, limit = time.monotonic(), self.config.idle_timeout
         for identity, session in list(self.sessions.items()):
-            if identity in self.sessions and now - session.last_seen > self.config.idle_timeout:
-                self.progress.close()
-                print(f"learner: game {session.game_id} silent for {now - session.last_seen:.0f} s"
-                      f" (limit {self.config.idle_timeout:g} s): treated as dead; its unfinished "
-                      "episode is dropped and the other games go on", flush=True)
-                self._end(identity)
+            if identity in self.sessions and now - session.last_seen > limit:
+                self._say(f"game {session.game_id} silent for {now - session.last_seen:.0f} s "
+                          f"(limit {limit:g} s): treated as dead; the other games go on, and it "
+                          f"may come back to go on from transition {session.stream.next_seq:,}")
+                self._end(identity, finished=False)
+        connected = {s.game_id for s in self.sessions.values()}
+        for game, stream in self.streams.items():  # expected back after a resume, not come
+            if stream.status == "active" and game not in connected and now - stream.since > limit:
+                stream.status, stream.since = "dropped", now
+                self._say(f"game {game} has not come back within {limit:g} s; the others go on")
+                if self._lockstep:
+                    self._process()
 
     # ------------------------------------------------------------------------------- weights
-    def _get_weights(self, identity: bytes, version: int) -> None:
+    def _get_weights(self, session: _Session, version: int) -> None:
+        identity = session.identity
         if version == -1:
             self._send_weights(identity, self._weights(self.frames))
             return
         if version % self.weight_period:
             raise ProtocolError("bad_field", f"GetWeights.version: expected a multiple of "
                                 f"weight_period {self.weight_period} or -1, got {version}",
+                                "get_weights")
+        if version > session.received_seq:  # it could never be served: refused, not kept
+            raise ProtocolError("out_of_order", f"GetWeights.version {version} is past the "
+                                f"{session.received_seq} transitions this game has sent",
                                 "get_weights")
         if version <= self._version() and version not in self.snapshots:
             raise ProtocolError("bad_field", f"GetWeights.version {version} is too old; the "
@@ -338,10 +467,13 @@ class LearnerServer:
         self.channel.send(identity, WeightsMsg(weights=weights))
 
     # ------------------------------------------------------------------------------- output
+    def _say(self, text: str) -> None:
+        self.progress.close()
+        print(f"learner: {text}", flush=True)
+
     def _reply_error(self, identity: bytes, exc: ProtocolError) -> None:
         self.errors_sent += 1
-        self.progress.close()
-        print(f"learner: rejected a message: {exc.code}: {exc.message}", flush=True)
+        self._say(f"rejected a message: {exc.code}: {exc.message}")
         self.channel.send(identity, Error.about(exc))
 
     def _show_progress(self, force: bool = False) -> None:
@@ -363,8 +495,91 @@ class LearnerServer:
                              "task": self.spec.task, "obs_mode": self.spec.obs_mode,
                              "run_id": self.run_id})
 
+    # ------------------------------------------------------------------------------- state
+    def _save_state_if_due(self) -> None:
+        period = self.config.state_period
+        if period and self.frames // period > self._state_frames // period:
+            self._save_state()
+
+    def _save_state(self) -> Path:
+        """Write the whole learner state (``learner/state.py``); what it holds becomes durable."""
+        backend = self.backend.state_dict()
+        arrays = {f"backend/{k}": v for k, v in backend.items() if isinstance(v, np.ndarray)}
+        replay = {}
+        for game, shard in self.replay.shards.items():
+            shard_state = shard.state_dict()
+            arrays.update({f"replay/{game}/{k}": v for k, v in shard_state.items()
+                           if isinstance(v, np.ndarray)})
+            replay[game] = {k: int(v) for k, v in shard_state.items()
+                            if not isinstance(v, np.ndarray)}
+        for version, weights in self.snapshots.items():
+            arrays.update({f"snapshot/{version}/{n}": a for n, a in weights.params.items()})
+        self.episodes.flush()
+        self._metrics.flush()
+        state = {
+            "run_id": self.run_id, "config_hash": self.config_hash, "backend": self.backend_name,
+            "frames": self.frames, "errors_sent": self.errors_sent,
+            "backend_ints": {k: int(v) for k, v in backend.items()
+                             if not isinstance(v, np.ndarray)},
+            "replay": replay, "snapshots": sorted(self.snapshots), "rng": rng_state(self.rng),
+            "streams": {game: {**asdict(stream), "since": None, "durable_seq": stream.next_seq}
+                        for game, stream in self.streams.items()},
+            "episodes": self.episodes.state(),
+            "files": {name: (self.run_dir / name).stat().st_size
+                      for name in ("episodes.jsonl", "learner_metrics.jsonl")},
+        }
+        self.state_path = save_state(self.run_dir, self.frames, arrays, state,
+                                     keep=self.config.states_kept)
+        for stream in self.streams.values():
+            stream.durable_seq = stream.next_seq
+        self._state_frames = self.frames
+        return self.state_path
+
+    def _check_resumable(self, path: Path, arrays: dict, state: dict) -> None:  # type: ignore[type-arg]
+        if state.get("config_hash") != self.config_hash:
+            raise CheckpointError(f"{path} belongs to a run with config hash "
+                                  f"{state.get('config_hash')}, not {self.config_hash}: resume "
+                                  "with the run's own config.json")
+        if self.backend_name and state.get("backend") != self.backend_name:
+            raise CheckpointError(f"{path} was written by backend {state.get('backend')!r}; "
+                                  f"resume with --backend {state.get('backend')}")
+        for name, size in state["files"].items():  # cut the logs back to the state's point
+            log = self.run_dir / name
+            if log.exists() and log.stat().st_size > size:
+                with log.open("rb+") as f:
+                    f.truncate(size)
+
+    def _restore(self, path: Path, arrays: dict, state: dict) -> None:  # type: ignore[type-arg]
+        """Continue from a state written by ``_save_state`` (``_check_resumable`` has run)."""
+        self.run_id = state["run_id"]
+        self.frames = self._state_frames = int(state["frames"])
+        self.errors_sent = int(state["errors_sent"])
+        self.backend.load_state_dict({**split(arrays, "backend"), **state["backend_ints"]})
+        for game, ints in state["replay"].items():
+            self.replay.shard(game).load_state_dict({**split(arrays, f"replay/{game}"), **ints})
+        names = [n for n, _ in param_shapes(self.arch)]
+        self.snapshots = {}
+        for version in state["snapshots"]:
+            params = split(arrays, f"snapshot/{version}")
+            self.snapshots[version] = Weights(version=version, arch_name=self.arch.name,
+                                              params={n: params[n] for n in names})
+        set_rng_state(self.rng, state["rng"])
+        for game, fields_ in state["streams"].items():
+            stream = _Stream(**{k: v for k, v in fields_.items() if k != "since"})
+            if stream.status == "dropped":
+                stream.status = "active"  # expected back like the others
+            self.streams[game] = stream
+            self.accounting.game(game).frames = stream.next_seq
+        self.episodes.load_state(state["episodes"])
+        self.state_path = path
+        self._say(f"resumed from {path}: {self.frames:,} frames, {self.backend.n_updates:,} "
+                  f"updates, {self.episodes.episodes:,} episodes; waiting for the game(s) at "
+                  f"{self.endpoint}")
+
     def _finish(self) -> None:
         self._show_progress(force=True)
+        if self.frames != self._state_frames:
+            self._save_state()
         path = self._save("final")
         elapsed = time.monotonic() - self.accounting.started
         summary = {"frames": self.frames, "updates": self.backend.n_updates,
@@ -372,5 +587,9 @@ class LearnerServer:
                    "success_rate_last_100": self.episodes.success_rate,
                    "replay_bytes": self.replay.nbytes, "errors_sent": self.errors_sent,
                    "bytes_in": self.channel.bytes_in, "bytes_out": self.channel.bytes_out,
-                   "games": self.ended, "final_checkpoint": str(path.relative_to(self.run_dir))}
+                   "games": len(self.streams),
+                   "games_finished": sum(s.status == "finished" for s in self.streams.values()),
+                   "final_checkpoint": str(path.relative_to(self.run_dir)),
+                   "state": str(self.state_path.relative_to(self.run_dir))
+                   if self.state_path else None}
         (self.run_dir / "learner_summary.json").write_text(json.dumps(summary, indent=2) + "\n")

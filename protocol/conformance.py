@@ -201,7 +201,7 @@ def check_game(endpoint: str, spec: EnvSpec, weight_period: int, weight_lag: int
                     held = True
                 if held:  # until the hold is over, the Welcome's credit stands
                     credit = max(credit, next_seq + 1_000)
-                channel.send(game, Ack(next_seq=next_seq, credit=credit))
+                channel.send(game, Ack(next_seq=next_seq, credit=credit, durable_seq=next_seq))
             elif isinstance(msg, GetWeights):
                 asked.append(msg.version)
                 channel.send(game, WeightsMsg(weights=Weights(
@@ -216,7 +216,7 @@ def check_game(endpoint: str, spec: EnvSpec, weight_period: int, weight_lag: int
         report.check("its Bye counts every frame", bye is not None and bye.frames == next_seq
                      == frames, f"Bye {bye and bye.frames}, received {next_seq}, expected {frames}")
         if bye is not None:
-            channel.send(game, Ack(next_seq=next_seq, credit=next_seq))
+            channel.send(game, Ack(next_seq=next_seq, credit=next_seq, durable_seq=next_seq))
     finally:
         channel.close()
     return report.checks

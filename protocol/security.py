@@ -28,13 +28,16 @@ The rules, which ``protocol/transport.py`` applies to every socket it opens:
   ZeroMQ socket monitor (``HandshakeWatch``). ``ZMQ_EVENT_HANDSHAKE_FAILED_AUTH`` means the
   learner refused this game's key; ``..._FAILED_PROTOCOL`` or ``..._FAILED_NO_DETAIL`` mean the
   two sides disagree on CURVE (one has keys, the other not) or the game has the wrong learner
-  public key. Once the handshake succeeds the monitor is closed.
+  public key. The monitor stays on for the connection's life: ``lost`` turns True when an
+  established connection breaks (``ZMQ_EVENT_DISCONNECTED``: the learner died or restarted), and
+  the game reconnects (``PeerLost`` in ``protocol/transport.py``).
 
 Nothing here pickles anything; key files are plain text.
 """
 
 from __future__ import annotations
 
+import errno
 import os
 import re
 import stat
@@ -262,43 +265,63 @@ _FAILED = {zmq.EVENT_HANDSHAKE_FAILED_AUTH: "refused by the learner's authentica
            zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL: "no detail"}
 
 
+# A connection reset or broken mid-handshake (a learner starting or dying) is not a refusal:
+# ZeroMQ retries it.
+_TRANSIENT = {errno.ECONNRESET, errno.EPIPE, errno.ECONNABORTED, errno.ETIMEDOUT}
+_RESETS_REFUSED = 3
+
+
 class HandshakeWatch:
-    """A socket monitor on a game's DEALER until its first handshake succeeds.
+    """A socket monitor on a game's DEALER: handshake failures and, later, a broken connection.
 
     ``poll(timeout_s)`` stands in for the socket's own poll: True when a message is waiting,
-    False after the timeout, HandshakeRefused as soon as the handshake fails. Once the handshake
-    succeeded, ``done`` is True, the monitor is closed and the socket can be polled alone.
+    False after the timeout or as soon as ``lost`` (an established connection broke),
+    HandshakeRefused as soon as a handshake fails. ``done``: a handshake has succeeded.
     """
 
     def __init__(self, sock: zmq.Socket, endpoint: str, keys: ClientKeys | None) -> None:
         self.sock, self.endpoint, self.keys = sock, endpoint, keys
         self.monitor = sock.get_monitor_socket(
             zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_HANDSHAKE_FAILED_AUTH
-            | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL)
+            | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
+            | zmq.EVENT_DISCONNECTED)
         self.poller = zmq.Poller()
         self.poller.register(sock, zmq.POLLIN)
         self.poller.register(self.monitor, zmq.POLLIN)
-        self.done = False
+        self.done = False  # a handshake has succeeded
+        self.lost = False  # an established connection has broken since
+        self.resets = 0  # handshakes reset by the peer
+        self.closed = False
 
     def poll(self, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
-        while not self.done:
+        while not self.lost:
             left = max(deadline - time.monotonic(), 0.0)
             events = dict(self.poller.poll(int(left * 1000)))
             if self.monitor in events:
-                self._read_events()
+                self.read_events()
             if self.sock in events:
                 return True
             if not events:
                 return False
-        return bool(self.sock.poll(int(max(deadline - time.monotonic(), 0.0) * 1000), zmq.POLLIN))
+        return False
 
-    def _read_events(self) -> None:
-        while not self.done and self.monitor.poll(0):
+    def read_events(self) -> None:
+        """Take in the monitor's events so far, without waiting."""
+        while not self.closed and self.monitor.poll(0):
             event = recv_monitor_message(self.monitor)
             if event["event"] == zmq.EVENT_HANDSHAKE_SUCCEEDED:
-                self.close()
-            elif event["event"] in _FAILED:
+                self.done = True
+            elif event["event"] == zmq.EVENT_DISCONNECTED and self.done:
+                self.lost = True
+            elif event["event"] in _FAILED and not self.done:
+                if event["event"] == zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL and \
+                        event["value"] in _TRANSIENT:
+                    # With keys, a learner that keeps resetting the handshake rejects the key
+                    # we hold for it; once may be a learner starting or dying.
+                    self.resets += 1
+                    if self.keys is None or self.resets < _RESETS_REFUSED:
+                        continue
                 raise HandshakeRefused(self._explain(event["event"], event["value"]))
 
     def _explain(self, event: int, value: int) -> str:
@@ -316,7 +339,7 @@ class HandshakeWatch:
                 f"learner's public key and that the learner was started with --keys")
 
     def close(self) -> None:
-        if not self.done:
-            self.done = True
+        if not self.closed:
+            self.closed = True
             self.sock.disable_monitor()
             self.monitor.close(linger=0)

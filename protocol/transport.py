@@ -23,6 +23,10 @@ class PeerTimeout(RuntimeError):
     """The peer said nothing within the timeout: it is treated as dead."""
 
 
+class PeerLost(RuntimeError):
+    """The connection to the learner broke (it died or was restarted); the game reconnects."""
+
+
 class RemoteError(RuntimeError):
     """The peer answered with an Error message."""
 
@@ -77,6 +81,9 @@ class LearnerChannel:
         self._auth = None
         self.sock = _socket(zmq.ROUTER, max_bytes, self._context)
         self.sock.setsockopt(zmq.ROUTER_MANDATORY, 1)  # sending to a vanished game raises
+        # A game that comes back (a new process, or a reconnect) takes its routing id over from a
+        # connection ZeroMQ still holds for it; without this its Hello would be dropped unseen.
+        self.sock.setsockopt(zmq.ROUTER_HANDOVER, 1)
         try:
             self._auth = secure_server(self.sock, endpoint, security)  # before any peer can come
             self.sock.bind(endpoint)
@@ -107,8 +114,10 @@ class LearnerChannel:
         """Send ``msg`` to one game; False if that game is gone (ROUTER_MANDATORY)."""
         data = encode(msg)
         try:
-            self.sock.send_multipart([identity, data], copy=False)
-        except zmq.ZMQError:
+            # Never blocks: a game that does not read its replies fills its queue, and then
+            # its replies are dropped rather than the learner stopping for every game.
+            self.sock.send_multipart([identity, data], copy=False, flags=zmq.NOBLOCK)
+        except zmq.ZMQError:  # zmq.Again (its queue is full) or EHOSTUNREACH (it is gone)
             return False
         self.bytes_out += len(data)
         return True
@@ -126,7 +135,8 @@ class LearnerChannel:
 class GameChannel:
     """A game's DEALER socket, connected to the learner's endpoint with ``game_id`` as routing id;
     beyond loopback it needs ``security`` (``protocol/security.py``). A refused handshake raises
-    HandshakeRefused from ``poll``/``recv`` at once."""
+    HandshakeRefused from ``poll``/``recv`` at once; a connection that breaks once established
+    raises PeerLost from ``send``/``poll``/``recv`` (open a new channel to reconnect)."""
 
     def __init__(self, endpoint: str, game_id: str,
                  max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
@@ -135,6 +145,7 @@ class GameChannel:
         check_endpoint(endpoint)
         self.sock = _socket(zmq.DEALER, max_bytes)
         self.sock.setsockopt(zmq.ROUTING_ID, game_id.encode())
+        self.endpoint = endpoint
         self._handshake = None
         try:
             self._handshake = secure_client(self.sock, endpoint, security)
@@ -146,17 +157,24 @@ class GameChannel:
         self.bytes_out = 0
 
     def send(self, msg: Message) -> None:
+        self._check_lost()
         data = encode(msg)
         self.sock.send(data, copy=False)
         self.bytes_out += len(data)
 
     def poll(self, timeout_s: float) -> bool:
-        if self._handshake is not None:  # watched until the handshake succeeds (security.py)
-            ready = self._handshake.poll(timeout_s)
-            if self._handshake.done:
-                self._handshake = None
-            return ready
-        return bool(self.sock.poll(int(timeout_s * 1000), zmq.POLLIN))
+        if self._handshake is None:
+            return bool(self.sock.poll(int(timeout_s * 1000), zmq.POLLIN))
+        ready = self._handshake.poll(timeout_s)  # the socket and its monitor (security.py)
+        if not ready:
+            self._check_lost()
+        return ready
+
+    def _check_lost(self) -> None:
+        if self._handshake is not None:
+            self._handshake.read_events()
+            if self._handshake.lost:
+                raise PeerLost(f"the connection to the learner at {self.endpoint} broke")
 
     def recv(self, timeout_s: float, waiting_for: str) -> Message:
         """The next message; PeerTimeout after ``timeout_s``; RemoteError for an Error message."""

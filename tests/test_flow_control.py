@@ -72,7 +72,7 @@ def test_game_obeys_credit_and_acts_with_the_versions_it_asked_for():
         asked.append(msg.version)
         channel.send(game, WeightsMsg(weights=weights(msg.version)))
     next_seq = 100
-    channel.send(game, Ack(next_seq=next_seq, credit=10_000))
+    channel.send(game, Ack(next_seq=next_seq, credit=10_000, durable_seq=next_seq))
     done = False
     while not done:
         assert channel.poll(10), result
@@ -80,13 +80,13 @@ def test_game_obeys_credit_and_acts_with_the_versions_it_asked_for():
         if isinstance(msg, Transitions):
             assert msg.seq == next_seq
             next_seq += len(msg.actions)
-            channel.send(game, Ack(next_seq=next_seq, credit=10_000))
+            channel.send(game, Ack(next_seq=next_seq, credit=10_000, durable_seq=next_seq))
         elif isinstance(msg, GetWeights):
             asked.append(msg.version)
             channel.send(game, WeightsMsg(weights=weights(msg.version)))
         elif isinstance(msg, Bye):
             assert msg.frames == next_seq == 600
-            channel.send(game, Ack(next_seq=600, credit=10_000))
+            channel.send(game, Ack(next_seq=600, credit=10_000, durable_seq=600))
             done = True
     thread.join(10)
     channel.close()

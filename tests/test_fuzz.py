@@ -550,13 +550,15 @@ def expected_codes(parts: tuple[bytes, ...], session: bool) -> frozenset[str] | 
     except ProtocolError as exc:
         return frozenset({exc.code})
     if isinstance(msg, Error):
-        return None  # PROTOCOL.md 8: never answered (see the xfail below); not sent
+        return None  # PROTOCOL.md: never answered (logged only); not sent
     if isinstance(msg, Hello):
         if msg.env == SPEC and msg.mode == MODE and msg.config_hash == HASH:
             return None  # could take the free place, or stand for a connected game
         return frozenset({"mismatch", "out_of_order"})
     if not session:
         return frozenset({"out_of_order"})
+    if isinstance(msg, (Transitions, Bye)) and msg.game_id != SESSION:
+        return frozenset({"mismatch"})  # speaking for another game
     if isinstance(msg, Transitions):
         try:
             msg.check(SPEC, SESSION_FRAMES)
@@ -869,9 +871,7 @@ def odd_ack(draw):  # type: ignore[no-untyped-def]
     credit = pick_or(draw, [0, next_seq, min(next_seq + 1, 2**64 - 1), 2**64 - 1], UINT)
     durable = pick_or(draw, [0, next_seq], UINT)
     body = {"next_seq": next_seq, "credit": credit, "durable_seq": durable}
-    # durable_seq past what the game has sent crashes it (see the xfail at the end): cut there.
-    return Fuzz("ack", tree={"v": PROTOCOL_VERSION, "kind": "ack", "body": body},
-                durable_within_sent=True)
+    return Fuzz("ack", tree={"v": PROTOCOL_VERSION, "kind": "ack", "body": body})
 
 
 @st.composite
@@ -1212,11 +1212,6 @@ def test_an_empty_array_with_huge_dimensions_is_a_bad_field_not_an_internal_erro
     assert caught.value.code == "bad_field" and "shape" in caught.value.message
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "learner/server.py never compares Hello/Transitions/Bye.game_id with the routing id "
-    "(PROTOCOL.md 2: Error(mismatch)); any socket can open or speak for another game's "
-    "session. Fix: in _dispatch, raise ProtocolError('mismatch') when msg.game_id != "
-    "identity.decode() for Hello, Transitions and Bye"))
 def test_learner_refuses_a_game_id_that_is_not_the_senders(tmp_path):
     config = with_overrides(CONFIG, **{"learner.games": 2})
     server, thread, _ = start_learner(tmp_path / "run", config)
@@ -1235,11 +1230,6 @@ def test_learner_refuses_a_game_id_that_is_not_the_senders(tmp_path):
         stop_learner(server, thread)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "learner/server.py answers an Error message (out_of_order without a session, unknown_kind "
-    "with one), but PROTOCOL.md 2 and 8 say an Error is never answered (two such peers would "
-    "answer each other forever). Fix: in serve() or _dispatch, log an Error from a game and "
-    "return without a reply"))
 def test_learner_never_answers_an_error(tmp_path):
     server, thread, _ = start_learner(tmp_path / "run")
     ok, stranger = Peer(server.endpoint, "ok"), Peer(server.endpoint, "stranger")
@@ -1256,11 +1246,6 @@ def test_learner_never_answers_an_error(tmp_path):
         stop_learner(server, thread)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "learner/server.py never checks seq + n <= credit (PROTOCOL.md 4, Transitions: "
-    "out_of_order): a game can run past its credit, and in deterministic mode with several "
-    "games its queue grows without bound. Fix: keep the credit granted per session (Welcome, "
-    "each Ack) and raise ProtocolError('out_of_order') in _receive when seq + n exceeds it"))
 def test_learner_refuses_transitions_past_the_credit(tmp_path):
     config = with_overrides(CONFIG, **{"learner.games": 1, "learner.credit_window": 50})
     server, thread, _ = start_learner(tmp_path / "run", config)
@@ -1276,11 +1261,6 @@ def test_learner_refuses_transitions_past_the_credit(tmp_path):
         stop_learner(server, thread)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "protocol/transport.py LearnerChannel.send blocks (ROUTER_MANDATORY at the peer's high-water "
-    "mark) when a peer does not read its replies: the whole learner stops serving every game, "
-    "for good even after that peer disconnects. Fix: send with zmq.NOBLOCK and treat zmq.Again "
-    "as that peer being gone (drop the reply, end its session), like EHOSTUNREACH"))
 def test_a_peer_that_never_reads_its_replies_does_not_block_the_learner(tmp_path):
     config = with_overrides(CONFIG, **{"learner.games": 1, "learner.join_timeout": 60.0})
     save_config(config, tmp_path / "config.json")
@@ -1320,12 +1300,6 @@ def test_a_peer_that_never_reads_its_replies_does_not_block_the_learner(tmp_path
         log.close()
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "game/client.py takes the Welcome's arch without checking it against its EnvSpec "
-    "(PROTOCOL.md 5.4: in_shape == obs_shape and n_actions, else Error(mismatch) and exit): it "
-    "crashes later with a numpy ValueError (matmul) or an env ValueError (action out of range). "
-    "Fix: in _handshake, compare welcome.arch.in_shape/n_actions with self.spec, send "
-    "Error(mismatch, in_reply_to='welcome') and raise RuntimeError"))
 @pytest.mark.parametrize("arch", [ArchSpec("dueling_mlp", (26,), 7, (16,)),
                                   ArchSpec("dueling_mlp", SPEC.obs_shape, 9, (16,))],
                          ids=["in_shape", "n_actions"])
@@ -1343,13 +1317,6 @@ def test_game_refuses_a_welcome_whose_network_does_not_fit_its_observations(arch
         learner.close()
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "a bad frame from the learner makes GameChannel.recv raise ProtocolError out of "
-    "GameClient.run; launch.py's game command catches only PeerTimeout, RemoteError, "
-    "RuntimeError and ValueError, so the game process dies with a traceback (PROTOCOL.md 8 "
-    "would have it answer Error and go on). Fix: in GameClient._drain/_wait, catch "
-    "ProtocolError, send Error.about(exc) and go on (or raise RuntimeError from it); or catch "
-    "ProtocolError in launch.py's game command"))
 def test_a_bad_frame_from_the_learner_is_answered_or_stops_the_game_cleanly():
     learner = FakeLearner()
     try:
@@ -1365,12 +1332,6 @@ def test_a_bad_frame_from_the_learner_is_answered_or_stops_the_game_cleanly():
         learner.close()
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "game/client.py takes an Ack for transitions it never sent (next_seq, durable_seq > sent). "
-    "The committed client then ends its run as if all were processed; the client being "
-    "rewritten drops the held messages it has not sent yet and crashes with StopIteration in "
-    "_send_held (next(...) finds no message at seq == sent). Fix: in GameClient._handle, raise "
-    "RuntimeError (or answer Error(out_of_order)) when msg.next_seq > self.sent"))
 def test_game_refuses_an_ack_for_transitions_it_never_sent():
     learner = FakeLearner()
     try:

@@ -50,9 +50,9 @@ def _game(learner, secret: Path | None, server_public: Path | None) -> GameChann
 
 def _refused(learner, game, match: str) -> None:
     """``game`` sends a message and is refused at once; the learner never sees the message."""
-    game.send(GetWeights(version=-1))
     started = time.monotonic()
     with pytest.raises(HandshakeRefused, match=match):
+        game.send(GetWeights(version=-1))  # may already know that it is refused
         game.recv(10, "weights")
     assert time.monotonic() - started < 5  # not the timeout
     assert not learner.poll(0.3)

@@ -1,0 +1,153 @@
+"""Resumable learner states: everything a killed learner needs to go on as if it had not died.
+
+A state file ``RUN_DIR/state/state-FFFFFFFFFFFF.safetensors`` (F: frames of all games processed)
+holds, as arrays:
+
+    backend/<key>           online and target weights, Adam moments and steps (`state_dict()`)
+    replay/<game>/<key>     each game's replay shard (`FrameReplay.state_dict()`)
+    snapshot/<v>/<name>     the weight snapshots a game may still ask for (GetWeights v)
+
+and, in the safetensors metadata, ``format`` (FORMAT), ``digest`` (SHA-256 over every array's
+name, dtype, shape and bytes, so a flipped bit is caught, not only a truncation) and ``state``:
+JSON with the counters (frames, updates, errors), each game's stream (transitions processed,
+whether its episode is open, whether it has finished), the episode log's open episodes and recent
+outcomes, the sampling generator's state, the run id, backend and config hash, and the byte length
+of ``episodes.jsonl`` and ``learner_metrics.jsonl`` when the state was taken (a resumed learner
+cuts them back there, so that nothing is counted twice). No pickle: arrays and JSON only.
+
+Writes are atomic: a temporary file in the same directory, fsync, rename, fsync of the directory.
+The newest ``keep`` states are kept, so when the newest one is damaged the one before is intact.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from safetensors import SafetensorError, safe_open
+from safetensors.numpy import save_file
+
+from protocol.checkpoint import CheckpointError
+
+FORMAT = "trl-learner-state-1"
+STATE_DIR = "state"
+_NAME = re.compile(r"state-(\d{12})\.safetensors")
+
+
+def state_dir(run_dir: Path) -> Path:
+    return Path(run_dir) / STATE_DIR
+
+
+def list_states(run_dir: Path) -> list[Path]:
+    """The run's state files, oldest first (temporary files of an interrupted write excluded)."""
+    folder = state_dir(run_dir)
+    if not folder.is_dir():
+        return []
+    return sorted(p for p in folder.iterdir() if _NAME.fullmatch(p.name))
+
+
+def _digest(arrays: Mapping[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for key in sorted(arrays):
+        a = np.require(arrays[key], requirements="C")
+        h.update(f"{key}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.data if a.size else b"")
+    return h.hexdigest()
+
+
+def save_state(run_dir: Path, frames: int, arrays: Mapping[str, np.ndarray],
+               state: Mapping[str, Any], keep: int = 2) -> Path:
+    """Write a state atomically, then delete all but the newest ``keep``; returns its path."""
+    folder = state_dir(run_dir)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"state-{frames:012d}.safetensors"
+    tensors = {k: np.require(v, requirements="C") for k, v in arrays.items()}  # keeps 0-d
+    meta = {"format": FORMAT, "digest": _digest(tensors), "state": json.dumps(dict(state))}
+    tmp = folder / f".{path.name}.tmp-{os.getpid()}"
+    save_file(tensors, str(tmp), metadata=meta)
+    with tmp.open("rb+") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    dir_fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)  # the rename itself survives a crash
+    finally:
+        os.close(dir_fd)
+    for old in list_states(run_dir)[:-keep]:
+        old.unlink(missing_ok=True)
+    return path
+
+
+def load_state(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """(arrays, state) of a state file; CheckpointError naming the file if it is unusable."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"learner state {path} does not exist")
+    try:
+        with safe_open(str(path), framework="numpy") as f:
+            meta = dict(f.metadata() or {})
+            arrays = {k: f.get_tensor(k) for k in f.keys()}
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"learner state {path} is truncated or corrupt: {exc}") from None
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is not a {FORMAT} file (format {meta.get('format')!r})")
+    if _digest(arrays) != meta.get("digest"):
+        raise CheckpointError(f"learner state {path} is corrupt: its arrays do not match the "
+                              "digest written with them")
+    try:
+        state = json.loads(meta["state"])
+    except (KeyError, ValueError) as exc:
+        raise CheckpointError(f"learner state {path} has bad metadata: {exc}") from None
+    return arrays, state
+
+
+def latest_state(run_dir: Path) -> tuple[Path, dict[str, np.ndarray], dict[str, Any]]:
+    """The newest state of ``run_dir``, loaded; a clear CheckpointError when there is none or
+    when the newest is damaged (the message names it and the previous one, if that is intact)."""
+    states = list_states(run_dir)
+    if not states:
+        raise CheckpointError(f"no learner state in {state_dir(run_dir)} to resume from (the "
+                              "learner writes one every LearnerConfig.state_period frames)")
+    try:
+        return (states[-1], *load_state(states[-1]))
+    except CheckpointError as exc:
+        hint = ""
+        for previous in reversed(states[:-1]):
+            try:
+                load_state(previous)
+            except CheckpointError:
+                continue
+            hint = (f"; the previous state {previous} is intact: move {states[-1].name} away to "
+                    "resume from it")
+            break
+        raise CheckpointError(f"{exc}{hint}") from None
+
+
+def peek(run_dir: Path) -> dict[str, Any]:
+    """The JSON part of the newest state without loading its arrays ({} if none is readable)."""
+    states = list_states(run_dir)
+    try:
+        with safe_open(str(states[-1]), framework="numpy") as f:
+            return dict(json.loads((f.metadata() or {})["state"]))
+    except (IndexError, KeyError, ValueError, OSError, SafetensorError):
+        return {}
+
+
+def split(arrays: Mapping[str, np.ndarray], prefix: str) -> dict[str, np.ndarray]:
+    """The arrays under ``prefix/``, with the prefix removed."""
+    n = len(prefix) + 1
+    return {k[n:]: v for k, v in arrays.items() if k.startswith(prefix + "/")}
+
+
+def rng_state(rng: np.random.Generator) -> dict[str, Any]:
+    return dict(rng.bit_generator.state)
+
+
+def set_rng_state(rng: np.random.Generator, state: Mapping[str, Any]) -> None:
+    rng.bit_generator.state = dict(state)

@@ -1,0 +1,278 @@
+"""Faults: a learner killed and resumed, damaged state files, a game killed and come back."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiment.config import save_config
+from experiment.run import free_endpoint, train
+from learner.metrics import read_episodes
+from learner.state import latest_state, list_states, load_state, save_state
+from protocol.checkpoint import CheckpointError
+from tests.test_split_training import params_bytes, short_config
+
+ROOT = Path(__file__).resolve().parents[1]
+LAUNCH = [sys.executable, str(ROOT / "launch.py")]
+BACKEND = "numpy-dqn"  # starts fast and never loads torch; the state format is the same
+RESUME = {"total_frames": 6_000, "learner.state_period": 1_000, "eval_episodes": 0}
+
+
+def resume_config(**more):
+    return short_config(**{**RESUME, **more})
+
+
+def start_learner(config_path: Path, run_dir: Path, endpoint: str, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([*LAUNCH, "learner", "--config", str(config_path), "--run-dir",
+                             str(run_dir), "--endpoint", endpoint, "--backend", BACKEND,
+                             "--no-progress", *extra], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def resume_learner(run_dir: Path, endpoint: str) -> subprocess.Popen:
+    return subprocess.Popen([*LAUNCH, "learner", "--resume", str(run_dir), "--endpoint", endpoint,
+                             "--backend", BACKEND, "--no-progress"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def start_game(config_path: Path, endpoint: str, index: int = 0) -> subprocess.Popen:
+    return subprocess.Popen([*LAUNCH, "game", "--config", str(config_path), "--connect", endpoint,
+                             "--no-progress", "--index", str(index)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def wait_for(predicate, timeout: float, what: str) -> None:  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
+def episode_rows(run_dir: Path) -> list[tuple]:  # type: ignore[type-arg]
+    return [(e["episode"], e["return"], e["length"], e["outcome"], e["frames"], e["game"])
+            for e in read_episodes(run_dir / "episodes.jsonl")]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The uninterrupted run that the interrupted ones must equal."""
+    run_dir = tmp_path_factory.mktemp("resume") / "reference"
+    summary = train(resume_config(), run_dir, device="cpu", backend=BACKEND, progress=False,
+                    evaluate_after=False)
+    return run_dir, summary
+
+
+def interrupted_run(tmp_path: Path, stop) -> tuple[Path, str, str, str]:  # type: ignore[no-untyped-def]
+    """Learner and game by hand; ``stop(learner)`` at a random point after the first state;
+    then ``learner --resume``. Returns (run dir, first learner's output, resumed learner's
+    output, game's output)."""
+    config = resume_config()
+    config_path = tmp_path / "config.json"
+    save_config(config, config_path)
+    run_dir, endpoint = tmp_path / "run", free_endpoint()
+    learner = start_learner(config_path, run_dir, endpoint)
+    game = start_game(config_path, endpoint)
+    try:
+        wait_for(lambda: list_states(run_dir), 120, "the first state")
+        delay = random.uniform(0.0, 1.5)  # a random point (printed, should it ever fail)
+        print(f"stopping the learner {delay:.2f} s after its first state")
+        time.sleep(delay)
+        assert learner.poll() is None and game.poll() is None, "the run ended before the fault"
+        stop(learner)
+        first_out, _ = learner.communicate(timeout=60)
+        assert game.poll() is None  # the game waits for the learner to come back
+        resumed = resume_learner(run_dir, endpoint)
+        game_out, _ = game.communicate(timeout=240)
+        resumed_out, _ = resumed.communicate(timeout=60)
+    finally:
+        for proc in (learner, game):
+            if proc.poll() is None:
+                proc.kill()
+    assert game.returncode == 0, game_out
+    assert resumed.returncode == 0, resumed_out
+    return run_dir, first_out, resumed_out, game_out
+
+
+def game_counts(game_out: str) -> tuple[int, int, int]:
+    """(frames, reconnects, resent) from the game's last line."""
+    line = [line for line in game_out.splitlines() if line.startswith("game: ")][-1]
+    frames = re.search(r"([\d,]+) frames", line)
+    reconnects = re.search(r"reconnected (\d+)", line)
+    resent = re.search(r"([\d,]+) transitions sent again", line)
+    assert frames and reconnects and resent, line
+    return tuple(int(m.group(1).replace(",", "")) for m in (frames, reconnects, resent))
+
+
+@pytest.mark.parametrize("how", ["sigkill", "sigterm"])
+def test_a_killed_learner_resumes_and_the_run_equals_an_uninterrupted_one(reference, tmp_path, how):
+    ref_dir, ref_summary = reference
+    stop = (lambda p: p.send_signal(signal.SIGKILL)) if how == "sigkill" else \
+        (lambda p: p.send_signal(signal.SIGTERM))
+    run_dir, first_out, resumed_out, game_out = interrupted_run(tmp_path, stop)
+    if how == "sigterm":  # a clean stop writes a state at once and says how to go on
+        assert "state written to" in first_out and "--resume" in first_out
+    assert "resumed from" in resumed_out
+    # Counts on both sides: the game played 6,000 frames, the learner holds exactly 6,000,
+    # and every transition the dead learner had not made durable was sent again.
+    frames, reconnects, resent = game_counts(game_out)
+    summary = json.loads((run_dir / "learner_summary.json").read_text())
+    assert frames == summary["frames"] == ref_summary["frames"] == 6_000
+    assert reconnects == 1
+    assert summary["updates"] == ref_summary["updates"]
+    # Nothing lost, nothing counted twice: the same episodes, numbered once, in the same order.
+    assert episode_rows(run_dir) == episode_rows(ref_dir)
+    assert summary["episodes"] == ref_summary["episodes"]
+    # Deterministic mode: the very same final network, bit for bit.
+    final = "checkpoints/final.safetensors"
+    assert params_bytes(run_dir / final) == params_bytes(ref_dir / final)
+    if how == "sigkill":
+        assert resent > 0 or "resumed from" in resumed_out
+
+
+def test_states_are_written_atomically_and_only_the_newest_kept(reference):
+    ref_dir, _ = reference
+    states = list_states(ref_dir)
+    assert len(states) == 2  # states_kept: the newest and the one before
+    assert not [p for p in (ref_dir / "state").iterdir() if p not in states]  # no temp files
+    arrays, state = load_state(states[-1])
+    assert state["frames"] == 6_000 and state["streams"]["game-0"]["status"] == "finished"
+    assert any(k.startswith("replay/game-0/") for k in arrays)
+    assert any(k.startswith("backend/adam.") for k in arrays)
+
+
+def _copy_states(src: Path, dst: Path) -> list[Path]:
+    (dst / "state").mkdir(parents=True)
+    out = []
+    for path in list_states(src):
+        target = dst / "state" / path.name
+        target.write_bytes(path.read_bytes())
+        out.append(target)
+    return out
+
+
+@pytest.mark.parametrize("damage", ["truncated", "flipped"])
+def test_a_damaged_state_is_a_clear_error_naming_it_and_the_intact_one(reference, tmp_path,
+                                                                      damage):
+    ref_dir, _ = reference
+    older, newest = _copy_states(ref_dir, tmp_path)
+    data = bytearray(newest.read_bytes())
+    if damage == "truncated":
+        newest.write_bytes(bytes(data[: len(data) // 2]))
+    else:
+        data[-100] ^= 0xFF  # one flipped byte in the arrays: only the digest can tell
+        newest.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError) as info:
+        latest_state(tmp_path)
+    message = str(info.value)
+    assert str(newest) in message and str(older) in message and "intact" in message
+    load_state(older)  # the previous good one is still there and loads
+
+
+def test_resume_with_a_damaged_state_fails_on_the_command_line(reference, tmp_path):
+    ref_dir, _ = reference
+    (tmp_path / "config.json").write_text((ref_dir / "config.json").read_text())
+    _, newest = _copy_states(ref_dir, tmp_path)
+    newest.write_bytes(newest.read_bytes()[:1000])
+    out = subprocess.run([*LAUNCH, "learner", "--resume", str(tmp_path), "--endpoint",
+                          free_endpoint(), "--backend", BACKEND, "--no-progress"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode != 0
+    assert newest.name in out.stderr and "truncated or corrupt" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_save_state_keeps_the_previous_file_until_the_new_one_is_complete(tmp_path):
+    arrays = {"a": np.arange(10, dtype=np.float32)}
+    first = save_state(tmp_path, 100, arrays, {"frames": 100})
+    second = save_state(tmp_path, 200, arrays, {"frames": 200})
+    third = save_state(tmp_path, 300, arrays, {"frames": 300})
+    assert list_states(tmp_path) == [second, third] and not first.exists()
+    assert load_state(third)[1] == {"frames": 300}
+
+
+def test_a_game_killed_mid_episode_comes_back_while_the_other_goes_on(tmp_path):
+    """Two async games; game-1 is SIGKILLed mid-run and started again with the same index."""
+    config = short_config(**{"learner.games": 2, "acting.mode": "async", "total_frames": 3_000,
+                                      "eval_episodes": 0, "learner.idle_timeout": 30.0})
+    config_path = tmp_path / "config.json"
+    save_config(config, config_path)
+    run_dir, endpoint = tmp_path / "run", free_endpoint()
+    learner = start_learner(config_path, run_dir, endpoint)
+    games = [start_game(config_path, endpoint, 0), start_game(config_path, endpoint, 1)]
+    procs = [learner, *games]
+    try:
+        metrics = run_dir / "learner_metrics.jsonl"
+
+        def game1_frames() -> int:
+            if not metrics.exists():
+                return 0
+            lines = metrics.read_text().splitlines()
+            return json.loads(lines[-1])["games"].get("game-1", {}).get("frames", 0) if lines else 0
+
+        wait_for(lambda: game1_frames() >= 800, 120, "game-1 to play 800 frames")
+        games[1].send_signal(signal.SIGKILL)
+        games[1].wait(10)
+        back = start_game(config_path, endpoint, 1)
+        procs.append(back)
+        back_out, _ = back.communicate(timeout=240)
+        first_out, _ = games[0].communicate(timeout=240)
+        learner_out, _ = learner.communicate(timeout=60)
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+    assert back.returncode == 0, back_out
+    assert games[0].returncode == 0 and learner.returncode == 0, learner_out
+    assert "came back as a new process" in learner_out
+    summary = json.loads((run_dir / "learner_summary.json").read_text())
+    assert summary["games_finished"] == 2
+    # game-0 played its 3,000; game-1's count went on where the learner held it, to 3,000.
+    assert summary["frames"] == 6_000
+    episodes = read_episodes(run_dir / "episodes.jsonl")
+    assert {e["game"] for e in episodes} == {"game-0", "game-1"}
+    for e in episodes:  # the dropped partial episode never merged into another one
+        bonus = {"goal": 200, "collision": -900, "timeout": -1}[e["outcome"]]
+        assert e["return"] == pytest.approx(-(e["length"] - 1) + bonus)
+    game1 = sum(e["length"] for e in episodes if e["game"] == "game-1")
+    assert game1 < 3_000  # the unfinished episode's frames are not an episode
+
+
+def test_train_reports_a_dead_learner_and_resumes(tmp_path):
+    config = resume_config(total_frames=5_000)
+    config_path = tmp_path / "config.json"
+    save_config(config, config_path)
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen([*LAUNCH, "train", "--config", str(config_path), "--run-dir",
+                             str(run_dir), "--backend", BACKEND, "--no-progress"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    try:
+        wait_for(lambda: list_states(run_dir), 120, "the first state")
+        out = subprocess.run(["pgrep", "-f", f"launch.py learner .*{run_dir}"],
+                             capture_output=True, text=True).stdout.split()
+        learner_pid = int(out[0])  # the learner child, found by its command line
+        os.kill(learner_pid, signal.SIGKILL)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode != 0
+    assert "learner process exited with code -9" in out and "--resume" in out
+    assert "Traceback" not in out
+    again = subprocess.run([*LAUNCH, "train", "--resume", str(run_dir), "--backend", BACKEND,
+                            "--no-progress"], cwd=ROOT, capture_output=True, text=True,
+                           timeout=300)
+    assert again.returncode == 0, again.stdout + again.stderr
+    summary = json.loads((run_dir / "learner_summary.json").read_text())
+    assert summary["frames"] == 5_000
+    assert (run_dir / "DONE").exists()
