@@ -515,6 +515,15 @@ def bench_games(frames: int, repeats: int) -> None:
     main(frames, repeats)
 
 
+@bench.command("state")
+@click.option("--repeats", type=click.IntRange(min=1), default=3, show_default=True)
+def bench_state(repeats: int) -> None:
+    """Size and write/read seconds of a learner state with a full replay, rays and pixels."""
+    from benchmarks.state_speed import main
+
+    main(repeats)
+
+
 @bench.command("soak")
 @click.option("--frames", type=click.IntRange(min=60_000), default=500_000, show_default=True)
 @click.option("--backend", default="torch-dqn", show_default=True)

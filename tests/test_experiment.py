@@ -81,3 +81,33 @@ def test_report_has_every_figure_and_table(tiny):
         assert figure in text
     assert "jumpstart" in text.lower() and "claim" in text.lower()
     assert json.loads((tiny / "metrics.json").read_text())
+
+
+def test_a_run_whose_learner_dies_is_reported_the_others_go_on_and_a_rerun_redoes_it(tiny):
+    import signal
+    import subprocess
+    import threading
+
+    victim, other = (tiny / "runs" / name / "seed_0" for name in ("bootstrap", "transfer_1m"))
+    for run in (victim, other):
+        (run / "DONE").unlink()
+    result: dict[str, list[str]] = {}
+    thread = threading.Thread(target=lambda: result.update(
+        failed=run_experiment(tiny, TINY, parallel=1, progress=False)))
+    thread.start()
+    killed = None
+    deadline = time.monotonic() + 120
+    while killed is None and time.monotonic() < deadline:
+        found = subprocess.run(["pgrep", "-f", f"launch.py learner .*{victim}/"],
+                               capture_output=True, text=True).stdout.split()
+        if found:
+            killed = int(found[0])
+            os.kill(killed, signal.SIGKILL)
+        time.sleep(0.02)
+    thread.join(240)
+    assert killed is not None and not thread.is_alive()
+    assert result["failed"] == ["bootstrap/seed_0"]
+    assert "learner process exited with code -9" in (victim / "train.log").read_text()
+    assert (other / "DONE").is_file() and not (victim / "DONE").exists()  # the other went on
+    assert run_experiment(tiny, TINY, parallel=2, progress=False) == []  # resumed: redone
+    assert (victim / "DONE").is_file()
