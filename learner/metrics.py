@@ -43,6 +43,7 @@ class EpisodeLog:
 
     def __init__(self, path: Path | None, window: int = 100) -> None:
         self._file: IO[str] | None = path.open("a", encoding="utf-8") if path else None
+        self.file = self._file  # for the learner's state: flushed and fsynced before it
         self.episodes = 0
         self.recent_goals: deque[bool] = deque(maxlen=window)
         self.recent_returns: deque[float] = deque(maxlen=window)
@@ -103,7 +104,7 @@ class EpisodeLog:
     def close(self) -> None:
         if self._file:
             self._file.close()
-            self._file = None
+            self._file = self.file = None
 
 
 def read_episodes(path: Path) -> list[dict[str, object]]:

@@ -50,6 +50,7 @@ Faults (PROTOCOL.md, "Reconnecting"):
 from __future__ import annotations
 
 import json
+import os
 import signal
 import threading
 import time
@@ -65,7 +66,9 @@ from learner.backends import Backend
 from learner.config import LearnerConfig
 from learner.metrics import EpisodeLog
 from learner.replay import FrameReplay, ShardedReplay
-from learner.state import latest_state, rng_state, save_state, set_rng_state, split
+from learner.state import (
+    latest_state, list_states, rng_state, save_state, set_rng_state, split, state_dir,
+)
 from protocol.checkpoint import CheckpointError, save_weights
 from protocol.messages import (
     Ack, Bye, EnvSpec, Error, GetWeights, Hello, Message, ProtocolError, Transitions, Weights,
@@ -129,6 +132,13 @@ class LearnerServer:
         restored = latest_state(run_dir) if resume else None
         if restored:  # before the logs are opened: they are cut back to the state's point
             self._check_resumable(*restored)
+        elif list_states(run_dir):
+            raise CheckpointError(f"{state_dir(run_dir)} holds the states of an earlier learner: "
+                                  f"go on from them with --resume {run_dir}, or choose another "
+                                  "run directory")
+        else:  # a new learner: logs of one that died before its first state go
+            for name in ("episodes.jsonl", "learner_metrics.jsonl"):
+                (run_dir / name).unlink(missing_ok=True)
         self.episodes = EpisodeLog(run_dir / "episodes.jsonl")
         self.frames = 0  # transitions processed, all games together
         self.sessions: dict[bytes, _Session] = {}
@@ -143,6 +153,9 @@ class LearnerServer:
         self._metrics = (run_dir / "learner_metrics.jsonl").open("a", encoding="utf-8")
         self._metrics_at = 0.0
         self._state_frames = 0  # frames at the last state written
+        # Each kept state's stream positions, oldest first: Acks advertise the oldest, so that
+        # the games still hold what a resume from any kept state needs.
+        self._kept: deque[dict[str, int]] = deque(maxlen=config.states_kept)
         self._stop_signal: int | None = None
         self.state_path: Path | None = None
         if restored:
@@ -264,10 +277,10 @@ class LearnerServer:
         if stream is None and len(self.streams) >= self.config.games:
             raise ProtocolError("out_of_order", f"this learner serves {self.config.games} "
                                 f"game(s) and has no place left for {game}", hello.kind)
-        if stream is not None and stream.status == "finished":
-            raise ProtocolError("out_of_order", f"game {game} has already finished this run",
-                                hello.kind)
         held = stream.next_seq if stream else 0  # what the learner holds of this game
+        if stream is not None and stream.status == "finished" and hello.next_seq not in (0, held):
+            raise ProtocolError("out_of_order", f"game {game} has already finished this run "
+                                f"with {held} transitions", hello.kind)
         rejoin = False
         if not hello.held_from <= held <= hello.next_seq:
             if hello.next_seq:
@@ -278,13 +291,19 @@ class LearnerServer:
             rejoin = True  # a new process for a game that was here: a new episode from `held`
         for old in [s for s in self.sessions.values() if s.game_id == game]:
             self._say(f"game {game} connected again: its previous connection is dropped")
-            self._end(old.identity, finished=False)
+            # Its stream stays active, so no round moves on without it and a deterministic run
+            # stays the same; its received but unprocessed messages go with the old session
+            # (the Welcome's resume_seq asks for them again).
+            del self.sessions[old.identity]
+            self.pending = [(i, v) for i, v in self.pending if i != old.identity]
         shard = self.replay.shard(game)
         stream = self.streams.setdefault(game, _Stream())
         if rejoin:
             self._say(f"game {game} came back as a new process: it goes on from transition "
                       f"{held:,}" + (" and its unfinished episode is dropped"
                                      if stream.episode_open else ""))
+            stream.episode_open = False  # its next batch starts an episode (ends the open one)
+        # A finished game may come back too (its last Ack was lost): it says Bye again.
         stream.status, stream.since = "active", time.monotonic()
         self.sessions[identity] = _Session(identity, game, shard, stream, received_seq=held,
                                            episode_open=stream.episode_open and not rejoin,
@@ -351,12 +370,16 @@ class LearnerServer:
             if session.bye and not session.queue:
                 session.stream.status = "finished"
                 self._save_state()  # a clean stop for this game: all it sent is durable
-                self.channel.send(identity, self._ack(session.stream, credit=0))
+                # In the newest state, not the oldest kept: the game may exit now.
+                done = session.stream.next_seq
+                self.channel.send(identity, Ack(next_seq=done, credit=done, durable_seq=done))
                 self._end(identity, finished=True)
 
     def _ack(self, stream: _Stream, credit: int) -> Ack:
-        return Ack(next_seq=stream.next_seq, credit=stream.next_seq + credit,
-                   durable_seq=stream.durable_seq)
+        # Without periodic states (state_period 0) the learner cannot be resumed mid-run, so the
+        # game need not hold what it has sent: processed counts as durable.
+        durable = stream.durable_seq if self.config.state_period else stream.next_seq
+        return Ack(next_seq=stream.next_seq, credit=stream.next_seq + credit, durable_seq=durable)
 
     def _ingest(self, session: _Session, batch: Transitions) -> None:
         cfg, game, stream = self.config, session.game_id, session.stream
@@ -384,10 +407,13 @@ class LearnerServer:
         self.channel.send(session.identity, self._ack(stream, cfg.credit_window))
 
     def _version(self) -> int:
-        """Frames per game that every game has reached (= all frames with one game)."""
-        if self.mode == "async" or len(self.sessions) <= 1:
+        """Frames per game that every game in the run has reached (lockstep), else all frames."""
+        if not self._lockstep:
             return self.frames
-        return min(s.stream.next_seq for s in self.sessions.values())
+        # Not only the connected games: after a restart the others are expected back.
+        active = [s.next_seq for s in self.streams.values() if s.status == "active"]
+        return min(active) if active else max((s.next_seq for s in self.streams.values()),
+                                                default=0)
 
     def _snapshot_if_due(self) -> None:
         version = self._version()
@@ -514,8 +540,10 @@ class LearnerServer:
                             if not isinstance(v, np.ndarray)}
         for version, weights in self.snapshots.items():
             arrays.update({f"snapshot/{version}/{n}": a for n, a in weights.params.items()})
-        self.episodes.flush()
-        self._metrics.flush()
+        for log in (self.episodes.file, self._metrics):  # on disk before the state that counts it
+            if log:
+                log.flush()
+                os.fsync(log.fileno())
         state = {
             "run_id": self.run_id, "config_hash": self.config_hash, "backend": self.backend_name,
             "frames": self.frames, "errors_sent": self.errors_sent,
@@ -530,8 +558,9 @@ class LearnerServer:
         }
         self.state_path = save_state(self.run_dir, self.frames, arrays, state,
                                      keep=self.config.states_kept)
-        for stream in self.streams.values():
-            stream.durable_seq = stream.next_seq
+        self._kept.append({game: stream.next_seq for game, stream in self.streams.items()})
+        for game, stream in self.streams.items():
+            stream.durable_seq = self._kept[0].get(game, 0)
         self._state_frames = self.frames
         return self.state_path
 
@@ -545,9 +574,12 @@ class LearnerServer:
                                   f"resume with --backend {state.get('backend')}")
         for name, size in state["files"].items():  # cut the logs back to the state's point
             log = self.run_dir / name
-            if log.exists() and log.stat().st_size > size:
-                with log.open("rb+") as f:
-                    f.truncate(size)
+            have = log.stat().st_size if log.exists() else 0
+            if have < size:
+                raise CheckpointError(f"{log} is shorter ({have} bytes) than when {path} was "
+                                      f"written ({size} bytes): the run directory is damaged")
+            with log.open("rb+") as f:
+                f.truncate(size)
 
     def _restore(self, path: Path, arrays: dict, state: dict) -> None:  # type: ignore[type-arg]
         """Continue from a state written by ``_save_state`` (``_check_resumable`` has run)."""
@@ -565,12 +597,11 @@ class LearnerServer:
                                               params={n: params[n] for n in names})
         set_rng_state(self.rng, state["rng"])
         for game, fields_ in state["streams"].items():
-            stream = _Stream(**{k: v for k, v in fields_.items() if k != "since"})
-            if stream.status == "dropped":
-                stream.status = "active"  # expected back like the others
-            self.streams[game] = stream
+            self.streams[game] = stream = _Stream(**{k: v for k, v in fields_.items()
+                                                     if k != "since"})
             self.accounting.game(game).frames = stream.next_seq
         self.episodes.load_state(state["episodes"])
+        self._kept.append({game: stream.next_seq for game, stream in self.streams.items()})
         self.state_path = path
         self._say(f"resumed from {path}: {self.frames:,} frames, {self.backend.n_updates:,} "
                   f"updates, {self.episodes.episodes:,} episodes; waiting for the game(s) at "

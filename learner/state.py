@@ -7,8 +7,9 @@ holds, as arrays:
     replay/<game>/<key>     each game's replay shard (`FrameReplay.state_dict()`)
     snapshot/<v>/<name>     the weight snapshots a game may still ask for (GetWeights v)
 
-and, in the safetensors metadata, ``format`` (FORMAT), ``digest`` (SHA-256 over every array's
-name, dtype, shape and bytes, so a flipped bit is caught, not only a truncation) and ``state``:
+and, in the safetensors metadata, ``format`` (FORMAT), ``digest`` (SHA-256 over ``state`` and
+every array's name, dtype, shape and bytes, so a flipped bit is caught, not only a truncation)
+and ``state``:
 JSON with the counters (frames, updates, errors), each game's stream (transitions processed,
 whether its episode is open, whether it has finished), the episode log's open episodes and recent
 outcomes, the sampling generator's state, the run id, backend and config hash, and the byte length
@@ -52,8 +53,8 @@ def list_states(run_dir: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if _NAME.fullmatch(p.name))
 
 
-def _digest(arrays: Mapping[str, np.ndarray]) -> str:
-    h = hashlib.sha256()
+def _digest(arrays: Mapping[str, np.ndarray], text: str) -> str:
+    h = hashlib.sha256(text.encode())
     for key in sorted(arrays):
         a = np.require(arrays[key], requirements="C")
         h.update(f"{key}|{a.dtype.str}|{a.shape}|".encode())
@@ -68,7 +69,10 @@ def save_state(run_dir: Path, frames: int, arrays: Mapping[str, np.ndarray],
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"state-{frames:012d}.safetensors"
     tensors = {k: np.require(v, requirements="C") for k, v in arrays.items()}  # keeps 0-d
-    meta = {"format": FORMAT, "digest": _digest(tensors), "state": json.dumps(dict(state))}
+    text = json.dumps(dict(state))
+    meta = {"format": FORMAT, "digest": _digest(tensors, text), "state": text}
+    for stale in folder.glob(".state-*.tmp-*"):  # left by a learner killed while writing
+        stale.unlink(missing_ok=True)
     tmp = folder / f".{path.name}.tmp-{os.getpid()}"
     save_file(tensors, str(tmp), metadata=meta)
     with tmp.open("rb+") as f:
@@ -97,8 +101,8 @@ def load_state(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         raise CheckpointError(f"learner state {path} is truncated or corrupt: {exc}") from None
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a {FORMAT} file (format {meta.get('format')!r})")
-    if _digest(arrays) != meta.get("digest"):
-        raise CheckpointError(f"learner state {path} is corrupt: its arrays do not match the "
+    if _digest(arrays, meta.get("state", "")) != meta.get("digest"):
+        raise CheckpointError(f"learner state {path} is corrupt: its contents do not match the "
                               "digest written with them")
     try:
         state = json.loads(meta["state"])
@@ -113,7 +117,9 @@ def latest_state(run_dir: Path) -> tuple[Path, dict[str, np.ndarray], dict[str, 
     states = list_states(run_dir)
     if not states:
         raise CheckpointError(f"no learner state in {state_dir(run_dir)} to resume from (the "
-                              "learner writes one every LearnerConfig.state_period frames)")
+                              "learner writes one every LearnerConfig.state_period frames); "
+                              "start it again without --resume: running games send everything "
+                              "again from transition 0")
     try:
         return (states[-1], *load_state(states[-1]))
     except CheckpointError as exc:
@@ -124,7 +130,7 @@ def latest_state(run_dir: Path) -> tuple[Path, dict[str, np.ndarray], dict[str, 
             except CheckpointError:
                 continue
             hint = (f"; the previous state {previous} is intact: move {states[-1].name} away to "
-                    "resume from it")
+                    "resume from it (running games still hold what it needs)")
             break
         raise CheckpointError(f"{exc}{hint}") from None
 

@@ -291,6 +291,7 @@ class HandshakeWatch:
         self.done = False  # a handshake has succeeded
         self.lost = False  # an established connection has broken since
         self.resets = 0  # handshakes reset by the peer
+        self._grace = 250  # [ms] once lost, how long to wait for messages still under way
         self.closed = False
 
     def poll(self, timeout_s: float) -> bool:
@@ -304,7 +305,10 @@ class HandshakeWatch:
                 return True
             if not events:
                 return False
-        return False
+        # Easy to miss: what the peer sent just before the break (a final Ack) travels on the
+        # socket's own pipe, not the monitor's, and may show up a moment after the event.
+        grace, self._grace = self._grace, 0
+        return bool(self.sock.poll(grace, zmq.POLLIN))
 
     def read_events(self) -> None:
         """Take in the monitor's events so far, without waiting."""

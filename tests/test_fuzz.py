@@ -1185,7 +1185,7 @@ def test_game_survives_fuzzing_or_stops_with_a_clear_error():
     assert state["taken"] >= GAME_MESSAGES, \
         f"only {state['taken']} messages within the {FUZZ_BUDGET_S} s budget"
     results = {result for (_, result) in tally}
-    assert "went on" in results and "ProtocolError" in results and "RemoteError" in results
+    assert "went on" in results and "RuntimeError" in results and "RemoteError" in results
     # Weights with NaN or infinity never get past the decoder (held weights are checked above).
     assert all(result != "went on" for (what, result) in tally if "non-finite" in what)
 

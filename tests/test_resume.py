@@ -72,35 +72,37 @@ def reference(tmp_path_factory):
     return run_dir, summary
 
 
-def interrupted_run(tmp_path: Path, stop) -> tuple[Path, str, str, str]:  # type: ignore[no-untyped-def]
-    """Learner and game by hand; ``stop(learner)`` at a random point after the first state;
+def interrupted_run(tmp_path: Path, stop, config=None):  # type: ignore[no-untyped-def]
+    """Learner and game(s) by hand; ``stop(learner)`` at a random point after the first state;
     then ``learner --resume``. Returns (run dir, first learner's output, resumed learner's
-    output, game's output)."""
-    config = resume_config()
+    output, the games' outputs joined)."""
+    config = config or resume_config()
     config_path = tmp_path / "config.json"
     save_config(config, config_path)
     run_dir, endpoint = tmp_path / "run", free_endpoint()
     learner = start_learner(config_path, run_dir, endpoint)
-    game = start_game(config_path, endpoint)
+    games = [start_game(config_path, endpoint, i) for i in range(config.learner.games)]
+    resumed = None
     try:
         wait_for(lambda: list_states(run_dir), 120, "the first state")
         delay = random.uniform(0.0, 1.5)  # a random point (printed, should it ever fail)
         print(f"stopping the learner {delay:.2f} s after its first state")
         time.sleep(delay)
-        assert learner.poll() is None and game.poll() is None, "the run ended before the fault"
+        assert learner.poll() is None and all(g.poll() is None for g in games), \
+            "the run ended before the fault"
         stop(learner)
         first_out, _ = learner.communicate(timeout=60)
-        assert game.poll() is None  # the game waits for the learner to come back
+        assert all(g.poll() is None for g in games)  # they wait for the learner to come back
         resumed = resume_learner(run_dir, endpoint)
-        game_out, _ = game.communicate(timeout=240)
+        game_outs = [g.communicate(timeout=240)[0] for g in games]
         resumed_out, _ = resumed.communicate(timeout=60)
     finally:
-        for proc in (learner, game):
-            if proc.poll() is None:
+        for proc in (learner, *games, resumed):
+            if proc is not None and proc.poll() is None:
                 proc.kill()
-    assert game.returncode == 0, game_out
+    assert all(g.returncode == 0 for g in games), game_outs
     assert resumed.returncode == 0, resumed_out
-    return run_dir, first_out, resumed_out, game_out
+    return run_dir, first_out, resumed_out, "\n".join(game_outs)
 
 
 def game_counts(game_out: str) -> tuple[int, int, int]:
@@ -139,6 +141,30 @@ def test_a_killed_learner_resumes_and_the_run_equals_an_uninterrupted_one(refere
         assert resent > 0 or "resumed from" in resumed_out
 
 
+def test_two_lockstep_games_and_a_killed_learner_give_the_same_run_resumed(tmp_path):
+    """Deterministic mode with 2 games: rounds in game-id order must survive the restart."""
+    config = resume_config(**{"learner.games": 2, "total_frames": 3_000})
+    reference = tmp_path / "reference"
+    train(config, reference, device="cpu", backend=BACKEND, progress=False, evaluate_after=False)
+    run_dir, _, resumed_out, games_out = interrupted_run(
+        tmp_path / "killed", lambda p: p.send_signal(signal.SIGKILL), config)
+    assert "resumed from" in resumed_out and games_out.count("reconnected 1 time") == 2
+    assert episode_rows(run_dir) == episode_rows(reference)
+    final = "checkpoints/final.safetensors"
+    assert params_bytes(run_dir / final) == params_bytes(reference / final)
+
+
+def test_a_new_learner_refuses_a_run_directory_with_states(reference, tmp_path):
+    ref_dir, _ = reference
+    (tmp_path / "config.json").write_text((ref_dir / "config.json").read_text())
+    _copy_states(ref_dir, tmp_path)
+    out = subprocess.run([*LAUNCH, "learner", "--config", str(tmp_path / "config.json"),
+                          "--run-dir", str(tmp_path), "--endpoint", free_endpoint(),
+                          "--backend", BACKEND, "--no-progress"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode != 0 and "--resume" in out.stderr and "earlier learner" in out.stderr
+
+
 def test_states_are_written_atomically_and_only_the_newest_kept(reference):
     ref_dir, _ = reference
     states = list_states(ref_dir)
@@ -160,7 +186,7 @@ def _copy_states(src: Path, dst: Path) -> list[Path]:
     return out
 
 
-@pytest.mark.parametrize("damage", ["truncated", "flipped"])
+@pytest.mark.parametrize("damage", ["truncated", "flipped", "counter"])
 def test_a_damaged_state_is_a_clear_error_naming_it_and_the_intact_one(reference, tmp_path,
                                                                       damage):
     ref_dir, _ = reference
@@ -168,6 +194,10 @@ def test_a_damaged_state_is_a_clear_error_naming_it_and_the_intact_one(reference
     data = bytearray(newest.read_bytes())
     if damage == "truncated":
         newest.write_bytes(bytes(data[: len(data) // 2]))
+    elif damage == "counter":  # a counter in the JSON part: still valid JSON, wrong number
+        at = data.index(b'"frames\\": 6000')
+        data[at + 11: at + 15] = b"6001"
+        newest.write_bytes(bytes(data))
     else:
         data[-100] ^= 0xFF  # one flipped byte in the arrays: only the digest can tell
         newest.write_bytes(bytes(data))
