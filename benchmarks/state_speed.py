@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from learner.replay import FrameReplay
+from experiment.run import ROOT
 from learner.state import load_state, save_state
 from protocol.models import ArchSpec, init_params
 
@@ -25,7 +26,7 @@ def _arrays(obs: str, capacity: int) -> dict[str, np.ndarray]:
     if obs == "pixels":
         replay = FrameReplay(capacity, (84, 84), np.uint8, 4)
         frame = lambda: rng.integers(0, 256, (84, 84), dtype=np.uint8)  # noqa: E731
-        arch = ArchSpec("nature_dueling_cnn", (4, 84, 84), 7, ())
+        arch = ArchSpec("nature_dueling_cnn", (4, 84, 84), 7, (256, 256))
     else:
         replay = FrameReplay(capacity, (27,), np.float32, 1)
         frame = lambda: rng.uniform(-1, 1, 27).astype(np.float32)  # noqa: E731
@@ -46,7 +47,9 @@ def main(repeats: int = 3, capacity: int = 50_000) -> None:
     for obs in ("rays", "pixels"):
         arrays = _arrays(obs, capacity)
         writes, reads = [], []
-        with tempfile.TemporaryDirectory() as tmp:
+        # Under runs/, on the disk that run directories use (/tmp may be in memory).
+        (ROOT / "runs").mkdir(exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=ROOT / "runs") as tmp:
             for r in range(repeats):
                 t0 = time.perf_counter()
                 path = save_state(Path(tmp), r, arrays, {"frames": r})
