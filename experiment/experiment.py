@@ -203,6 +203,9 @@ def execute(runs: list[Run], parallel: int, progress: ProgressLine) -> list[str]
                     del running[name]
                     if proc.returncode == 0 and run.done:
                         durations.append(time.monotonic() - t0)
+                        # A complete run is never resumed: its learner states (two replays'
+                        # worth) would only fill the disk, 31 runs over.
+                        shutil.rmtree(run.run_dir / "state", ignore_errors=True)
                     else:
                         failed.append(name)
                         progress.close()

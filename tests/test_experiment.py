@@ -33,6 +33,7 @@ def test_every_run_is_complete_with_its_branches(tiny):
         for seed in (0, 1):
             run = tiny / "runs" / configuration["name"] / f"seed_{seed}"
             assert (run / "DONE").is_file()
+            assert not (run / "state").exists()  # a complete run's learner states are pruned
             episodes = [json.loads(line) for line in (run / "episodes.jsonl").open()]
             transfer = sum(e["branches"]["transfer"] for e in episodes)
             if configuration["kind"] == "transfer":

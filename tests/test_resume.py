@@ -127,6 +127,7 @@ def test_a_killed_learner_resumes_and_the_run_equals_an_uninterrupted_one(refere
     # Counts on both sides: the game played 6,000 frames, the learner holds exactly 6,000,
     # and every transition the dead learner had not made durable was sent again.
     frames, reconnects, resent = game_counts(game_out)
+    print(f"{how}: game {frames:,} frames, reconnected {reconnects}, {resent:,} sent again")
     summary = json.loads((run_dir / "learner_summary.json").read_text())
     assert frames == summary["frames"] == ref_summary["frames"] == 6_000
     assert reconnects == 1

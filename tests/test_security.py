@@ -171,3 +171,18 @@ def test_the_cli_refuses_a_public_bind_without_keys_in_one_line():
     assert len(result.output.strip().splitlines()) == 1
     half = CliRunner().invoke(cli, ["game", "--keys", __file__])
     assert half.exit_code != 0 and "--keys needs --server-key" in half.output
+
+
+def test_nothing_is_loaded_with_pickle_or_anything_else_that_runs_code():
+    """No file or message of ours goes through pickle, torch.load, numpy's pickle path or eval."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    banned = re.compile(r"\bimport pickle\b|\bfrom pickle\b|torch\.load\(|allow_pickle\s*=\s*True"
+                        r"|\bpickle\.loads?\(|\beval\(|\bexec\(|\bmarshal\.|\bshelve\b|dill\b")
+    sources = [p for folder in ("game", "learner", "protocol", "experiment", "benchmarks")
+               for p in (root / folder).rglob("*.py")] + [root / "launch.py"]
+    offenders = [f"{p.relative_to(root)}:{i}" for p in sources
+                 for i, line in enumerate(p.read_text().splitlines(), 1) if banned.search(line)]
+    assert len(sources) > 40 and offenders == []
