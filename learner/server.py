@@ -30,7 +30,7 @@ Faults (PROTOCOL.md, "Reconnecting"):
 
 * Durable state. Every ``state_period`` frames (at the end of the message, or round, that reaches a
   multiple) and whenever a game has finished, the learner writes its whole state atomically
-  (``learner/state.py``): weights, optimiser, replay, the sampling generator, every counter and
+  (``learner/resume.py``, ``learner/state.py``): weights, optimiser, replay, the sampling generator, every counter and
   each game's stream position. Acks carry ``durable_seq``: the game may forget what lies below it
   and keeps the rest to send again. SIGTERM or SIGINT stops the learner at the next message
   boundary, with a state written. ``resume=True`` starts from the newest state of ``run_dir``.
@@ -50,13 +50,12 @@ Faults (PROTOCOL.md, "Reconnecting"):
 from __future__ import annotations
 
 import json
-import os
 import signal
 import threading
 import time
 import uuid
 from collections import deque
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -66,15 +65,14 @@ from learner.backends import Backend
 from learner.config import LearnerConfig
 from learner.metrics import EpisodeLog
 from learner.replay import FrameReplay, ShardedReplay
-from learner.state import (
-    latest_state, list_states, rng_state, save_state, set_rng_state, split, state_dir,
-)
+from learner.resume import Stream, capture, check_resumable, restore
+from learner.state import latest_state, list_states, save_state, state_dir
 from protocol.checkpoint import CheckpointError, save_weights
 from protocol.messages import (
     Ack, Bye, EnvSpec, Error, GetWeights, Hello, Message, ProtocolError, Transitions, Weights,
     WeightsMsg, Welcome,
 )
-from protocol.models import ArchSpec, param_shapes
+from protocol.models import ArchSpec
 from protocol.progress import ProgressLine
 from protocol.transport import LearnerChannel
 
@@ -84,22 +82,11 @@ class LearnerStopped(RuntimeError):
 
 
 @dataclass
-class _Stream:
-    """One game's transitions as processed: outlives its connections and a learner restart."""
-
-    next_seq: int = 0  # [frames] transitions processed
-    episode_open: bool = False  # the last one processed did not end its episode
-    durable_seq: int = 0  # [frames] transitions in the last state file
-    status: str = "active"  # "active" (connected or expected), "dropped" or "finished"
-    since: float = field(default_factory=time.monotonic, compare=False)  # of the status
-
-
-@dataclass
 class _Session:
     identity: bytes
     game_id: str
     replay: FrameReplay
-    stream: _Stream
+    stream: Stream
     received_seq: int = 0  # transitions received and checked (>= stream.next_seq while queued)
     credit: int = 0  # [frames] the game may send seqs below it (the last credit granted)
     episode_open: bool = False  # the last transition received did not end its episode
@@ -131,7 +118,7 @@ class LearnerServer:
         run_dir.mkdir(parents=True, exist_ok=True)
         restored = latest_state(run_dir) if resume else None
         if restored:  # before the logs are opened: they are cut back to the state's point
-            self._check_resumable(*restored)
+            check_resumable(self, restored[0], restored[2])
         elif list_states(run_dir):
             raise CheckpointError(f"{state_dir(run_dir)} holds the states of an earlier learner: "
                                   f"go on from them with --resume {run_dir}, or choose another "
@@ -142,7 +129,7 @@ class LearnerServer:
         self.episodes = EpisodeLog(run_dir / "episodes.jsonl")
         self.frames = 0  # transitions processed, all games together
         self.sessions: dict[bytes, _Session] = {}
-        self.streams: dict[str, _Stream] = {}  # game id -> its stream, in order of arrival
+        self.streams: dict[str, Stream] = {}  # game id -> its stream, in order of arrival
         self.snapshots: dict[int, Weights] = {0: self._weights(0)}
         self.pending: list[tuple[bytes, int]] = []
         self.done = False
@@ -150,8 +137,8 @@ class LearnerServer:
         self.progress = ProgressLine(progress)
         self.accounting = Accounting(backend.batch_size)
         # A line of counters about once a second: rates over any window can be read off later.
-        self._metrics = (run_dir / "learner_metrics.jsonl").open("a", encoding="utf-8")
-        self._metrics_at = 0.0
+        self.metrics_file = (run_dir / "learner_metrics.jsonl").open("a", encoding="utf-8")
+        self.metrics_file_at = 0.0
         self._state_frames = 0  # frames at the last state written
         # Each kept state's stream positions, oldest first: Acks advertise the oldest, so that
         # the games still hold what a resume from any kept state needs.
@@ -210,7 +197,7 @@ class LearnerServer:
             restore_signals()
             self.progress.close()
             self.episodes.close()
-            self._metrics.close()
+            self.metrics_file.close()
             self.channel.close()
 
     def _catch_signals(self):  # type: ignore[no-untyped-def]
@@ -297,7 +284,7 @@ class LearnerServer:
             del self.sessions[old.identity]
             self.pending = [(i, v) for i, v in self.pending if i != old.identity]
         shard = self.replay.shard(game)
-        stream = self.streams.setdefault(game, _Stream())
+        stream = self.streams.setdefault(game, Stream())
         if rejoin:
             self._say(f"game {game} came back as a new process: it goes on from transition "
                       f"{held:,}" + (" and its unfinished episode is dropped"
@@ -375,7 +362,7 @@ class LearnerServer:
                 self.channel.send(identity, Ack(next_seq=done, credit=done, durable_seq=done))
                 self._end(identity, finished=True)
 
-    def _ack(self, stream: _Stream, credit: int) -> Ack:
+    def _ack(self, stream: Stream, credit: int) -> Ack:
         # Without periodic states (state_period 0) the learner cannot be resumed mid-run, so the
         # game need not hold what it has sent: processed counts as durable.
         durable = stream.durable_seq if self.config.state_period else stream.next_seq
@@ -504,13 +491,13 @@ class LearnerServer:
 
     def _show_progress(self, force: bool = False) -> None:
         now = time.monotonic()
-        if not force and now - self._metrics_at < 0.5:
+        if not force and now - self.metrics_file_at < 0.5:
             return
-        self._metrics_at = now
+        self.metrics_file_at = now
         record = self.accounting.record(self.frames, self.backend.n_updates,
                                         self.episodes.episodes, self.channel.bytes_in,
                                         self.channel.bytes_out)
-        self.accounting.write(self._metrics, record)
+        self.accounting.write(self.metrics_file, record)
         self.progress.update(self.accounting.line(record, self.total_frames,
                                                   self.episodes.success_rate), force)
 
@@ -528,34 +515,8 @@ class LearnerServer:
             self._save_state()
 
     def _save_state(self) -> Path:
-        """Write the whole learner state (``learner/state.py``); what it holds becomes durable."""
-        backend = self.backend.state_dict()
-        arrays = {f"backend/{k}": v for k, v in backend.items() if isinstance(v, np.ndarray)}
-        replay = {}
-        for game, shard in self.replay.shards.items():
-            shard_state = shard.state_dict()
-            arrays.update({f"replay/{game}/{k}": v for k, v in shard_state.items()
-                           if isinstance(v, np.ndarray)})
-            replay[game] = {k: int(v) for k, v in shard_state.items()
-                            if not isinstance(v, np.ndarray)}
-        for version, weights in self.snapshots.items():
-            arrays.update({f"snapshot/{version}/{n}": a for n, a in weights.params.items()})
-        for log in (self.episodes.file, self._metrics):  # on disk before the state that counts it
-            if log:
-                log.flush()
-                os.fsync(log.fileno())
-        state = {
-            "run_id": self.run_id, "config_hash": self.config_hash, "backend": self.backend_name,
-            "frames": self.frames, "errors_sent": self.errors_sent,
-            "backend_ints": {k: int(v) for k, v in backend.items()
-                             if not isinstance(v, np.ndarray)},
-            "replay": replay, "snapshots": sorted(self.snapshots), "rng": rng_state(self.rng),
-            "streams": {game: {**asdict(stream), "since": None, "durable_seq": stream.next_seq}
-                        for game, stream in self.streams.items()},
-            "episodes": self.episodes.state(),
-            "files": {name: (self.run_dir / name).stat().st_size
-                      for name in ("episodes.jsonl", "learner_metrics.jsonl")},
-        }
+        """Write the whole learner state (``learner/resume.py``); what it holds becomes durable."""
+        arrays, state = capture(self)
         self.state_path = save_state(self.run_dir, self.frames, arrays, state,
                                      keep=self.config.states_kept)
         self._kept.append({game: stream.next_seq for game, stream in self.streams.items()})
@@ -564,43 +525,9 @@ class LearnerServer:
         self._state_frames = self.frames
         return self.state_path
 
-    def _check_resumable(self, path: Path, arrays: dict, state: dict) -> None:  # type: ignore[type-arg]
-        if state.get("config_hash") != self.config_hash:
-            raise CheckpointError(f"{path} belongs to a run with config hash "
-                                  f"{state.get('config_hash')}, not {self.config_hash}: resume "
-                                  "with the run's own config.json")
-        if self.backend_name and state.get("backend") != self.backend_name:
-            raise CheckpointError(f"{path} was written by backend {state.get('backend')!r}; "
-                                  f"resume with --backend {state.get('backend')}")
-        for name, size in state["files"].items():  # cut the logs back to the state's point
-            log = self.run_dir / name
-            have = log.stat().st_size if log.exists() else 0
-            if have < size:
-                raise CheckpointError(f"{log} is shorter ({have} bytes) than when {path} was "
-                                      f"written ({size} bytes): the run directory is damaged")
-            with log.open("rb+") as f:
-                f.truncate(size)
-
     def _restore(self, path: Path, arrays: dict, state: dict) -> None:  # type: ignore[type-arg]
-        """Continue from a state written by ``_save_state`` (``_check_resumable`` has run)."""
-        self.run_id = state["run_id"]
-        self.frames = self._state_frames = int(state["frames"])
-        self.errors_sent = int(state["errors_sent"])
-        self.backend.load_state_dict({**split(arrays, "backend"), **state["backend_ints"]})
-        for game, ints in state["replay"].items():
-            self.replay.shard(game).load_state_dict({**split(arrays, f"replay/{game}"), **ints})
-        names = [n for n, _ in param_shapes(self.arch)]
-        self.snapshots = {}
-        for version in state["snapshots"]:
-            params = split(arrays, f"snapshot/{version}")
-            self.snapshots[version] = Weights(version=version, arch_name=self.arch.name,
-                                              params={n: params[n] for n in names})
-        set_rng_state(self.rng, state["rng"])
-        for game, fields_ in state["streams"].items():
-            self.streams[game] = stream = _Stream(**{k: v for k, v in fields_.items()
-                                                     if k != "since"})
-            self.accounting.game(game).frames = stream.next_seq
-        self.episodes.load_state(state["episodes"])
+        restore(self, arrays, state)
+        self._state_frames = self.frames
         self._kept.append({game: stream.next_seq for game, stream in self.streams.items()})
         self.state_path = path
         self._say(f"resumed from {path}: {self.frames:,} frames, {self.backend.n_updates:,} "
