@@ -30,9 +30,10 @@ Faults (PROTOCOL.md, "Reconnecting"):
 
 * Durable state. Every ``state_period`` frames (at the end of the message, or round, that reaches a
   multiple) and whenever a game has finished, the learner writes its whole state atomically
-  (``learner/resume.py``, ``learner/state.py``): weights, optimiser, replay, the sampling generator, every counter and
-  each game's stream position. Acks carry ``durable_seq``: the game may forget what lies below it
-  and keeps the rest to send again. SIGTERM or SIGINT stops the learner at the next message
+  (``learner/resume.py``, ``learner/state.py``): weights, optimiser, replay, the sampling
+  generator, every counter and each game's stream position. Acks carry ``durable_seq``, the
+  position in the oldest state kept: the game may forget what lies below it and keeps the rest
+  to send again, so a resume from any kept state loses nothing. SIGTERM or SIGINT stops the learner at the next message
   boundary, with a state written. ``resume=True`` starts from the newest state of ``run_dir``.
 * A game reconnecting (its Hello says it has sent [0, next_seq) and holds [held_from, next_seq))
   goes on from the learner's count for it, resume_seq in the Welcome: the game sends again what
