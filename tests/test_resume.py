@@ -72,7 +72,8 @@ def reference(tmp_path_factory):
     return run_dir, summary
 
 
-def interrupted_run(tmp_path: Path, stop, config=None):  # type: ignore[no-untyped-def]
+def interrupted_run(tmp_path: Path, stop, config=None, states=1,  # type: ignore[no-untyped-def]
+                    after_stop=None):
     """Learner and game(s) by hand; ``stop(learner)`` at a random point after the first state;
     then ``learner --resume``. Returns (run dir, first learner's output, resumed learner's
     output, the games' outputs joined)."""
@@ -84,7 +85,7 @@ def interrupted_run(tmp_path: Path, stop, config=None):  # type: ignore[no-untyp
     games = [start_game(config_path, endpoint, i) for i in range(config.learner.games)]
     resumed = None
     try:
-        wait_for(lambda: list_states(run_dir), 120, "the first state")
+        wait_for(lambda: len(list_states(run_dir)) >= states, 120, f"{states} state(s)")
         delay = random.uniform(0.0, 1.5)  # a random point (printed, should it ever fail)
         print(f"stopping the learner {delay:.2f} s after its first state")
         time.sleep(delay)
@@ -92,6 +93,8 @@ def interrupted_run(tmp_path: Path, stop, config=None):  # type: ignore[no-untyp
             "the run ended before the fault"
         stop(learner)
         first_out, _ = learner.communicate(timeout=60)
+        if after_stop:
+            after_stop(run_dir)
         assert all(g.poll() is None for g in games)  # they wait for the learner to come back
         resumed = resume_learner(run_dir, endpoint)
         game_outs = [g.communicate(timeout=240)[0] for g in games]
@@ -140,6 +143,25 @@ def test_a_killed_learner_resumes_and_the_run_equals_an_uninterrupted_one(refere
     assert params_bytes(run_dir / final) == params_bytes(ref_dir / final)
     if how == "sigkill":
         assert resent > 0 or "resumed from" in resumed_out
+
+
+def test_resuming_from_the_state_before_the_newest_loses_nothing_either(reference, tmp_path):
+    """The newest state is damaged; moved away, the one before it serves with the game alive."""
+    ref_dir, _ = reference
+    moved = []
+
+    def move_newest(run_dir: Path) -> None:
+        newest = list_states(run_dir)[-1]
+        moved.append(newest.name)
+        newest.rename(tmp_path / newest.name)
+
+    run_dir, _, resumed_out, game_out = interrupted_run(
+        tmp_path, lambda p: p.send_signal(signal.SIGKILL), states=2, after_stop=move_newest)
+    assert moved and moved[0] not in resumed_out and "resumed from" in resumed_out
+    assert game_counts(game_out)[:2] == (6_000, 1)
+    assert episode_rows(run_dir) == episode_rows(ref_dir)
+    final = "checkpoints/final.safetensors"
+    assert params_bytes(run_dir / final) == params_bytes(ref_dir / final)
 
 
 def test_two_lockstep_games_and_a_killed_learner_give_the_same_run_resumed(tmp_path):
