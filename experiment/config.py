@@ -61,8 +61,9 @@ def paper_profile() -> RunConfig:
     return RunConfig(env=EnvConfig(obs="pixels"),
                      acting=ActingConfig(epsilon=EpsilonSchedule(1.0, 0.1, 1_000_000),
                                          weight_period=1_000, weight_lag=1_000, send_batch=50),
-                     # A pixel state holds the 354 MB replay: one every 25,000 frames, while
-                     # the game holds up to 25,000 undurable transitions (about 180 MB).
+                     # A pixel state holds the 354 MB replay (1.6 s to write here): one every
+                     # 25,000 frames; the game holds up to two periods of transitions that the
+                     # oldest kept state lacks (50,000 x 7.2 kB, about 360 MB).
                      learner=LearnerConfig(learning_starts=10_000, train_period=4,
                                            credit_window=4_000, state_period=25_000),
                      total_frames=4_300_000)
