@@ -421,8 +421,12 @@ def conformance_learner(endpoint: str, config_path: Path) -> None:
     from protocol.conformance import check_learner
 
     config = load_config(config_path)
-    _print_checks(check_learner(endpoint, env_spec(config.env), config_hash(config),
-                                mode=config.acting.mode))
+    try:
+        checks = check_learner(endpoint, env_spec(config.env), config_hash(config),
+                               mode=config.acting.mode)
+    except ValueError as exc:  # e.g. a non-loopback endpoint (protocol/security.py)
+        fail(f"conformance: {exc}")
+    _print_checks(checks)
 
 
 @conformance.command("game")
@@ -438,8 +442,12 @@ def conformance_game(endpoint: str, config_path: Path) -> None:
     from protocol.conformance import check_game
 
     config = load_config(config_path)
-    _print_checks(check_game(endpoint, env_spec(config.env), config.acting.weight_period,
-                             config.acting.weight_lag, config.total_frames))
+    try:
+        checks = check_game(endpoint, env_spec(config.env), config.acting.weight_period,
+                            config.acting.weight_lag, config.total_frames)
+    except ValueError as exc:
+        fail(f"conformance: {exc}")
+    _print_checks(checks)
 
 
 def _print_checks(checks) -> None:  # type: ignore[no-untyped-def]
