@@ -84,6 +84,7 @@ def learner_alone(config: RunConfig, frames: int, warmup: int) -> float:
 
     from game.client import env_spec
     from learner.backends import make_backend
+    from learner.resume import Stream
     from learner.server import LearnerServer, _Session
     from protocol.models import arch_for
 
@@ -97,7 +98,8 @@ def learner_alone(config: RunConfig, frames: int, warmup: int) -> float:
                                run_dir=Path(tmp), endpoint=free_endpoint(),
                                weight_period=config.acting.weight_period,
                                weight_lag=config.acting.weight_lag, progress=False)
-        session = _Session(b"g", "g")
+        stream = server.streams.setdefault("g", Stream())
+        session = _Session(b"g", "g", server.replay.shard("g"), stream)
         start = None
         for batch in batches:
             if start is None and batch.seq >= warmup:
@@ -129,6 +131,7 @@ def record_batches(config: RunConfig, frames: int) -> list:  # type: ignore[type
         client._record(start_frame, action, reward, terminated, truncated, 1, 1.0,
                        OUTCOME_CODE[(info["outcome"], info["collided_with"])], client._frame(obs))
         start_frame = None
+        client.frames += 1
         if terminated or truncated:
             obs, _ = client.env.reset()
             start_frame = client._frame(obs)
