@@ -58,7 +58,8 @@ def null_learner(endpoint: str, config_json: str) -> None:
             channel.send(identity, WeightsMsg(weights=Weights(version=version, arch_name=arch.name,
                                                               params=params)))
         elif isinstance(msg, Bye):
-            channel.send(identity, Ack(next_seq=msg.frames, credit=big, durable_seq=msg.frames))
+            channel.send(identity, Ack(next_seq=msg.frames, credit=msg.frames,
+                                       durable_seq=msg.frames))
             return
 
 

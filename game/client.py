@@ -121,6 +121,7 @@ class GameClient:
         self._held: deque[Transitions] = deque()  # sent, not yet durable: sent again if need be
         self._requested: set[int] = set()  # weight versions asked for and not yet received
         self._bye: Bye | None = None
+        self._finished = False  # the learner acknowledged the Bye
         self.reconnects = 0
         self.resent = 0  # [frames] transitions sent again after reconnecting
         self.episodes = 0
@@ -187,8 +188,9 @@ class GameClient:
             self._flush()
             self._bye = Bye(game_id=self.game_id, frames=self.frames, episodes=self.episodes)
             self._send(self._bye)
-            # Durable, not just processed: only then may the game forget its transitions.
-            self._wait(lambda: self._durable >= self.frames, "the final ack")
+            # The Bye's own Ack (no credit left, all durable), not just any: only then is the Bye
+            # surely in, and the game may forget its transitions.
+            self._wait(lambda: self._finished, "the final ack")
             self._show_progress(total_frames, started, force=True)
         finally:
             self.progress.close()
@@ -362,6 +364,9 @@ class GameClient:
             self.credit = max(self.credit, msg.credit)
             self._acked = max(self._acked, msg.next_seq)
             self._durable = max(self._durable, msg.durable_seq)
+            # PROTOCOL.md: the answer to Bye is the one Ack with no credit beyond next_seq.
+            self._finished |= self._bye is not None and \
+                msg.next_seq == msg.credit == msg.durable_seq == self.frames
             while self._held and self._held[0].seq + len(self._held[0].actions) <= self._durable:
                 self._held.popleft()
         elif isinstance(msg, WeightsMsg):

@@ -74,7 +74,7 @@ def capture(server: LearnerServer) -> tuple[dict[str, np.ndarray], dict[str, Any
         "replay": replay, "snapshots": sorted(server.snapshots), "rng": rng_state(server.rng),
         "streams": {game: {**asdict(stream), "since": None, "durable_seq": stream.next_seq}
                     for game, stream in server.streams.items()},
-        "episodes": server.episodes.state(),
+        "episodes": server.episodes.state(), "degraded": server.degraded,
         "files": {name: (server.run_dir / name).stat().st_size for name in LOGS},
     }
     return arrays, state
@@ -120,3 +120,4 @@ def restore(server: LearnerServer, arrays: dict[str, np.ndarray], state: dict[st
                                                   if k != "since"})
         server.accounting.game(game).frames = stream.next_seq
     server.episodes.load_state(state["episodes"])
+    server.degraded = bool(state["degraded"])

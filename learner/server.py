@@ -78,6 +78,9 @@ from protocol.progress import ProgressLine
 from protocol.transport import LearnerChannel
 
 
+PROBE_AFTER = 1.0  # [s] of silence before the learner checks that a game's connection exists
+
+
 class LearnerStopped(RuntimeError):
     """The learner could not finish the run (a dead or incompatible game)."""
 
@@ -93,6 +96,7 @@ class _Session:
     episode_open: bool = False  # the last transition received did not end its episode
     queue: deque[Transitions] = field(default_factory=deque)  # received, not yet processed
     bye: bool = False  # said Bye; ends once its queue is processed
+    probed: float = 0.0  # [s] monotonic time of the last repeated Ack (_drop_silent)
     last_seen: float = field(default_factory=time.monotonic)
 
 
@@ -134,6 +138,7 @@ class LearnerServer:
         self.snapshots: dict[int, Weights] = {0: self._weights(0)}
         self.pending: list[tuple[bytes, int]] = []
         self.done = False
+        self.degraded = False  # lockstep rounds given up (a game died or came back new)
         self.errors_sent = 0
         self.progress = ProgressLine(progress)
         self.accounting = Accounting(backend.batch_size)
@@ -291,6 +296,7 @@ class LearnerServer:
                       f"{held:,}" + (" and its unfinished episode is dropped"
                                      if stream.episode_open else ""))
             stream.episode_open = False  # its next batch starts an episode (ends the open one)
+            self._degrade(f"game {game} came back as a new process")
         # A finished game may come back too (its last Ack was lost): it says Bye again.
         stream.status, stream.since = "active", time.monotonic()
         self.sessions[identity] = _Session(identity, game, shard, stream, received_seq=held,
@@ -302,6 +308,9 @@ class LearnerServer:
             run_id=self.run_id, arch=self.arch, weights=weights or self._weights(self.frames),
             weight_period=self.weight_period, weight_lag=self.weight_lag,
             credit=held + self.config.credit_window, resume_seq=held))
+        if rejoin and self.config.state_period:
+            # The new process holds nothing below `held`: a state there keeps it resumable.
+            self._save_state()
 
     # ------------------------------------------------------------------------------- ingest
     def _receive(self, session: _Session, batch: Transitions) -> None:
@@ -327,7 +336,15 @@ class LearnerServer:
 
     @property
     def _lockstep(self) -> bool:
-        return self.mode == "deterministic" and self.config.games > 1
+        return self.mode == "deterministic" and self.config.games > 1 and not self.degraded
+
+    def _degrade(self, why: str) -> None:
+        """Lockstep rounds end for good: a game is gone or came back as a new process, so the
+        run is no longer reproducible, and the others go on with messages taken as they come."""
+        if self._lockstep:
+            self.degraded = True
+            self._say(f"{why}: the deterministic rounds end here; the other games go on, their "
+                      "messages processed as they arrive (this run is no longer reproducible)")
 
     def _round_ready(self) -> bool:
         """Lockstep: every game the run expects has joined, and each active one has a message."""
@@ -422,6 +439,7 @@ class LearnerServer:
         session = self.sessions.pop(identity)
         if not finished and session.stream.status == "active":
             session.stream.status, session.stream.since = "dropped", time.monotonic()
+            self._degrade(f"game {session.game_id} is gone")
         self.pending = [(i, v) for i, v in self.pending if i != identity]
         if len(self.streams) >= self.config.games and all(
                 s.status == "finished" for s in self.streams.values()):
@@ -430,20 +448,40 @@ class LearnerServer:
             self._process()  # the others may now have full rounds
 
     def _drop_silent(self) -> None:
+        """End the sessions of dead games: gone (their connection closed, which a repeated Ack
+        reveals at once) or hung (silent past idle_timeout while owed nothing: a game blocked on
+        the learner, on its credit, its weights or a round, is waiting, not dead)."""
         now, limit = time.monotonic(), self.config.idle_timeout
         for identity, session in list(self.sessions.items()):
-            if identity in self.sessions and now - session.last_seen > limit:
-                self._say(f"game {session.game_id} silent for {now - session.last_seen:.0f} s "
-                          f"(limit {limit:g} s): treated as dead; the other games go on, and it "
-                          f"may come back to go on from transition {session.stream.next_seq:,}")
-                self._end(identity, finished=False)
+            silent = now - session.last_seen
+            if identity not in self.sessions or silent < PROBE_AFTER or \
+                    now - session.probed < PROBE_AFTER:
+                continue
+            session.probed = now
+            # An Ack it already has: harmless, and ROUTER_MANDATORY says if the id is gone.
+            self.channel.send(identity, self._ack(session.stream, session.credit
+                                                  - session.stream.next_seq))
+            if self.channel.gone:
+                reason = "its connection is gone"
+            elif silent > limit and not self._owes(session):
+                reason = f"silent for {silent:.0f} s (limit {limit:g} s)"
+            else:
+                continue
+            self._say(f"game {session.game_id}: {reason}: treated as dead; it may come back to "
+                      f"go on from transition {session.stream.next_seq:,}")
+            self._end(identity, finished=False)
         connected = {s.game_id for s in self.sessions.values()}
         for game, stream in self.streams.items():  # expected back after a resume, not come
             if stream.status == "active" and game not in connected and now - stream.since > limit:
                 stream.status, stream.since = "dropped", now
                 self._say(f"game {game} has not come back within {limit:g} s; the others go on")
-                if self._lockstep:
-                    self._process()
+                self._degrade(f"game {game} did not come back")
+                self._process()
+
+    def _owes(self, session: _Session) -> bool:
+        """The learner has yet to answer ``session``: it may wait as long as it needs."""
+        return bool(session.queue) or session.received_seq >= session.credit or any(
+            identity == session.identity for identity, _ in self.pending)
 
     # ------------------------------------------------------------------------------- weights
     def _get_weights(self, session: _Session, version: int) -> None:
@@ -459,6 +497,13 @@ class LearnerServer:
             raise ProtocolError("out_of_order", f"GetWeights.version {version} is past the "
                                 f"{session.received_seq} transitions this game has sent",
                                 "get_weights")
+        if version <= self._version() and version not in self.snapshots and self.degraded:
+            # Not reproducible any more: the nearest newer snapshot, or the current weights.
+            newer = [v for v in self.snapshots if v >= version]
+            params = (self.snapshots[min(newer)] if newer else self._weights(version)).params
+            self._send_weights(identity, Weights(version=version, arch_name=self.arch.name,
+                                                 params=params))
+            return
         if version <= self._version() and version not in self.snapshots:
             raise ProtocolError("bad_field", f"GetWeights.version {version} is too old; the "
                                 f"oldest kept is {min(self.snapshots)}", "get_weights")
@@ -520,6 +565,8 @@ class LearnerServer:
         arrays, state = capture(self)
         self.state_path = save_state(self.run_dir, self.frames, arrays, state,
                                      keep=self.config.states_kept)
+        if self._kept and self.frames == self._state_frames:
+            self._kept.pop()  # the same file, written again
         self._kept.append({game: stream.next_seq for game, stream in self.streams.items()})
         for game, stream in self.streams.items():
             stream.durable_seq = self._kept[0].get(game, 0)

@@ -93,6 +93,7 @@ class LearnerChannel:
         self.endpoint = self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
         self.bytes_in = 0
         self.bytes_out = 0
+        self.gone = False  # the last send failed because no connection has that routing id
 
     def poll(self, timeout_s: float) -> bool:
         return bool(self.sock.poll(int(timeout_s * 1000), zmq.POLLIN))
@@ -111,13 +112,18 @@ class LearnerChannel:
             return identity, exc
 
     def send(self, identity: bytes, msg: Message) -> bool:
-        """Send ``msg`` to one game; False if that game is gone (ROUTER_MANDATORY)."""
+        """Send ``msg`` to one game; False if that game is gone or its queue is full
+        (``gone`` tells which)."""
         data = encode(msg)
+        self.gone = False
         try:
             # Never blocks: a game that does not read its replies fills its queue, and then
             # its replies are dropped rather than the learner stopping for every game.
             self.sock.send_multipart([identity, data], copy=False, flags=zmq.NOBLOCK)
-        except zmq.ZMQError:  # zmq.Again (its queue is full) or EHOSTUNREACH (it is gone)
+        except zmq.Again:
+            return False
+        except zmq.ZMQError:  # EHOSTUNREACH (ROUTER_MANDATORY): no connection has that id
+            self.gone = True
             return False
         self.bytes_out += len(data)
         return True

@@ -86,7 +86,7 @@ def test_game_obeys_credit_and_acts_with_the_versions_it_asked_for():
             channel.send(game, WeightsMsg(weights=weights(msg.version)))
         elif isinstance(msg, Bye):
             assert msg.frames == next_seq == 600
-            channel.send(game, Ack(next_seq=600, credit=10_000, durable_seq=600))
+            channel.send(game, Ack(next_seq=600, credit=600, durable_seq=600))
             done = True
     thread.join(10)
     channel.close()

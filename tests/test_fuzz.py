@@ -608,6 +608,9 @@ class Peer:
                 self.expected.clear()
                 return problems + [f"{self.name}: no reply to {what} within {timeout} s"]
             reply = decode(self.sock.recv())
+            if isinstance(reply, Ack):  # the learner checking a silent game is still there
+                self.expected.appendleft((codes, what))
+                continue
             if not isinstance(reply, Error):
                 problems.append(f"{self.name}: {what} was answered with {reply.kind}, not Error")
             elif reply.code not in codes:

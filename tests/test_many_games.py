@@ -70,7 +70,7 @@ def _game(config_path: Path, endpoint: str, index: int) -> subprocess.Popen:
 
 def test_async_a_late_game_joins_and_a_dead_game_is_dropped(tmp_path):
     config = short_config(**{"learner.games": 3, "acting.mode": "async", "total_frames": 4_000,
-                             "learner.idle_timeout": 4.0, "learner.join_timeout": 60.0})
+                             "learner.idle_timeout": 4.0, "learner.join_timeout": 10.0})
     path = tmp_path / "c.json"
     save_config(config, path)
     endpoint = free_endpoint()
@@ -88,7 +88,7 @@ def test_async_a_late_game_joins_and_a_dead_game_is_dropped(tmp_path):
     assert first.wait(120) == 0 and late.wait(120) == 0
     out, _ = learner.communicate(timeout=120)
     assert learner.returncode == 0, out
-    assert "game game-1 silent" in out and "treated as dead" in out
+    assert "game game-1: its connection is gone: treated as dead" in out  # at once, by a probe
     summary = json.loads((tmp_path / "run" / "learner_summary.json").read_text())
     games = {g for g, _, _ in _episodes(tmp_path / "run")}
     assert games == {"game-0", "game-1", "game-2"} and summary["games"] == 3

@@ -253,10 +253,13 @@ def test_save_state_keeps_the_previous_file_until_the_new_one_is_complete(tmp_pa
     assert load_state(third)[1] == {"frames": 300}
 
 
-def test_a_game_killed_mid_episode_comes_back_while_the_other_goes_on(tmp_path):
-    """Two async games; game-1 is SIGKILLed mid-run and started again with the same index."""
-    config = short_config(**{"learner.games": 2, "acting.mode": "async", "total_frames": 3_000,
-                                      "eval_episodes": 0, "learner.idle_timeout": 30.0})
+@pytest.mark.parametrize("mode", ["async", "deterministic"])
+def test_a_game_killed_mid_episode_comes_back_while_the_other_goes_on(tmp_path, mode):
+    """Two games; game-1 is SIGKILLed mid-run and started again with the same index. In
+    deterministic mode the lockstep rounds end there (the other is never dropped as silent
+    while it waits for them)."""
+    config = short_config(**{"learner.games": 2, "acting.mode": mode, "total_frames": 3_000,
+                             "eval_episodes": 0, "learner.idle_timeout": 30.0})
     config_path = tmp_path / "config.json"
     save_config(config, config_path)
     run_dir, endpoint = tmp_path / "run", free_endpoint()
@@ -287,6 +290,9 @@ def test_a_game_killed_mid_episode_comes_back_while_the_other_goes_on(tmp_path):
     assert back.returncode == 0, back_out
     assert games[0].returncode == 0 and learner.returncode == 0, learner_out
     assert "came back as a new process" in learner_out
+    assert "game game-0" not in learner_out  # never taken for dead
+    if mode == "deterministic":
+        assert "no longer reproducible" in learner_out
     summary = json.loads((run_dir / "learner_summary.json").read_text())
     assert summary["games_finished"] == 2
     # game-0 played its 3,000; game-1's count went on where the learner held it, to 3,000.
