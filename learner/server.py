@@ -345,6 +345,7 @@ class LearnerServer:
             self.degraded = True
             self._say(f"{why}: the deterministic rounds end here; the other games go on, their "
                       "messages processed as they arrive (this run is no longer reproducible)")
+            self._serve_pending()  # versions the rounds would have made: from what there is
 
     def _round_ready(self) -> bool:
         """Lockstep: every game the run expects has joined, and each active one has a message."""
@@ -497,14 +498,7 @@ class LearnerServer:
             raise ProtocolError("out_of_order", f"GetWeights.version {version} is past the "
                                 f"{session.received_seq} transitions this game has sent",
                                 "get_weights")
-        if version <= self._version() and version not in self.snapshots and self.degraded:
-            # Not reproducible any more: the nearest newer snapshot, or the current weights.
-            newer = [v for v in self.snapshots if v >= version]
-            params = (self.snapshots[min(newer)] if newer else self._weights(version)).params
-            self._send_weights(identity, Weights(version=version, arch_name=self.arch.name,
-                                                 params=params))
-            return
-        if version <= self._version() and version not in self.snapshots:
+        if version <= self._version() and version not in self.snapshots and not self.degraded:
             raise ProtocolError("bad_field", f"GetWeights.version {version} is too old; the "
                                 f"oldest kept is {min(self.snapshots)}", "get_weights")
         self.pending.append((identity, version))
@@ -515,6 +509,12 @@ class LearnerServer:
         for identity, version in self.pending:
             if version in self.snapshots:
                 self._send_weights(identity, self.snapshots[version])
+            elif self.degraded and version <= self._version():
+                # Not reproducible any more: the nearest newer snapshot, or the current weights.
+                newer = [v for v in self.snapshots if v >= version]
+                params = (self.snapshots[min(newer)] if newer else self._weights(version)).params
+                self._send_weights(identity, Weights(version=version, arch_name=self.arch.name,
+                                                     params=params))
             else:
                 still.append((identity, version))
         self.pending = still
