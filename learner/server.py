@@ -13,28 +13,31 @@ One loop, one thread, in a fixed order, which is what makes a run reproducible:
    it is ``credit_window`` frames ahead of the learner.
 3. GetWeights(v) → the weights as they were when every game had sent v frames (deferred until
    then); GetWeights(-1) → the current weights at once (async mode).
-4. Bye → Ack once all of that game's transitions are processed; when ``games`` games have ended
-   (Bye, or silence past ``idle_timeout``) and none is connected, the final checkpoint is written.
+4. Bye → a state, then the final Ack once all of that game's transitions are processed; when all
+   ``games`` games have finished, or none is connected and none comes back within
+   ``join_timeout``, the final checkpoint is written.
 
 Many games (Ape-X style): each game has its own id, seed and replay shard; their transitions
 interleave in one sampled replay. In deterministic mode the interleaving is fixed: messages are
 processed in rounds, one message from each game per round in game-id order, so the run does not
 depend on arrival order (every game of a run sends the same sequence of message sizes, since
 they flush at the same frame counts). What deterministic mode cannot keep: a game that dies
-mid-run (the others go on in rounds without it, and the result then depends on when it died).
-Async mode processes messages as they arrive.
+mid-run or comes back as a new process. That ends the rounds for the rest of the run (said on the
+console): the others go on with their messages processed as they arrive. A learner that dies is
+another matter: resumed, it gives the very same run. Async mode processes messages as they arrive.
 
 A bad message gets an Error reply and is otherwise ignored; the learner keeps running.
 
-Faults (PROTOCOL.md, "Reconnecting"):
+Faults (PROTOCOL.md, section 11):
 
 * Durable state. Every ``state_period`` frames (at the end of the message, or round, that reaches a
   multiple) and whenever a game has finished, the learner writes its whole state atomically
   (``learner/resume.py``, ``learner/state.py``): weights, optimiser, replay, the sampling
   generator, every counter and each game's stream position. Acks carry ``durable_seq``, the
   position in the oldest state kept: the game may forget what lies below it and keeps the rest
-  to send again, so a resume from any kept state loses nothing. SIGTERM or SIGINT stops the learner at the next message
-  boundary, with a state written. ``resume=True`` starts from the newest state of ``run_dir``.
+  to send again, so a resume from any kept state loses nothing. SIGTERM or SIGINT stops the
+  learner at the next message boundary, with a state written. ``resume=True`` starts from the
+  newest state of ``run_dir``.
 * A game reconnecting (its Hello says it has sent [0, next_seq) and holds [held_from, next_seq))
   goes on from the learner's count for it, resume_seq in the Welcome: the game sends again what
   the learner lacks, so nothing is lost or counted twice, and in deterministic mode the run is the
@@ -44,8 +47,10 @@ Faults (PROTOCOL.md, "Reconnecting"):
   transition ends: it is never sampled past it and never counted as an episode (no line in
   episodes.jsonl). A run with such a rejoin is not reproducible.
 * A new Hello for a game id that is still connected replaces the old connection (the old process
-  is taken to be dead); a game silent for ``idle_timeout`` is dropped and may come back the same
-  way, while the others go on.
+  is taken to be dead). The learner repeats a silent game's last Ack about once a second: if no
+  connection has its id any more, the game is dead and dropped at once. A connected game is
+  dropped only when silent past ``idle_timeout`` while the learner owes it nothing. A dropped
+  game may come back the same way, while the others go on.
 """
 
 from __future__ import annotations
