@@ -43,7 +43,6 @@ class EpisodeLog:
 
     def __init__(self, path: Path | None, window: int = 100) -> None:
         self._file: IO[str] | None = path.open("a", encoding="utf-8") if path else None
-        self.file = self._file  # for the learner's state: flushed and fsynced before it
         self.episodes = 0
         self.recent_goals: deque[bool] = deque(maxlen=window)
         self.recent_returns: deque[float] = deque(maxlen=window)
@@ -72,6 +71,11 @@ class EpisodeLog:
             self.recent_goals.append(name == "goal")
             self.recent_returns.append(episode.ret)
             self.start(game)
+
+    @property
+    def file(self) -> IO[str] | None:
+        """The open log (the learner's state flushes and fsyncs it first), or None."""
+        return self._file
 
     def state(self) -> dict[str, object]:
         """What a resumed learner needs to go on counting (JSON-ready)."""
@@ -104,7 +108,7 @@ class EpisodeLog:
     def close(self) -> None:
         if self._file:
             self._file.close()
-            self._file = self.file = None
+            self._file = None
 
 
 def read_episodes(path: Path) -> list[dict[str, object]]:

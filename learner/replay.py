@@ -76,6 +76,16 @@ class Batch:
         """Number of transitions B."""
         return int(self.actions.shape[0])
 
+    def check_fits(self, in_shape: tuple[int, ...], n_actions: int, obs_dtype: type) -> None:
+        """ValueError unless obs is (B, *in_shape) of ``obs_dtype`` and every action < n_actions
+        (what a backend checks before an update)."""
+        want = (self.batch_size, *in_shape)
+        if self.obs.shape != want or self.obs.dtype != obs_dtype:
+            raise ValueError(f"batch.obs: expected {want} {np.dtype(obs_dtype)}, "
+                             f"got {self.obs.shape} {self.obs.dtype}")
+        if self.actions.min() < 0 or self.actions.max() >= n_actions:
+            raise ValueError(f"batch.actions: must lie in [0, {n_actions})")
+
 
 class FrameReplay:
     """Circular replay storing each frame once; see the module docstring for the full spec.

@@ -16,7 +16,8 @@ outcomes, the sampling generator's state, the run id, backend and config hash, a
 of ``episodes.jsonl`` and ``learner_metrics.jsonl`` when the state was taken (a resumed learner
 cuts them back there, so that nothing is counted twice). No pickle: arrays and JSON only.
 
-Writes are atomic: a temporary file in the same directory, fsync, rename, fsync of the directory.
+Writes are atomic (``protocol.checkpoint.write_safetensors``: a temporary file in the same
+directory, fsync, rename, fsync of the directory).
 The newest ``keep`` states are kept, so when the newest one is damaged the one before is intact.
 """
 
@@ -24,7 +25,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
 from collections.abc import Mapping
 from pathlib import Path
@@ -32,9 +32,7 @@ from typing import Any
 
 import numpy as np
 from safetensors import SafetensorError, safe_open
-from safetensors.numpy import save_file
-
-from protocol.checkpoint import CheckpointError
+from protocol.checkpoint import CheckpointError, read_safetensors, write_safetensors
 
 FORMAT = "trl-learner-state-1"
 STATE_DIR = "state"
@@ -73,16 +71,7 @@ def save_state(run_dir: Path, frames: int, arrays: Mapping[str, np.ndarray],
     meta = {"format": FORMAT, "digest": _digest(tensors, text), "state": text}
     for stale in folder.glob(".state-*.tmp-*"):  # left by a learner killed while writing
         stale.unlink(missing_ok=True)
-    tmp = folder / f".{path.name}.tmp-{os.getpid()}"
-    save_file(tensors, str(tmp), metadata=meta)
-    with tmp.open("rb+") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    dir_fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)  # the rename itself survives a crash
-    finally:
-        os.close(dir_fd)
+    write_safetensors(path, tensors, meta)
     for old in list_states(run_dir)[:-keep]:
         old.unlink(missing_ok=True)
     return path
@@ -90,15 +79,7 @@ def save_state(run_dir: Path, frames: int, arrays: Mapping[str, np.ndarray],
 
 def load_state(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """(arrays, state) of a state file; CheckpointError naming the file if it is unusable."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"learner state {path} does not exist")
-    try:
-        with safe_open(str(path), framework="numpy") as f:
-            meta = dict(f.metadata() or {})
-            arrays = {k: f.get_tensor(k) for k in f.keys()}
-    except (SafetensorError, OSError, ValueError) as exc:
-        raise CheckpointError(f"learner state {path} is truncated or corrupt: {exc}") from None
+    arrays, meta = read_safetensors(path, "learner state")
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a {FORMAT} file (format {meta.get('format')!r})")
     if _digest(arrays, meta.get("state", "")) != meta.get("digest"):

@@ -17,8 +17,8 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
-from safetensors import SafetensorError
-from safetensors.numpy import load_file, save
+from safetensors import SafetensorError, safe_open
+from safetensors.numpy import save_file
 
 from protocol.models import ArchSpec, param_shapes
 
@@ -40,14 +40,35 @@ def arch_from_json(text: str) -> ArchSpec:
                     hidden=tuple(d["hidden"]))
 
 
-def atomic_write(path: Path, data: bytes) -> None:
+def write_safetensors(path: Path, tensors: Mapping[str, np.ndarray],
+                      metadata: Mapping[str, str]) -> Path:
+    """Write a safetensors file atomically: a temporary file beside it (``.NAME.tmp-PID``),
+    fsync, rename over ``path``, fsync of the directory (so the rename survives a crash too)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with tmp.open("wb") as f:
-        f.write(data)
-        f.flush()
+    save_file(dict(tensors), str(tmp), metadata=dict(metadata))
+    with tmp.open("rb+") as f:
         os.fsync(f.fileno())
     os.replace(tmp, path)
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+    return path
+
+
+def read_safetensors(path: Path, what: str) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """(tensors, metadata) of a safetensors file, in one read; CheckpointError naming ``what``
+    and the file when it is missing, truncated or corrupt."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{what} {path} does not exist")
+    try:
+        with safe_open(str(path), framework="numpy") as f:
+            return {k: f.get_tensor(k) for k in f.keys()}, dict(f.metadata() or {})
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{what} {path} is truncated or corrupt: {exc}") from None
 
 
 def save_weights(path: Path, arch: ArchSpec, params: Mapping[str, np.ndarray],
@@ -60,23 +81,12 @@ def save_weights(path: Path, arch: ArchSpec, params: Mapping[str, np.ndarray],
     meta = {k: str(v) for k, v in metadata.items()}
     meta.update(format=FORMAT, arch=arch_to_json(arch), order=json.dumps([n for n, _ in want]))
     tensors = {name: np.ascontiguousarray(a, dtype=np.float32) for name, a in params.items()}
-    atomic_write(path, save(tensors, metadata=meta))
-    return path
+    return write_safetensors(path, tensors, meta)
 
 
 def load_weights(path: Path) -> tuple[ArchSpec, dict[str, np.ndarray], dict[str, str]]:
     """(architecture, parameters in protocol order, metadata); CheckpointError if unusable."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint {path} does not exist")
-    try:
-        from safetensors import safe_open
-
-        with safe_open(str(path), framework="numpy") as f:
-            meta = dict(f.metadata() or {})
-        tensors = load_file(str(path))
-    except (SafetensorError, OSError, ValueError) as exc:
-        raise CheckpointError(f"checkpoint {path} is truncated or corrupt: {exc}") from None
+    tensors, meta = read_safetensors(path, "checkpoint")
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"checkpoint {path} is not a {FORMAT} file "
                               f"(format {meta.get('format')!r})")

@@ -194,7 +194,7 @@ class NumpyDQN:
 
     def update(self, batch: Batch) -> dict[str, float]:
         """One Adam step on the batch; returns loss [scaled], q_mean [reward units], grad_norm."""
-        self._check(batch)
+        batch.check_fits(tuple(self.arch.in_shape), self.arch.n_actions, np.float32)
         cfg = self.config
         n = batch.batch_size
         both, acts, target_acts = self._buffers(n)
@@ -328,11 +328,3 @@ class NumpyDQN:
                                 [np.empty((2 * n, w), np.float32) for w in widths],
                                 [np.empty((n, w), np.float32) for w in widths])
         return self._scratch[n]
-
-    def _check(self, batch: Batch) -> None:
-        want = (batch.batch_size, *self.arch.in_shape)
-        if batch.obs.shape != want or batch.obs.dtype != np.float32:
-            raise ValueError(f"batch.obs: expected {want} float32, "
-                             f"got {batch.obs.shape} {batch.obs.dtype}")
-        if batch.actions.min() < 0 or batch.actions.max() >= self.arch.n_actions:
-            raise ValueError(f"batch.actions: must lie in [0, {self.arch.n_actions})")

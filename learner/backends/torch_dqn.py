@@ -205,7 +205,7 @@ class TorchDQN:
 
     def update(self, batch: Batch) -> dict[str, float]:
         """One Adam step on the batch; returns loss [scaled], q_mean [reward units], grad_norm."""
-        self._check(batch)
+        batch.check_fits(tuple(self.arch.in_shape), self.arch.n_actions, self._obs_dtype)
         cfg = self.config
         obs, next_obs = self._tensor(batch.obs), self._tensor(batch.next_obs)
         actions = self._tensor(batch.actions)
@@ -278,14 +278,6 @@ class TorchDQN:
             for i, n in enumerate(names)}
         self._optim.load_state_dict(optim_state)  # moves the moments onto the parameters' device
         self.n_updates = n_updates
-
-    def _check(self, batch: Batch) -> None:
-        want = (batch.batch_size, *self.arch.in_shape)
-        if batch.obs.shape != want or batch.obs.dtype != self._obs_dtype:
-            raise ValueError(f"batch.obs: expected {want} {np.dtype(self._obs_dtype)}, "
-                             f"got {batch.obs.shape} {batch.obs.dtype}")
-        if batch.actions.min() < 0 or batch.actions.max() >= self.arch.n_actions:
-            raise ValueError(f"batch.actions: must lie in [0, {self.arch.n_actions})")
 
     def _tensor(self, array: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(array).to(self.device)
