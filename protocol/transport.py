@@ -17,6 +17,7 @@ from protocol.messages import DEFAULT_MAX_MESSAGE_BYTES, Error, Message, Protoco
 from protocol.security import Security, secure_client, secure_server
 
 DEFAULT_ENDPOINT = "tcp://127.0.0.1:5555"
+CLOSE_LINGER_MS = 1000  # [ms] the learner's socket, closing, waits this long at most for its sends
 
 
 class PeerTimeout(RuntimeError):
@@ -129,7 +130,9 @@ class LearnerChannel:
         return True
 
     def close(self) -> None:
-        self.sock.close(linger=0)
+        # Replies still queued (a game's final Ack) get up to CLOSE_LINGER_MS to leave; a dead
+        # game cannot hold the close up longer than that.
+        self.sock.close(linger=CLOSE_LINGER_MS)
         if self._auth is not None:
             self._auth.stop()
             self._auth = None
