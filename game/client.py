@@ -390,7 +390,8 @@ class GameClient:
             while self.channel.poll(0):
                 self._handle(self._recv(0, "a message"))
         except PeerLost as lost:
-            self._reconnect(lost)
+            if not self._finished:  # after the Bye's own Ack, a learner that closes is done
+                self._reconnect(lost)
 
     def _wait(self, ready, what: str) -> None:  # type: ignore[no-untyped-def]
         self._drain()

@@ -260,6 +260,9 @@ def secure_client(sock: zmq.Socket, endpoint: str, security: Security | None) ->
     return HandshakeWatch(sock, endpoint, keys)
 
 
+LOST_GRACE_S = 0.5  # [s] once a connection is seen broken, how long messages under way may take
+
+
 _FAILED = {zmq.EVENT_HANDSHAKE_FAILED_AUTH: "refused by the learner's authenticator",
            zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL: "protocol error",
            zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL: "no detail"}
@@ -291,7 +294,7 @@ class HandshakeWatch:
         self.done = False  # a handshake has succeeded
         self.lost = False  # an established connection has broken since
         self.resets = 0  # handshakes reset by the peer
-        self._grace = 250  # [ms] once lost, how long to wait for messages still under way
+        self.lost_at = 0.0  # [s, monotonic] when ``lost`` was first seen
         self.closed = False
 
     def poll(self, timeout_s: float) -> bool:
@@ -305,10 +308,21 @@ class HandshakeWatch:
                 return True
             if not events:
                 return False
-        # Easy to miss: what the peer sent just before the break (a final Ack) travels on the
-        # socket's own pipe, not the monitor's, and may show up a moment after the event.
-        grace, self._grace = self._grace, 0
-        return bool(self.sock.poll(grace, zmq.POLLIN))
+        return bool(self.sock.poll(self._grace_left_ms(), zmq.POLLIN))
+
+    def broken(self) -> bool:
+        """True once an established connection has broken and nothing it carried is left to read.
+
+        Easy to miss: what the peer sent just before the break (a final Ack) travels on the
+        socket's own pipe, not the monitor's. A poll that found neither can be followed by a
+        read of the monitor that finds the event, with the message already waiting behind it;
+        so a break counts only once the socket has nothing left, up to LOST_GRACE_S after the
+        event was seen."""
+        self.read_events()
+        return self.lost and not self.sock.poll(self._grace_left_ms(), zmq.POLLIN)
+
+    def _grace_left_ms(self) -> int:
+        return max(0, int((self.lost_at + LOST_GRACE_S - time.monotonic()) * 1000))
 
     def read_events(self) -> None:
         """Take in the monitor's events so far, without waiting."""
@@ -316,8 +330,8 @@ class HandshakeWatch:
             event = recv_monitor_message(self.monitor)
             if event["event"] == zmq.EVENT_HANDSHAKE_SUCCEEDED:
                 self.done = True
-            elif event["event"] == zmq.EVENT_DISCONNECTED and self.done:
-                self.lost = True
+            elif event["event"] == zmq.EVENT_DISCONNECTED and self.done and not self.lost:
+                self.lost, self.lost_at = True, time.monotonic()
             elif event["event"] in _FAILED and not self.done:
                 if event["event"] == zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL and \
                         event["value"] in _TRANSIENT:

@@ -174,16 +174,14 @@ class GameChannel:
     def poll(self, timeout_s: float) -> bool:
         if self._handshake is None:
             return bool(self.sock.poll(int(timeout_s * 1000), zmq.POLLIN))
-        ready = self._handshake.poll(timeout_s)  # the socket and its monitor (security.py)
-        if not ready:
-            self._check_lost()
-        return ready
+        if self._handshake.poll(timeout_s):  # the socket and its monitor (security.py)
+            return True
+        self._check_lost()
+        return bool(self.sock.poll(0, zmq.POLLIN))  # what came in since, ahead of a break
 
     def _check_lost(self) -> None:
-        if self._handshake is not None:
-            self._handshake.read_events()
-            if self._handshake.lost:
-                raise PeerLost(f"the connection to the learner at {self.endpoint} broke")
+        if self._handshake is not None and self._handshake.broken():
+            raise PeerLost(f"the connection to the learner at {self.endpoint} broke")
 
     def recv(self, timeout_s: float, waiting_for: str) -> Message:
         """The next message; PeerTimeout after ``timeout_s``; RemoteError for an Error message."""

@@ -335,3 +335,66 @@ def test_train_reports_a_dead_learner_and_resumes(tmp_path):
     summary = json.loads((run_dir / "learner_summary.json").read_text())
     assert summary["frames"] == 5_000
     assert (run_dir / "DONE").exists()
+
+
+def test_a_message_sent_just_before_the_learner_closes_is_read_before_the_break():
+    # The race that once cost a conformance run 240 s: the learner's final Ack waits on the
+    # game's socket while the monitor already reports the break. Whichever the game looks at
+    # first, it must read the Ack, and only then learn that the connection is gone.
+    from protocol.messages import Ack, Bye
+    from protocol.transport import GameChannel, LearnerChannel, PeerLost
+
+    endpoint = free_endpoint()
+    learner = LearnerChannel(endpoint)
+    game = GameChannel(endpoint, "game-0")
+    try:
+        game.send(Bye(game_id="game-0", frames=0, episodes=0))
+        assert learner.poll(5)
+        routing_id, _ = learner.recv()
+        learner.send(routing_id, Ack(next_seq=0, credit=0, durable_seq=0))
+        assert isinstance(game.recv(5, "the first Ack"), Ack)
+        learner.send(routing_id, Ack(next_seq=7, credit=7, durable_seq=7))
+        learner.close()
+        assert game._handshake.monitor.poll(5_000), "the monitor never reported the break"
+        game.send(Bye(game_id="game-0", frames=7, episodes=0))  # sees the break, not yet lost
+        final = game.recv(5, "the final Ack")
+        assert isinstance(final, Ack) and final.next_seq == 7
+        with pytest.raises(PeerLost):
+            game.recv(5, "anything else")
+    finally:
+        game.close()
+
+
+def test_a_game_whose_final_ack_came_does_not_wait_for_a_learner_that_closed():
+    # The other half of that race: the Bye's own Ack read, then the break seen while draining.
+    # The game is done; it must not wait reply_timeout for a learner to come back.
+    from game.client import GameClient
+    from protocol.messages import Ack, Bye
+    from protocol.transport import PeerLost
+
+    class ClosingLearner:  # the final Ack waiting, then the break
+        def __init__(self):
+            self.queue = [Ack(next_seq=50, credit=50, durable_seq=50)]
+
+        def poll(self, timeout_s):
+            if self.queue:
+                return True
+            raise PeerLost("the connection to the learner broke")
+
+        def recv(self, timeout_s, waiting_for):
+            return self.queue.pop(0)
+
+        def close(self):
+            pass
+
+    config = short_config()
+    client = GameClient(config.env, config.acting, seed=0, config_hash="x",
+                        endpoint=free_endpoint(), reply_timeout=30.0, progress=False)
+    client.channel.close()
+    client.channel = ClosingLearner()
+    client.frames = client.sent = 50
+    client._bye = Bye(game_id="game-0", frames=50, episodes=0)
+    started = time.monotonic()
+    client._wait(lambda: client._finished, "the final ack")
+    assert client._finished and client.reconnects == 0
+    assert time.monotonic() - started < 5
