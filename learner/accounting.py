@@ -54,6 +54,27 @@ class Accounting:
                       for gid, g in sorted(self.games.items())},
         }
 
+    def state(self, bytes_in: int, bytes_out: int) -> dict[str, object]:
+        """What a learner state keeps of this (``learner/resume.py``): a resumed learner's
+        seconds and byte counts go on from here, and its first interval's rates are not taken
+        over the frames it restored."""
+        return {"seconds": time.monotonic() - self.started, "last": list(self._last),
+                "bytes": [bytes_in, bytes_out],
+                "games": {gid: [g.served_version, g.blocked_seconds]
+                          for gid, g in self.games.items()}}
+
+    def load_state(self, state: dict) -> tuple[int, int]:  # type: ignore[type-arg]
+        """Go on from ``state``; returns the byte counts (in, out) to go on from. The time the
+        learner was down is not counted: ``seconds`` is the learner's running time."""
+        self.started = time.monotonic() - float(state["seconds"])
+        t, frames, updates, bytes_in, bytes_out = state["last"]
+        self._last = (float(t), int(frames), int(updates), int(bytes_in), int(bytes_out))
+        for gid, (served, blocked) in state["games"].items():
+            counters = self.game(gid)
+            counters.served_version, counters.blocked_seconds = int(served), float(blocked)
+        bytes_in, bytes_out = state["bytes"]
+        return int(bytes_in), int(bytes_out)
+
     def line(self, record: dict[str, object], total_frames: int | None,
              success: float) -> str:
         elapsed = float(record["seconds"])  # type: ignore[arg-type]

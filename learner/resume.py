@@ -9,12 +9,14 @@ arrays             ``backend/*`` (online and target weights, Adam moments and st
 JSON               the run id, config hash and backend; frames processed, errors sent; the
                    backend's ints (n_updates); each shard's counters; the sampling generator's
                    state; each game's Stream (below); the episode log's open episodes and recent
-                   outcomes; the byte length of ``episodes.jsonl`` and ``learner_metrics.jsonl``
+                   outcomes; the byte length of ``episodes.jsonl`` and ``learner_metrics.jsonl``;
+                   the accounting (running seconds, bytes in and out, the last metrics line's
+                   counters), so that ``learner_metrics.jsonl`` goes on as if never stopped
 =================  =============================================================================
 
-Not kept, because nothing computed depends on them: the accounting of rates and bytes (it starts
-again from the resume), connections (the games reconnect) and pending weight requests (the games
-ask again).
+Not kept, because nothing computed depends on them: connections (the games reconnect) and
+pending weight requests (the games ask again). The time the learner was down is not counted in
+its seconds.
 """
 
 from __future__ import annotations
@@ -76,6 +78,7 @@ def capture(server: LearnerServer) -> tuple[dict[str, np.ndarray], dict[str, Any
                     for game, stream in server.streams.items()},
         "episodes": server.episodes.state(), "degraded": server.degraded,
         "files": {name: (server.run_dir / name).stat().st_size for name in LOGS},
+        "accounting": server.accounting.state(server.channel.bytes_in, server.channel.bytes_out),
     }
     return arrays, state
 
@@ -121,3 +124,6 @@ def restore(server: LearnerServer, arrays: dict[str, np.ndarray], state: dict[st
         server.accounting.game(game).frames = stream.next_seq
     server.episodes.load_state(state["episodes"])
     server.degraded = bool(state["degraded"])
+    if "accounting" in state:  # (states written before it was kept have none)
+        server.channel.bytes_in, server.channel.bytes_out = \
+            server.accounting.load_state(state["accounting"])

@@ -118,6 +118,19 @@ def game_counts(game_out: str) -> tuple[int, int, int]:
     return tuple(int(m.group(1).replace(",", "")) for m in (frames, reconnects, resent))
 
 
+def check_metrics_go_on(run_dir: Path) -> int:
+    """learner_metrics.jsonl across the resume reads as one run: its seconds, frames and bytes
+    never go back, and each line's rate is its interval's (not the restored frames over the
+    first interval). Returns the number of lines."""
+    lines = [json.loads(line) for line in (run_dir / "learner_metrics.jsonl").open()]
+    for before, after in zip(lines, lines[1:]):
+        for key in ("seconds", "frames", "updates", "bytes_in", "bytes_out"):
+            assert after[key] >= before[key], (key, before, after)
+        dt, frames = after["seconds"] - before["seconds"], after["frames"] - before["frames"]
+        assert abs(after["transitions_per_s"] * dt - frames) <= 0.02 * frames + 2, (before, after)
+    return len(lines)
+
+
 @pytest.mark.parametrize("how", ["sigkill", "sigterm"])
 def test_a_killed_learner_resumes_and_the_run_equals_an_uninterrupted_one(reference, tmp_path, how):
     ref_dir, ref_summary = reference
@@ -143,6 +156,7 @@ def test_a_killed_learner_resumes_and_the_run_equals_an_uninterrupted_one(refere
     assert params_bytes(run_dir / final) == params_bytes(ref_dir / final)
     if how == "sigkill":
         assert resent > 0 or "resumed from" in resumed_out
+    assert check_metrics_go_on(run_dir) >= 2
 
 
 def test_resuming_from_the_state_before_the_newest_loses_nothing_either(reference, tmp_path):
