@@ -10,8 +10,8 @@ JSON               the run id, config hash and backend; frames processed, errors
                    backend's ints (n_updates); each shard's counters; the sampling generator's
                    state; each game's Stream (below); the episode log's open episodes and recent
                    outcomes; the byte length of ``episodes.jsonl`` and ``learner_metrics.jsonl``;
-                   the accounting (running seconds, bytes in and out, the last metrics line's
-                   counters), so that ``learner_metrics.jsonl`` goes on as if never stopped
+                   the accounting (running seconds, bytes in and out, each game's counters, the
+                   last metrics line's counters), so that ``learner_metrics.jsonl`` goes on as if never stopped
 =================  =============================================================================
 
 Not kept, because nothing computed depends on them: connections (the games reconnect) and

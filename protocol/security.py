@@ -278,7 +278,8 @@ class HandshakeWatch:
     """A socket monitor on a game's DEALER: handshake failures and, later, a broken connection.
 
     ``poll(timeout_s)`` stands in for the socket's own poll: True when a message is waiting,
-    False after the timeout or as soon as ``lost`` (an established connection broke),
+    False after the timeout, or once ``lost`` (an established connection broke) and the socket
+    has had nothing left to read for up to LOST_GRACE_S after the break was seen,
     HandshakeRefused as soon as a handshake fails. ``done``: a handshake has succeeded.
     """
 

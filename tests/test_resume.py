@@ -127,7 +127,9 @@ def check_metrics_go_on(run_dir: Path) -> int:
         for key in ("seconds", "frames", "updates", "bytes_in", "bytes_out"):
             assert after[key] >= before[key], (key, before, after)
         dt, frames = after["seconds"] - before["seconds"], after["frames"] - before["frames"]
-        assert abs(after["transitions_per_s"] * dt - frames) <= 0.02 * frames + 2, (before, after)
+        if dt >= 0.1:  # (a forced last line may follow the one before within milliseconds)
+            assert abs(after["transitions_per_s"] * dt - frames) <= 0.02 * frames + 2, \
+                (before, after)
     return len(lines)
 
 
@@ -403,7 +405,7 @@ def test_a_game_whose_final_ack_came_does_not_wait_for_a_learner_that_closed():
 
     config = short_config()
     client = GameClient(config.env, config.acting, seed=0, config_hash="x",
-                        endpoint=free_endpoint(), reply_timeout=30.0, progress=False)
+                        endpoint=free_endpoint(), reply_timeout=3.0, progress=False)
     client.channel.close()
     client.channel = ClosingLearner()
     client.frames = client.sent = 50
@@ -411,4 +413,4 @@ def test_a_game_whose_final_ack_came_does_not_wait_for_a_learner_that_closed():
     started = time.monotonic()
     client._wait(lambda: client._finished, "the final ack")
     assert client._finished and client.reconnects == 0
-    assert time.monotonic() - started < 5
+    assert time.monotonic() - started < 2
