@@ -116,7 +116,6 @@ class GameClient:
         self.sent = 0  # transitions sent
         self.credit = 0
         self.blocked_seconds = 0.0  # [s] waiting for credit
-        self._acked = 0  # every seq below it is processed by the learner
         self._durable = 0  # every seq below it is in a durable learner state
         self._held: deque[Transitions] = deque()  # sent, not yet durable: sent again if need be
         self._requested: set[int] = set()  # weight versions asked for and not yet received
@@ -258,7 +257,7 @@ class GameClient:
             self.channel.send(Error(code="mismatch", message=problem, in_reply_to="welcome"))
             raise RuntimeError(problem)
         self.arch = welcome.arch
-        self.credit, self._acked = welcome.credit, start
+        self.credit = welcome.credit
         if self.sent == 0:  # a new game: from 0, or where the learner holds this game up to
             self.frames = self.sent = self._durable = start
             self._use(welcome.weights)
@@ -362,7 +361,6 @@ class GameClient:
                 raise RuntimeError(f"the learner acknowledged transitions up to {msg.next_seq}, "
                                    f"but this game has sent only {self.sent}")
             self.credit = max(self.credit, msg.credit)
-            self._acked = max(self._acked, msg.next_seq)
             self._durable = max(self._durable, msg.durable_seq)
             # PROTOCOL.md: the answer to Bye is the one Ack with no credit beyond next_seq.
             self._finished |= self._bye is not None and \

@@ -96,10 +96,6 @@ class EpisodeLog:
             episode.ret, episode.length = float(ret), int(length)
             episode.branches[:] = branches
 
-    def flush(self) -> None:
-        if self._file:
-            self._file.flush()
-
     @property
     def success_rate(self) -> float:
         """Share of goals over the last ``window`` episodes (nan before the first)."""

@@ -11,7 +11,8 @@ JSON               the run id, config hash and backend; frames processed, errors
                    state; each game's Stream (below); the episode log's open episodes and recent
                    outcomes; the byte length of ``episodes.jsonl`` and ``learner_metrics.jsonl``;
                    the accounting (running seconds, bytes in and out, each game's counters, the
-                   last metrics line's counters), so that ``learner_metrics.jsonl`` goes on as if never stopped
+                   last metrics line's counters), so that ``learner_metrics.jsonl`` goes on as
+                   if the learner had never stopped
 =================  =============================================================================
 
 Not kept, because nothing computed depends on them: connections (the games reconnect) and

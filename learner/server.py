@@ -71,7 +71,7 @@ from learner.backends import Backend
 from learner.config import LearnerConfig
 from learner.metrics import EpisodeLog
 from learner.replay import FrameReplay, ShardedReplay
-from learner.resume import Stream, capture, check_resumable, restore
+from learner.resume import LOGS, Stream, capture, check_resumable, restore
 from learner.state import latest_state, list_states, save_state, state_dir
 from protocol.checkpoint import CheckpointError, save_weights
 from protocol.messages import (
@@ -134,7 +134,7 @@ class LearnerServer:
                                   f"go on from them with --resume {run_dir}, or choose another "
                                   "run directory")
         else:  # a new learner: logs of one that died before its first state go
-            for name in ("episodes.jsonl", "learner_metrics.jsonl"):
+            for name in LOGS:
                 (run_dir / name).unlink(missing_ok=True)
         self.episodes = EpisodeLog(run_dir / "episodes.jsonl")
         self.frames = 0  # transitions processed, all games together
@@ -572,16 +572,20 @@ class LearnerServer:
                                      keep=self.config.states_kept)
         if self._kept and self.frames == self._state_frames:
             self._kept.pop()  # the same file, written again
-        self._kept.append({game: stream.next_seq for game, stream in self.streams.items()})
+        self._kept.append(self._positions())
         for game, stream in self.streams.items():
             stream.durable_seq = self._kept[0].get(game, 0)
         self._state_frames = self.frames
         return self.state_path
 
+    def _positions(self) -> dict[str, int]:
+        """Each game's stream position now: what a state written now holds of it."""
+        return {game: stream.next_seq for game, stream in self.streams.items()}
+
     def _restore(self, path: Path, arrays: dict, state: dict) -> None:  # type: ignore[type-arg]
         restore(self, arrays, state)
         self._state_frames = self.frames
-        self._kept.append({game: stream.next_seq for game, stream in self.streams.items()})
+        self._kept.append(self._positions())
         self.state_path = path
         self._say(f"resumed from {path}: {self.frames:,} frames, {self.backend.n_updates:,} "
                   f"updates, {self.episodes.episodes:,} episodes; waiting for the game(s) at "
