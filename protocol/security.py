@@ -296,6 +296,9 @@ class HandshakeWatch:
         self.lost = False  # an established connection has broken since
         self.resets = 0  # handshakes reset by the peer
         self.lost_at = 0.0  # [s, monotonic] when ``lost`` was first seen
+        # ZeroMQ reconnected this socket by itself after the break (a learner back on the same
+        # endpoint): what arrives now may come from that new learner, which has had no Hello.
+        self.rejoined = False
         self.closed = False
 
     def poll(self, timeout_s: float) -> bool:
@@ -305,11 +308,13 @@ class HandshakeWatch:
             events = dict(self.poller.poll(int(left * 1000)))
             if self.monitor in events:
                 self.read_events()
+                if self.lost:
+                    break
             if self.sock in events:
                 return True
             if not events:
                 return False
-        return bool(self.sock.poll(self._grace_left_ms(), zmq.POLLIN))
+        return not self.broken()
 
     def broken(self) -> bool:
         """True once an established connection has broken and nothing it carried is left to read.
@@ -318,9 +323,17 @@ class HandshakeWatch:
         socket's own pipe, not the monitor's. A poll that found neither can be followed by a
         read of the monitor that finds the event, with the message already waiting behind it;
         so a break counts only once the socket has nothing left, up to LOST_GRACE_S after the
-        event was seen."""
+        event was seen. Unless ZeroMQ has meanwhile reconnected the socket by itself: then what
+        waits may be a new learner's reply (an Error to a message sent in the gap), and the break
+        counts at once. The monitor is read again after the socket: a message's connection
+        reports its handshake before the message can be read."""
         self.read_events()
-        return self.lost and not self.sock.poll(self._grace_left_ms(), zmq.POLLIN)
+        if not self.lost:
+            return False
+        if self.sock.poll(self._grace_left_ms(), zmq.POLLIN):
+            self.read_events()
+            return self.rejoined
+        return True
 
     def _grace_left_ms(self) -> int:
         return max(0, int((self.lost_at + LOST_GRACE_S - time.monotonic()) * 1000))
@@ -330,7 +343,7 @@ class HandshakeWatch:
         while not self.closed and self.monitor.poll(0):
             event = recv_monitor_message(self.monitor)
             if event["event"] == zmq.EVENT_HANDSHAKE_SUCCEEDED:
-                self.done = True
+                self.done, self.rejoined = True, self.lost
             elif event["event"] == zmq.EVENT_DISCONNECTED and self.done and not self.lost:
                 self.lost, self.lost_at = True, time.monotonic()
             elif event["event"] in _FAILED and not self.done:

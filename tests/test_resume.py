@@ -381,6 +381,51 @@ def test_a_message_sent_just_before_the_learner_closes_is_read_before_the_break(
         game.close()
 
 
+def test_a_reply_from_a_new_learner_on_the_same_socket_is_a_break_not_an_error():
+    # ZeroMQ reconnects a game's socket by itself when a learner comes back on the endpoint. A
+    # message the game sent in the gap reaches that learner before any Hello, and its Error
+    # reply must make the game reconnect properly, not stop it with the Error.
+    import zmq
+
+    from protocol.codec import encode
+    from protocol.messages import Ack, Bye, Error
+    from protocol.transport import GameChannel, LearnerChannel, PeerLost
+
+    endpoint = free_endpoint()
+    first = LearnerChannel(endpoint)
+    game = GameChannel(endpoint, "game-0")
+    second = None
+    try:
+        game.send(Bye(game_id="game-0", frames=0, episodes=0))
+        assert first.poll(5)
+        routing_id, _ = first.recv()
+        first.send(routing_id, Ack(next_seq=0, credit=0, durable_seq=0))
+        assert isinstance(game.recv(5, "the first Ack"), Ack)
+        first.close()
+        wait_for(lambda: bool(game._handshake.read_events() or game._handshake.lost), 10,
+                 "the game's monitor to see the break")
+        deadline = time.monotonic() + 10
+        while second is None:  # the port comes free once the first socket is reaped
+            try:
+                second = LearnerChannel(endpoint)
+            except zmq.ZMQError:
+                assert time.monotonic() < deadline, "the endpoint never came free"
+                time.sleep(0.05)
+        wait_for(lambda: bool(game._handshake.read_events() or game._handshake.rejoined), 10,
+                 "ZeroMQ to reconnect the game's socket")
+        game.sock.send(encode(Bye(game_id="game-0", frames=0, episodes=0)))  # sent in the gap
+        assert second.poll(10)
+        routing_id, _ = second.recv()
+        second.send(routing_id, Error(code="out_of_order", message="Bye before a successful "
+                                      "hello", in_reply_to="bye"))
+        with pytest.raises(PeerLost):
+            game.recv(5, "a reply")
+    finally:
+        game.close()
+        if second is not None:
+            second.close()
+
+
 def test_a_game_whose_final_ack_came_does_not_wait_for_a_learner_that_closed():
     # The other half of that race: the Bye's own Ack read, then the break seen while draining.
     # The game is done; it must not wait reply_timeout for a learner to come back.
