@@ -312,6 +312,66 @@ def evaluate(checkpoint, task, episodes, seed, n_rays) -> None:  # type: ignore[
 
 
 @cli.command()
+@click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--follow/--no-follow", default=True, show_default=True,
+              help="Wait for the learner's snapshots until it finishes (else: evaluate what is "
+                   "there and exit).")
+@click.option("--idle-timeout", type=click.FloatRange(min=1), default=600.0, show_default=True,
+              help="[s] give up when no snapshot comes and the learner has not finished.")
+@click.option("--nice", "niceness", type=click.IntRange(0, 19), default=0, show_default=True,
+              help="Lower this process's CPU priority by this much (train uses 10).")
+def evaluator(run_dir: Path, follow: bool, idle_timeout: float, niceness: int) -> None:
+    """Evaluate a run's weights at its evaluation points (RUN_DIR/eval/) into RUN_DIR/eval.jsonl
+    and keep the best in checkpoints/best.safetensors. train starts one; by hand, start it beside
+    a learner started with the run's config."""
+    from experiment.config import load_config
+    from experiment.evaluator import Evaluator
+    from experiment.run import watch_parent
+    from protocol.checkpoint import CheckpointError
+
+    watch_parent()
+    if niceness:
+        os.nice(niceness)
+    try:
+        config = load_config(run_dir / "config.json")
+        points = Evaluator.of(config, run_dir).run(follow=follow, idle_timeout=idle_timeout)
+    except (ValueError, CheckpointError, TimeoutError) as exc:
+        fail(f"evaluator: {exc}")
+    except KeyboardInterrupt:
+        fail("evaluator: interrupted")
+    if points:
+        best = max(points, key=lambda p: (p["success_rate"], p["mean_return"], -p["frame"]))
+        click.echo(f"evaluator: {len(points)} points in {run_dir / 'eval.jsonl'}; last "
+                   f"{points[-1]['success_rate']:.0%} at {points[-1]['frame']:,} frames, best "
+                   f"{best['success_rate']:.0%} at {best['frame']:,} "
+                   f"({run_dir / 'checkpoints' / 'best.safetensors'})", err=True)
+
+
+@cli.command()
+@click.argument("run_dirs", nargs=-1, required=True,
+                type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=Path("curve.png"),
+              show_default=True, help="Picture to write (.png, .pdf or .svg).")
+@click.option("--label", "labels", multiple=True,
+              help="Legend label of each run, in order (default: the directory's name).")
+@click.option("--smooth", type=click.FloatRange(0.001, 0.5), default=0.02, show_default=True,
+              help="Width of the training-return smoothing window, as a fraction of the run's "
+                   "frames.")
+def plot(run_dirs: tuple[Path, ...], out: Path, labels: tuple[str, ...], smooth: float) -> None:
+    """Training return (per episode and smoothed) and evaluation success against frames, for one
+    run or several overlaid."""
+    from experiment.curves import plot_runs
+
+    if labels and len(labels) != len(run_dirs):
+        raise click.UsageError(f"{len(labels)} --label for {len(run_dirs)} run directories")
+    try:
+        plot_runs(list(run_dirs), out, list(labels) or None, smooth)
+    except ValueError as exc:
+        fail(str(exc))
+    click.echo(f"wrote {out}")
+
+
+@cli.command()
 @click.option("--task", type=click.Choice(["source", "target"]), default="source", show_default=True,
               help="Which task to play.")
 @click.option("--obs", type=click.Choice(["pixels", "rays"]), default="rays", show_default=True,
@@ -503,6 +563,18 @@ def bench_pipeline(frames: int, repeats: int) -> None:
     from benchmarks.pipeline import main
 
     main(frames, repeats)
+
+
+@bench.command("eval")
+@click.option("--frames", type=click.IntRange(min=10_000), default=30_000, show_default=True)
+@click.option("--repeats", type=click.IntRange(min=1), default=3, show_default=True,
+              help="Pairs of runs (evaluation on, off).")
+@click.option("--backend", default="torch-dqn", show_default=True, help="Learner backend.")
+def bench_eval(frames: int, repeats: int, backend: str) -> None:
+    """train's frames/s with the evaluator on against off, alternating (target: cost <= 10%)."""
+    from benchmarks.eval_cost import main
+
+    main(frames, repeats, backend)
 
 
 @bench.command("replay")

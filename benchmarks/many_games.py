@@ -21,7 +21,7 @@ from experiment.run import train
 def _rate(games: int, frames: int) -> float:
     config = with_overrides(quick_profile(), **{"learner.games": games,
                                                "total_frames": frames // games,
-                                               "eval_episodes": 0})
+                                               "eval.final_episodes": 0})
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = Path(tmp) / "run"
         train(config, run_dir, device="cpu", progress=False, evaluate_after=False)
@@ -34,7 +34,7 @@ def _rate(games: int, frames: int) -> float:
 def pixel_bytes_per_transition(frames: int = 600) -> float:
     config = with_overrides(quick_profile(), **{"env.obs": "pixels", "total_frames": frames,
                                                "learner.learning_starts": frames,
-                                               "eval_episodes": 0})
+                                               "eval.final_episodes": 0})
     with tempfile.TemporaryDirectory() as tmp:
         summary = train(config, Path(tmp) / "px", device="cpu", progress=False,
                         evaluate_after=False)

@@ -148,7 +148,7 @@ def end_to_end(config: RunConfig, warmup: int) -> float:
 
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = Path(tmp) / "run"
-        train(with_overrides(config, eval_episodes=0), run_dir, device="cpu", progress=False,
+        train(with_overrides(config, **{"eval.final_episodes": 0}), run_dir, device="cpu", progress=False,
               evaluate_after=False)
         rows = [json.loads(line) for line in (run_dir / "learner_metrics.jsonl").open()]
     first = next(r for r in rows if r["frames"] >= warmup)

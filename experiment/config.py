@@ -25,6 +25,26 @@ from learner.config import LearnerConfig
 
 
 @dataclass(frozen=True)
+class EvalConfig:
+    """The evaluator of a run (``experiment/evaluator.py``) and the evaluation after training."""
+
+    period: int = 0  # [frames] an evaluation point every this many frames, all games (0: none)
+    episodes: int = 50  # [episodes] greedy episodes per evaluation point
+    # Seed of the evaluation layouts: the same at every point and for every run of a task, and no
+    # training seed (those are small ints, or 32-bit SeedSequence draws for games 1, 2, ...).
+    layout_seed: int = 2_000_000_011
+    final_episodes: int = 100  # [episodes] greedy episodes of the final weights after training
+
+    def __post_init__(self) -> None:
+        for name in ("period", "final_episodes", "layout_seed"):
+            value = getattr(self, name)
+            if type(value) is not int or value < 0:
+                raise ValueError(f"EvalConfig.{name} must be an int >= 0, got {value!r}")
+        if type(self.episodes) is not int or self.episodes < 1:
+            raise ValueError(f"EvalConfig.episodes must be an int >= 1, got {self.episodes!r}")
+
+
+@dataclass(frozen=True)
 class RunConfig:
     """Everything that decides what a training run computes."""
 
@@ -33,15 +53,13 @@ class RunConfig:
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     seed: int = 0  # seeds layouts, actions, network initialisation and replay sampling
     total_frames: int = 50_000  # [frames] training budget
-    eval_episodes: int = 100  # greedy episodes evaluated after training
+    eval: EvalConfig = field(default_factory=EvalConfig)  # evaluation points and after training
 
     def __post_init__(self) -> None:
         if type(self.seed) is not int or self.seed < 0:
             raise ValueError(f"RunConfig.seed must be an int >= 0, got {self.seed!r}")
         if type(self.total_frames) is not int or self.total_frames < 1:
             raise ValueError(f"RunConfig.total_frames must be an int >= 1, got {self.total_frames!r}")
-        if type(self.eval_episodes) is not int or self.eval_episodes < 0:
-            raise ValueError(f"RunConfig.eval_episodes must be an int >= 0, got {self.eval_episodes!r}")
         if self.learner.credit_window < self.acting.send_batch:
             # A message larger than the credit window could never be sent: the game would stall.
             raise ValueError(f"RunConfig: learner.credit_window ({self.learner.credit_window}) "
@@ -52,7 +70,8 @@ def quick_profile() -> RunConfig:
     """Rays, a budget that trains the source task in minutes on a CPU: 60,000 frames, ε annealed
     over the first 30,000, one update every 2 frames (16 samples per stored transition)."""
     return RunConfig(acting=ActingConfig(epsilon=EpsilonSchedule(1.0, 0.1, 30_000)),
-                     learner=LearnerConfig(train_period=2), total_frames=60_000)
+                     learner=LearnerConfig(train_period=2), total_frames=60_000,
+                     eval=EvalConfig(period=2_500, episodes=50))
 
 
 def paper_profile() -> RunConfig:
@@ -66,7 +85,7 @@ def paper_profile() -> RunConfig:
                      # oldest kept state lacks (50,000 x 7.2 kB, about 360 MB).
                      learner=LearnerConfig(learning_starts=10_000, train_period=4,
                                            credit_window=4_000, state_period=25_000),
-                     total_frames=4_300_000)
+                     total_frames=4_300_000, eval=EvalConfig(period=50_000, episodes=50))
 
 
 PROFILES = {"quick": quick_profile, "paper": paper_profile}

@@ -145,12 +145,18 @@ def plan(exp_dir: Path, profile: ExperimentProfile, seeds: int, expert: Path,
     return runs
 
 
-def target_levels(expert: Path, n_rays: int, episodes: int = 300, seed: int = 7) -> dict[str, float]:
-    """Mean return of a uniform-random policy and of the greedy expert on the target task."""
-    from experiment.evaluate import evaluate
+# Layouts for what is reported of the expert and for the target task's levels: from a seed that
+# neither training (small seeds, SeedSequence draws) nor the evaluator (EvalConfig.layout_seed,
+# which chose the best checkpoint) uses, so the expert's figures are not those it was selected on.
+HELD_OUT_LAYOUT_SEED = 3_000_000_019
+
+
+def random_return(task: str, n_rays: int, episodes: int = 300,
+                  seed: int = HELD_OUT_LAYOUT_SEED) -> float:
+    """Mean return of a uniform-random policy on ``task``."""
     from game.env import CollisionAvoidanceEnv
 
-    env = CollisionAvoidanceEnv("target", "rays", n_rays=n_rays)
+    env = CollisionAvoidanceEnv(task, "rays", n_rays=n_rays)
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
     returns = []
@@ -163,9 +169,48 @@ def target_levels(expert: Path, n_rays: int, episodes: int = 300, seed: int = 7)
             total += reward
             done = terminated or truncated
         returns.append(total)
-    expert_eval = evaluate(expert, task="target", episodes=episodes, seed=seed, n_rays=n_rays)
-    return {"random_return": float(np.mean(returns)), "expert_return": expert_eval["mean_return"],
-            "expert_success_rate": expert_eval["success_rate"], "episodes": episodes}
+    return float(np.mean(returns))
+
+
+def target_levels(expert_eval: dict, n_rays: int) -> dict[str, float]:  # type: ignore[type-arg]
+    """The target task's levels for competence: a uniform-random policy's mean return and the
+    greedy expert's (from :func:`expert_summary`), on the same held-out layouts."""
+    episodes, seed = int(expert_eval["episodes"]), int(expert_eval["layout_seed"])
+    target = expert_eval["target"]
+    return {"random_return": random_return("target", n_rays, episodes, seed),
+            "expert_return": target["mean_return"], "expert_success_rate": target["success_rate"],
+            "episodes": episodes, "layout_seed": seed}
+
+
+def expert_summary(expert: Path, n_rays: int, episodes: int = 300,
+                   seed: int = HELD_OUT_LAYOUT_SEED) -> dict[str, object]:
+    """The expert's greedy success on the source and the target task, on held-out layouts, with
+    95% Wilson intervals; and, if it is a best checkpoint, the evaluation point it came from."""
+    from experiment.evaluate import evaluate, wilson_interval
+    from protocol.checkpoint import load_weights
+
+    _, params, meta = load_weights(expert)
+    from experiment.evaluator import weights_digest
+
+    summary: dict[str, object] = {"checkpoint": str(expert), "weights_sha256": weights_digest(params),
+                                  "episodes": episodes, "layout_seed": seed}
+    if "eval_frame" in meta:
+        summary["selected_at_frame"] = int(meta["eval_frame"])
+        summary["selection_success_rate"] = float(meta["eval_success_rate"])
+    for task in ("source", "target"):
+        result = evaluate(expert, task=task, episodes=episodes, seed=seed, n_rays=n_rays)
+        wins = int(result["outcomes"].get("goal", 0))
+        low, high = wilson_interval(wins, episodes)
+        summary[task] = {"success_rate": result["success_rate"], "ci95": [low, high],
+                         "mean_return": result["mean_return"], "outcomes": result["outcomes"]}
+    return summary
+
+
+def _digest(checkpoint: Path) -> str:
+    from experiment.evaluator import weights_digest
+    from protocol.checkpoint import load_weights
+
+    return weights_digest(load_weights(checkpoint)[1])
 
 
 def _clear(run_dir: Path) -> None:
@@ -236,7 +281,8 @@ def execute(runs: list[Run], parallel: int, progress: ProgressLine) -> list[str]
 
 
 def write_manifest(exp_dir: Path, profile: ExperimentProfile, seeds: int, expert: Path,
-                   student_init: str, levels: dict[str, float] | None) -> None:
+                   student_init: str, levels: dict[str, float] | None,
+                   expert_eval: dict[str, object] | None = None) -> None:
     manifest = {
         "profile": profile.name, "frame_scale": profile.frame_scale, "seeds": list(range(seeds)),
         "student_init": student_init, "expert": str(expert), "backend": profile.backend,
@@ -250,6 +296,8 @@ def write_manifest(exp_dir: Path, profile: ExperimentProfile, seeds: int, expert
     }
     if levels:
         manifest["levels"] = levels
+    if expert_eval:
+        manifest["expert_eval"] = expert_eval
     (exp_dir / "experiment.json").write_text(json.dumps(manifest, indent=2) + "\n")
 
 
@@ -277,9 +325,13 @@ def run_experiment(exp_dir: Path, profile_name: str | ExperimentProfile = "quick
     exp_dir.mkdir(parents=True, exist_ok=True)
     line = ProgressLine(progress)
     own_expert = expert is None
-    expert_path = (exp_dir / "expert" / "checkpoints" / "final.safetensors") if own_expert \
+    # The expert is the best source-task checkpoint by the source run's evaluator (its path is
+    # fixed before the run, since every target run's config names it).
+    expert_path = (exp_dir / "expert" / "checkpoints" / "best.safetensors") if own_expert \
         else Path(expert)
     runs = plan(exp_dir, profile, seeds, expert_path, student_init)
+    manifest = exp_dir / "experiment.json"
+    earlier = json.loads(manifest.read_text()) if manifest.is_file() else {}
     write_manifest(exp_dir, profile, seeds, expert_path, student_init, None)
     if print_commands:
         listed = ([expert_run(exp_dir, profile)] if own_expert else []) + runs
@@ -294,6 +346,10 @@ def run_experiment(exp_dir: Path, profile_name: str | ExperimentProfile = "quick
             return failed
     if not expert_path.is_file():
         raise FileNotFoundError(f"expert checkpoint {expert_path} does not exist")
-    levels = target_levels(expert_path, profile.base.env.n_rays)
-    write_manifest(exp_dir, profile, seeds, expert_path, student_init, levels)
+    n_rays = profile.base.env.n_rays
+    expert_eval, levels = earlier.get("expert_eval"), earlier.get("levels")
+    if not expert_eval or expert_eval.get("weights_sha256") != _digest(expert_path) or not levels:
+        expert_eval = expert_summary(expert_path, n_rays)  # a few seconds; not again on a rerun
+        levels = target_levels(expert_eval, n_rays)
+    write_manifest(exp_dir, profile, seeds, expert_path, student_init, levels, expert_eval)
     return execute(runs, parallel, line)

@@ -71,6 +71,7 @@ class Experiment:
     levels: tuple[float, float] | None  # (random_return, expert_return) on the target task
     runs: Mapping[str, tuple[Run, ...]]  # complete runs per configuration name
     missing: tuple[str, ...]  # one line per skipped run: which, and why
+    expert_eval: Mapping | None = None  # experiment.json's expert_eval (held-out success, CIs)
 
 
 def _read_run(run_dir: Path, name: str, seed: int) -> Run | str:
@@ -127,7 +128,7 @@ def load_experiment(exp_dir: Path) -> Experiment:
         extra = sorted(d.name for d in config_dir.glob("seed_*") if d.name not in listed)
         missing += [f"{c.name} {d}: ignored, seed not listed in experiment.json" for d in extra]
     return Experiment(exp_dir, str(spec.get("profile", "?")), spec.get("frame_scale"), seeds,
-                      configurations, levels, runs, tuple(missing))
+                      configurations, levels, runs, tuple(missing), spec.get("expert_eval"))
 
 
 # ------------------------------------------------------------------------------ analysis
@@ -475,6 +476,20 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows]) + "\n"
 
 
+def expert_lines(expert: Mapping | None) -> list[str]:  # type: ignore[type-arg]
+    """The expert's provenance and held-out greedy success, for "What was run"."""
+    if not expert:
+        return []
+    where = (f"the best point of its source run's evaluation curve ({expert['selected_at_frame']:,}"
+             f" frames, {expert['selection_success_rate']:.0%} there)"
+             if "selected_at_frame" in expert else "a given checkpoint")
+    tasks = "; ".join(
+        f"{task} {expert[task]['success_rate']:.0%} [{expert[task]['ci95'][0]:.0%}, "
+        f"{expert[task]['ci95'][1]:.0%}]" for task in ("source", "target") if task in expert)
+    return [f"- expert: {where}; greedy success on {expert['episodes']} held-out layouts per task "
+            f"(95% Wilson intervals): {tasks}"]
+
+
 def report_markdown(exp: Experiment, a: Analysis, claims: tuple[Claim, ...], resamples: int,
                     variance_fraction: float) -> str:
     """The text of REPORT.md."""
@@ -489,6 +504,7 @@ def report_markdown(exp: Experiment, a: Analysis, claims: tuple[Claim, ...], res
             f"- profile **{exp.profile}**, frame scale **{exp.frame_scale}** (our frame budgets "
             f"and transfer periods are the paper's × this factor)",
             f"- seeds {', '.join(map(str, exp.seeds))}; levels: {levels}",
+            *expert_lines(exp.expert_eval),
             f"- block size {a.block} episodes (requested {a.block_requested}); aligned range "
             f"{a.aligned_episodes} episodes\n"]
     rows = []

@@ -95,7 +95,7 @@ def run_learner(config: RunConfig, run_dir: Path, endpoint: str, device: str = "
                            weight_lag=config.acting.weight_lag, mode=config.acting.mode,
                            total_frames=config.total_frames * config.learner.games,
                            progress=progress, backend_name=backend, resume=resume,
-                           security=security)
+                           security=security, eval_period=config.eval.period)
     server.serve()
     return json.loads((run_dir / "learner_summary.json").read_text())
 
@@ -182,6 +182,9 @@ def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str 
         procs[f"game-{index}" if index else "game"] = _child(
             ["game", "--config", str(config_path), "--connect", endpoint, "--no-progress",
              "--index", str(index), *recording])
+    if config.eval.period:
+        # Below the game and the learner in CPU priority: it catches up when they leave time.
+        procs["evaluator"] = _child(["evaluator", str(run_dir), "--nice", "10"])
     failure = ""
     try:
         # Until every child has exited (each has timeouts of its own, so this ends), stopping
@@ -204,11 +207,11 @@ def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str 
     if failure:
         raise RunFailed(f"{failure}. Run directory: {run_dir}{_resume_hint(run_dir, backend)}")
     summary = json.loads((run_dir / "learner_summary.json").read_text())
-    if evaluate_after and config.eval_episodes:
+    if evaluate_after and config.eval.final_episodes:
         from experiment.evaluate import evaluate
 
         result = evaluate(run_dir / summary["final_checkpoint"], task=config.env.task,
-                          episodes=config.eval_episodes, seed=config.seed + 1_000_003,
+                          episodes=config.eval.final_episodes, seed=config.seed + 1_000_003,
                           n_rays=config.env.n_rays, record_dir=run_dir)
         (run_dir / "eval.json").write_text(json.dumps(result, indent=2) + "\n")
         summary["eval"] = result

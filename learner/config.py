@@ -31,18 +31,39 @@ class DQNConfig:
     gamma: float = 0.99  # discount per step (paper)
     batch_size: int = 32  # [transitions] per update (paper)
     huber_delta: float = 1.0  # [scaled reward] Huber quadratic-to-linear point
-    target_update_period: int = 1000  # [updates] between hard target-network syncs
+    target_update_period: int = 1000  # [updates] between target-network updates
+    # Fraction of the online weights blended into the target at each of those updates:
+    # target <- (1 - tau) target + tau online. 1 is DQN's hard copy; small values with a period
+    # of 1 are Polyak averaging (DDPG, SAC, Stable-Baselines3's tau).
+    target_tau: float = 1.0
+    # Advantage learning (Baird 1999; Bellemare et al. 2016, "Increasing the action gap"): the
+    # target loses alpha (max_b Q_target(s, b) - Q_target(s, a)), which widens the gaps between
+    # actions and keeps the optimal policy. 0: the plain double-DQN target.
+    al_alpha: float = 0.0
+    # Which network's weights the games act with and the evaluator and checkpoints get: "online",
+    # as DQN does, or "target", which with Polyak averaging (target_tau < 1) is an exponential
+    # average of the online weights over about 1 / target_tau updates (Polyak-Ruppert averaging:
+    # it smooths the step-to-step noise of SGD at a constant step size).
+    policy_net: str = "online"
+    adam_eps: float = 1e-8  # Adam's epsilon (torch's default; Rainbow/Dopamine use 1.5e-4)
     grad_clip_norm: float = 10.0  # max global gradient L2 norm
     reward_scale: float = 0.01  # factor applied to the game's rewards before the TD target
     hidden: tuple[int, ...] = (256, 256)  # [units] hidden layers of the rays MLP
 
     def __post_init__(self) -> None:
-        for name in ("lr", "huber_delta", "grad_clip_norm", "reward_scale"):
+        for name in ("lr", "huber_delta", "grad_clip_norm", "reward_scale", "adam_eps"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or not value > 0 or not math.isfinite(value):
                 raise ValueError(f"DQNConfig.{name} must be a finite number > 0, got {value!r}")
         if not isinstance(self.gamma, (int, float)) or not 0.0 <= self.gamma < 1.0:
             raise ValueError(f"DQNConfig.gamma must be in [0, 1), got {self.gamma!r}")
+        if not isinstance(self.al_alpha, (int, float)) or not 0.0 <= self.al_alpha < 1.0:
+            raise ValueError(f"DQNConfig.al_alpha must be in [0, 1), got {self.al_alpha!r}")
+        if self.policy_net not in ("online", "target"):
+            raise ValueError(f"DQNConfig.policy_net must be 'online' or 'target', got "
+                             f"{self.policy_net!r}")
+        if not isinstance(self.target_tau, (int, float)) or not 0.0 < self.target_tau <= 1.0:
+            raise ValueError(f"DQNConfig.target_tau must be in (0, 1], got {self.target_tau!r}")
         for name in ("batch_size", "target_update_period"):
             value = getattr(self, name)
             if type(value) is not int or value < 1:

@@ -112,12 +112,13 @@ class LearnerServer:
                  seed: int, config_hash: str, run_dir: Path, endpoint: str, weight_period: int,
                  weight_lag: int, mode: str = "deterministic", total_frames: int | None = None,
                  progress: bool = True, backend_name: str = "", resume: bool = False,
-                 security=None) -> None:
+                 security=None, eval_period: int = 0) -> None:
         self.config, self.spec, self.arch, self.backend = config, spec, arch, backend
         self.config_hash, self.run_dir, self.mode = config_hash, run_dir, mode
         self.weight_period, self.weight_lag = weight_period, weight_lag
         self.total_frames = total_frames
         self.backend_name = backend_name
+        self.eval_period = eval_period  # [frames] an evaluation snapshot every this many
         self.run_id = f"{run_dir.name}-{uuid.uuid4().hex[:8]}"
         self.replay = ShardedReplay(config.replay_capacity, config.games, spec.frame_shape,
                                     np.dtype(spec.obs_dtype), spec.stack)
@@ -136,6 +137,12 @@ class LearnerServer:
         else:  # a new learner: logs of one that died before its first state go
             for name in LOGS:
                 (run_dir / name).unlink(missing_ok=True)
+            # ... and so does the evaluation of its weights (experiment/evaluator.py)
+            for path in [run_dir / "eval.jsonl", run_dir / "checkpoints" / "best.safetensors",
+                         *(run_dir / "eval").glob("frames_*.safetensors")]:
+                path.unlink(missing_ok=True)
+        (run_dir / "eval" / "END").unlink(missing_ok=True)  # this learner has not finished
+        self._eval_seen: tuple[float, dict | None] = (0.0, None)  # eval.jsonl's mtime, last point
         self.episodes = EpisodeLog(run_dir / "episodes.jsonl")
         self.frames = 0  # transitions processed, all games together
         self.sessions: dict[bytes, _Session] = {}
@@ -413,6 +420,10 @@ class LearnerServer:
                 self._snapshot_if_due()
             if cfg.checkpoint_period and self.frames % cfg.checkpoint_period == 0:
                 self._save(f"frames_{self.frames:09d}")
+            if self.eval_period and self.frames % self.eval_period == 0:
+                # The weights after exactly this many frames' updates, for the evaluator
+                # (experiment/evaluator.py); nothing of the run reads them back.
+                self._save(f"frames_{self.frames:09d}", folder="eval")
         stream.episode_open = not bool(batch.terminated[-1] or batch.truncated[-1])
         session.credit = stream.next_seq + cfg.credit_window
         self.channel.send(session.identity, self._ack(stream, cfg.credit_window))
@@ -550,12 +561,31 @@ class LearnerServer:
                                         self.channel.bytes_out)
         self.accounting.write(self.metrics_file, record)
         self.progress.update(self.accounting.line(record, self.total_frames,
-                                                  self.episodes.success_rate), force)
+                                                  self.episodes.success_rate)
+                             + self._eval_progress(), force)
 
-    def _save(self, name: str) -> Path:
-        return save_weights(self.run_dir / "checkpoints" / f"{name}.safetensors",
+    def _eval_progress(self) -> str:
+        """The evaluator's latest point, for the progress line ("" when there is none)."""
+        path = self.run_dir / "eval.jsonl"
+        try:
+            mtime = path.stat().st_mtime
+        except FileNotFoundError:
+            return ""
+        if mtime != self._eval_seen[0]:
+            lines = path.read_bytes()[-4096:].splitlines()
+            try:
+                self._eval_seen = (mtime, json.loads(lines[-1]) if lines else None)
+            except ValueError:  # a line being written: read it next time
+                pass
+        point = self._eval_seen[1]
+        return "" if point is None else \
+            f" | eval {point['success_rate']:.0%} at {point['frame']:,}"
+
+    def _save(self, name: str, folder: str = "checkpoints") -> Path:
+        return save_weights(self.run_dir / folder / f"{name}.safetensors",
                             self.arch, self.backend.params(),
-                            {"version": self.frames, "config_hash": self.config_hash,
+                            {"version": self.frames, "updates": self.backend.n_updates,
+                             "config_hash": self.config_hash,
                              "task": self.spec.task, "obs_mode": self.spec.obs_mode,
                              "run_id": self.run_id})
 
@@ -596,6 +626,9 @@ class LearnerServer:
         if self.frames != self._state_frames:
             self._save_state()
         path = self._save("final")
+        if self.eval_period:  # after the last snapshot: the evaluator may finish
+            (self.run_dir / "eval").mkdir(exist_ok=True)
+            (self.run_dir / "eval" / "END").write_text(json.dumps({"frames": self.frames}) + "\n")
         elapsed = time.monotonic() - self.accounting.started
         summary = {"frames": self.frames, "updates": self.backend.n_updates,
                    "episodes": self.episodes.episodes, "seconds": round(elapsed, 3),

@@ -14,7 +14,8 @@ from experiment.experiment import ExperimentProfile, run_experiment
 
 TINY = ExperimentProfile("tiny", 0.001, 2, with_overrides(quick_profile(), **{
     "total_frames": 1_500, "learner.learning_starts": 300, "acting.weight_period": 100,
-    "acting.weight_lag": 100, "acting.send_batch": 50, "eval_episodes": 5}))
+    "acting.weight_lag": 100, "acting.send_batch": 50, "eval.final_episodes": 5,
+    "eval.period": 500, "eval.episodes": 5}))
 
 
 @pytest.fixture(scope="module")
@@ -29,10 +30,23 @@ def test_every_run_is_complete_with_its_branches(tiny):
     assert [c["name"] for c in manifest["configurations"]] == [
         "bootstrap", "copy_expert", "transfer_150k", "transfer_300k", "transfer_700k", "transfer_1m"]
     assert set(manifest["levels"]) >= {"random_return", "expert_return"}
+    # The expert is the source run's best evaluation point, reported on held-out layouts.
+    expert = manifest["expert_eval"]
+    assert manifest["expert"].endswith("expert/checkpoints/best.safetensors")
+    assert expert["selected_at_frame"] in (500, 1_000, 1_500)
+    points = [json.loads(line) for line in (tiny / "expert" / "eval.jsonl").open()]
+    assert [p["frame"] for p in points] == [500, 1_000, 1_500]
+    assert expert["layout_seed"] != json.loads((tiny / "expert" / "config.json").read_text())[
+        "config"]["eval"]["layout_seed"]
+    for task in ("source", "target"):
+        low, high = expert[task]["ci95"]
+        assert 0.0 <= low <= expert[task]["success_rate"] <= high <= 1.0
     for configuration in manifest["configurations"]:
         for seed in (0, 1):
             run = tiny / "runs" / configuration["name"] / f"seed_{seed}"
             assert (run / "DONE").is_file()
+            frames = [json.loads(line)["frame"] for line in (run / "eval.jsonl").open()]
+            assert frames and frames == list(range(500, frames[-1] + 1, 500))
             assert not (run / "state").exists()  # a complete run's learner states are pruned
             episodes = [json.loads(line) for line in (run / "episodes.jsonl").open()]
             transfer = sum(e["branches"]["transfer"] for e in episodes)

@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 from safetensors.numpy import load_file, save_file
 
-from learner.backends.numpy_dqn import (NumpyDQN, backward, dueling, flat_layout, forward, huber,
+from learner.backends.numpy_dqn import (NumpyDQN, protocol_views, backward, dueling, flat_layout, forward, huber,
                                         layer_views)
 from learner.config import DQNConfig
 from learner.replay import Batch
@@ -139,14 +139,21 @@ def screened_batch(arch: ArchSpec, params: dict[str, np.ndarray], rng: np.random
             return batch
 
 
-@pytest.mark.parametrize("grad_clip_norm, updates", [(10.0, 100), (0.25, 10)],
-                         ids=["clip-idle", "clip-binds"])
+@pytest.mark.parametrize("grad_clip_norm, updates, polyak", [
+    (10.0, 100, {}), (0.25, 10, {}),
+    (10.0, 100, {"target_update_period": 1, "target_tau": 0.05, "adam_eps": 1e-4}),
+    (10.0, 100, {"al_alpha": 0.9}),
+    (10.0, 100, {"al_alpha": 0.9, "target_update_period": 1, "target_tau": 0.05,
+                 "policy_net": "target"})],
+    ids=["clip-idle", "clip-binds", "polyak-eps", "advantage-learning", "policy-is-target"])
 def test_matches_torch_dqn_after_1_10_100_updates(one_torch_thread: object, grad_clip_norm: float,
-                                                   updates: int) -> None:
-    """Clipping binds at 0.25 on every step (norms 0.5..1); 10 updates check that branch."""
+                                                   updates: int, polyak: dict) -> None:
+    """Clipping binds at 0.25 on every step (norms 0.5..1); 10 updates check that branch.
+    polyak-eps: a target averaged at every update, and another Adam epsilon."""
     from learner.backends.torch_dqn import TorchDQN
 
-    config = DQNConfig(target_update_period=25, grad_clip_norm=grad_clip_norm)  # 4 syncs by 100
+    config = DQNConfig(**{"target_update_period": 25,  # 4 syncs by 100
+                          "grad_clip_norm": grad_clip_norm, **polyak})
     ours, reference = NumpyDQN(RAYS, config, seed=0), TorchDQN(RAYS, config, seed=0)
     rng = np.random.default_rng(0)
     for n in range(1, updates + 1):
@@ -217,6 +224,30 @@ def test_double_dqn_target_online_selects_target_evaluates() -> None:
     assert abs(vanilla - expected) > 0.01 * expected  # a vanilla-DQN target would have failed
 
 
+@pytest.mark.parametrize("alpha", [0.5, 0.9])
+def test_advantage_learning_target_subtracts_alpha_times_the_target_nets_gap(alpha) -> None:
+    """y - alpha (max_b Q_target(s, b) - Q_target(s, a)), from protocol q_values."""
+    config = DQNConfig(reward_scale=0.001, gamma=0.9, target_update_period=1000, al_alpha=alpha)
+    agent = NumpyDQN(SMALL, config, seed=3)
+    other = init_params(SMALL, np.random.default_rng(4))
+    agent.load_state_dict({**agent.state_dict(), **{f"target.{k}": v for k, v in other.items()}})
+    online, target = agent.params(), target_params(agent)
+    batch = random_batch(SMALL, 64, np.random.default_rng(5))
+    rows = np.arange(64)
+    q_next_online, q_next_target = (q_values(SMALL, p, batch.next_obs) for p in (online, target))
+    q_target_s = q_values(SMALL, target, batch.obs)
+    q_sa = q_values(SMALL, online, batch.obs)[rows, batch.actions]
+    double = np.take_along_axis(q_next_target, q_next_online.argmax(1)[:, None], 1)[:, 0]
+    y = 0.001 * batch.rewards + 0.9 * (1.0 - batch.terminated) * double
+    gap = q_target_s.max(1) - q_target_s[rows, batch.actions]
+    assert (gap > 0).sum() > 32  # most sampled actions are not the target's greedy one
+    expected = huber(q_sa - (y - alpha * gap), config.huber_delta)[0]
+    wrong_sign = huber(q_sa - (y + alpha * gap), config.huber_delta)[0]
+    got = agent.update(batch)["loss"]
+    assert got == pytest.approx(expected, rel=1e-5)
+    assert abs(wrong_sign - expected) > 0.01 * expected
+
+
 def test_terminated_stops_bootstrap_truncated_does_not() -> None:
     base = random_batch(SMALL, 32, np.random.default_rng(4))
     flags = {"none": (0.0, 0.0), "truncated": (0.0, 1.0), "terminated": (1.0, 0.0)}
@@ -245,6 +276,28 @@ def test_bootstraps_through_the_target_network() -> None:
 
 
 # --------------------------------------------------------------------------- sync, determinism, state
+def test_polyak_target_moves_tau_of_the_way_each_period() -> None:
+    agent = NumpyDQN(SMALL, DQNConfig(target_update_period=2, target_tau=0.25), seed=0)
+    rng = np.random.default_rng(3)
+    before = agent._target.copy()
+    agent.update(screened_batch(SMALL, agent.params(), rng))
+    np.testing.assert_array_equal(agent._target, before)  # not on an off-period update
+    agent.update(screened_batch(SMALL, agent.params(), rng))
+    np.testing.assert_allclose(agent._target, before + 0.25 * (agent._online - before), atol=1e-7)
+    assert not np.array_equal(agent._target, agent._online)
+
+
+def test_policy_net_target_hands_out_the_averaged_weights() -> None:
+    config = DQNConfig(target_update_period=1, target_tau=0.1, policy_net="target")
+    agent = NumpyDQN(SMALL, config, seed=0)
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        agent.update(screened_batch(SMALL, agent.params(), rng))
+    assert params_bytes(agent.params()) == params_bytes(target_params(agent))
+    online = {k: v.copy() for k, v in protocol_views(agent._layers).items()}
+    assert params_bytes(agent.params()) != params_bytes(online)
+
+
 def test_target_syncs_every_period() -> None:
     agent = NumpyDQN(SMALL, DQNConfig(target_update_period=3), seed=0)
     rng = np.random.default_rng(4)

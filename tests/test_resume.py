@@ -25,7 +25,7 @@ from tests.test_split_training import params_bytes, short_config
 ROOT = Path(__file__).resolve().parents[1]
 LAUNCH = [sys.executable, str(ROOT / "launch.py")]
 BACKEND = "numpy-dqn"  # starts fast and never loads torch; the state format is the same
-RESUME = {"total_frames": 6_000, "learner.state_period": 1_000, "eval_episodes": 0}
+RESUME = {"total_frames": 6_000, "learner.state_period": 1_000, "eval.final_episodes": 0}
 
 
 def resume_config(**more):
@@ -275,7 +275,7 @@ def test_a_game_killed_mid_episode_comes_back_while_the_other_goes_on(tmp_path, 
     deterministic mode the lockstep rounds end there (the other is never dropped as silent
     while it waits for them)."""
     config = short_config(**{"learner.games": 2, "acting.mode": mode, "total_frames": 3_000,
-                             "eval_episodes": 0, "learner.idle_timeout": 30.0})
+                             "eval.final_episodes": 0, "learner.idle_timeout": 30.0})
     config_path = tmp_path / "config.json"
     save_config(config, config_path)
     run_dir, endpoint = tmp_path / "run", free_endpoint()

@@ -20,7 +20,7 @@ from learner.metrics import read_episodes
 ROOT = Path(__file__).resolve().parents[1]
 
 SHORT = {"total_frames": 3_000, "learner.learning_starts": 500, "acting.weight_period": 250,
-         "acting.weight_lag": 250, "acting.send_batch": 50, "eval_episodes": 5,
+         "acting.weight_lag": 250, "acting.send_batch": 50, "eval.final_episodes": 5,
          "learner.credit_window": 400}
 
 
@@ -142,7 +142,7 @@ def test_train_reports_a_dead_child_and_leaves_no_orphan(tmp_path):
     save_config(config, tmp_path / "c.json")
     parent = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, stdout=subprocess.PIPE,
                               stderr=subprocess.STDOUT, text=True)
-    children = _wait_for_children(parent.pid, 2)
+    children = _wait_for_children(parent.pid, 3)  # the learner, the game and the evaluator
     time.sleep(2.0)
     game_pid = next(pid for pid in children if b" game " in Path(f"/proc/{pid}/cmdline")
                     .read_bytes().replace(b"\0", b" "))
@@ -190,7 +190,7 @@ def test_pixels_run_end_to_end_on_the_cpu(tmp_path):
     config = short_config(**{"env.obs": "pixels", "total_frames": 400,
                              "learner.learning_starts": 200, "learner.train_period": 4,
                              "acting.weight_period": 100, "acting.weight_lag": 100,
-                             "eval_episodes": 1})
+                             "eval.final_episodes": 1})
     summary = train(config, tmp_path / "px", device="cpu", progress=False)
     assert summary["frames"] == 400 and summary["updates"] == len(range(200, 401, 4))
     arch, params, _ = load_weights(tmp_path / "px" / "checkpoints" / "final.safetensors")
@@ -215,7 +215,7 @@ def test_ctrl_c_stops_both_processes_with_a_readable_message(tmp_path):
                                "--device", "cpu", "--no-progress"], cwd=ROOT,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                               start_new_session=True)
-    children = _wait_for_children(parent.pid, 2)
+    children = _wait_for_children(parent.pid, 3)  # with the evaluator
     time.sleep(3.0)
     os.killpg(parent.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole group
     out, _ = parent.communicate(timeout=60)

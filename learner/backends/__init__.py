@@ -28,7 +28,8 @@ class Backend(Protocol):
     def update(self, batch: Batch) -> dict[str, float]: ...
 
     def params(self) -> dict[str, np.ndarray]:
-        """The online weights, float32, in the protocol's order for the architecture."""
+        """The policy's weights (the online network's, or the target's if
+        ``DQNConfig.policy_net`` is "target"), float32, in the protocol's order."""
         ...
 
     def load_params(self, params: Mapping[str, np.ndarray]) -> None:

@@ -5,9 +5,11 @@ network `dueling_mlp` only; pixels need a convolution's backward, so `nature_due
 refused (use torch-dqn). One `NumpyDQN.update(batch)` is one Adam step:
 
     y    = reward_scale * r + gamma * (1 - terminated) * Q_target(s', argmax_a Q_online(s', a))
+           - al_alpha * (max_b Q_target(s, b) - Q_target(s, a))      (advantage learning; 0: off)
     loss = mean_B Huber_delta(Q_online(s, a) - y)
     clip the global gradient L2 norm to grad_clip_norm; Adam step (torch's, bias-corrected);
-    every target_update_period updates: target <- online (hard copy).
+    every target_update_period updates: target <- target + tau (online - target)
+        (tau = target_tau; 1 is a hard copy).
 
 Network (widths d, h1..hL, A; x_0 = obs, z_l = x_{l-1} W_l^T + b_l, x_l = relu(z_l))::
 
@@ -59,7 +61,7 @@ Layer = tuple[np.ndarray, np.ndarray]
 Layers = Sequence[Layer]
 """[(W_1, b_1), ..., (W_L, b_L), (H, c)]: the trunk, then the stacked value/advantage head."""
 
-_BETA1, _BETA2, _ADAM_EPS = 0.9, 0.999, 1e-8  # torch's Adam defaults, as TorchDQN uses them
+_BETA1, _BETA2 = 0.9, 0.999  # torch's Adam defaults, as TorchDQN uses them (eps: DQNConfig)
 _CLIP_EPS = 1e-6  # torch.nn.utils.clip_grad_norm_ divides by (norm + 1e-6)
 _ADAM_SLOTS = ("exp_avg", "exp_avg_sq", "step")
 _DEVICES = ("cpu", "auto")
@@ -200,17 +202,30 @@ class NumpyDQN:
         both, acts, target_acts = self._buffers(n)
         both[:n], both[n:] = batch.obs, batch.next_obs
         q = dueling(forward(self._layers, both, acts))  # rows [:n] Q(s, .), rows [n:] Q(s', .)
-        next_q_target = dueling(forward(self._target_layers, batch.next_obs, target_acts))
+        rows = np.arange(n)
+        if cfg.al_alpha:  # the target net on s too, for the advantage-learning term
+            q_target = dueling(forward(self._target_layers, both, self._al_buffers(n)))
+            next_q_target = q_target[n:]
+        else:
+            next_q_target = dueling(forward(self._target_layers, batch.next_obs, target_acts))
         target = td_target(batch.rewards * np.float32(cfg.reward_scale), q[n:], next_q_target,
                            batch.terminated, cfg.gamma)
-        q_sa = q[np.arange(n), batch.actions]
+        if cfg.al_alpha:
+            gap = q_target[:n].max(axis=1) - q_target[rows, batch.actions]
+            target -= np.float32(cfg.al_alpha) * gap
+        q_sa = q[rows, batch.actions]
         loss, dq_sa = huber(q_sa - target, cfg.huber_delta)
         backward(self._layers, self._grad_layers, both, acts, dq_sa, batch.actions)
         grad_norm = self._clip_grad_norm()
         self._adam()
         self.n_updates += 1
         if self.n_updates % cfg.target_update_period == 0:
-            np.copyto(self._target, self._online)
+            if cfg.target_tau == 1.0:
+                np.copyto(self._target, self._online)
+            else:  # Polyak: target += tau (online - target), as torch_dqn does it
+                np.subtract(self._online, self._target, out=self._tmp)
+                self._tmp *= np.float32(cfg.target_tau)
+                self._target += self._tmp
         return {"loss": loss, "q_mean": float(q_sa.mean()) / cfg.reward_scale,
                 "grad_norm": grad_norm}
 
@@ -239,7 +254,7 @@ class NumpyDQN:
         v += tmp
         np.sqrt(v, out=tmp)
         tmp /= f32(bias_correction2_sqrt)
-        tmp += f32(_ADAM_EPS)  # denominator
+        tmp += f32(self.config.adam_eps)  # denominator
         np.multiply(m, f32(step_size), out=tmp2)
         tmp2 /= tmp
         self._online -= tmp2
@@ -254,8 +269,10 @@ class NumpyDQN:
         return dueling(forward(self._layers, obs, acts))
 
     def params(self) -> dict[str, np.ndarray]:
-        """Online weights, float32 C-contiguous copies in protocol order (the game acts with them)."""
-        return {k: v.copy() for k, v in protocol_views(self._layers).items()}
+        """The policy's weights (online, or target if ``config.policy_net`` says so), float32
+        C-contiguous copies in protocol order (the game acts with them)."""
+        layers = self._target_layers if self.config.policy_net == "target" else self._layers
+        return {k: v.copy() for k, v in protocol_views(layers).items()}
 
     def load_params(self, params: Mapping[str, np.ndarray]) -> None:
         """Set online AND target weights (e.g. a student starting from an expert).
@@ -319,6 +336,15 @@ class NumpyDQN:
                 raise ValueError(f"{what}[{name!r}]: contains non-finite values")
         for name, view in own.items():
             view[...] = params[name]
+
+    def _al_buffers(self, n: int) -> list[np.ndarray]:
+        """Target activations for cat(obs, next_obs) (2n rows), for advantage learning."""
+        key = -n
+        if key not in self._scratch:
+            widths = [w.shape[0] for w, _ in self._layers]
+            self._scratch[key] = (np.empty(0, np.float32), [],
+                                  [np.empty((2 * n, w), np.float32) for w in widths])
+        return self._scratch[key][2]
 
     def _buffers(self, n: int) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
         """cat(obs, next_obs), online activations (2n rows) and target activations (n rows)."""

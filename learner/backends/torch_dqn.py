@@ -11,9 +11,11 @@ device and then filled).
 One `TorchDQN.update(batch)` is one Adam step:
 
     y    = reward_scale * r + gamma * (1 - terminated) * Q_target(s', argmax_a Q_online(s', a))
+           - al_alpha * (max_b Q_target(s, b) - Q_target(s, a))      (advantage learning; 0: off)
     loss = mean_B Huber_delta(Q_online(s, a) - y)
     clip the global gradient L2 norm to grad_clip_norm; Adam step;
-    every target_update_period updates: target <- online (hard copy).
+    every target_update_period updates: target <- target + tau (online - target)
+        (tau = target_tau; 1 is a hard copy).
 
 A truncated (time-limit) step bootstraps like any non-terminal one; only `terminated` stops it.
 
@@ -26,7 +28,8 @@ Choices the paper (Liu & Jin) leaves open, made in `DQNConfig`:
         +2 / -9 / -0.01, Q stays O(1..10), the Huber loss (delta=1) is quadratic for ordinary
         TD errors instead of being pure L1 on errors of hundreds, and Adam's lr=1e-3 is a
         sensible step for outputs of that size. The greedy policy is unchanged by the scale.
-    Adam eps is torch's default 1e-8; no weight decay; loss is the batch mean.
+    Adam eps is DQNConfig.adam_eps (torch's default 1e-8 unless set); no weight decay; loss is
+        the batch mean.
 `update` reports loss in scaled units and q_mean (mean Q(s, a) of the batch) in game reward
 units, i.e. divided back by reward_scale. Determinism: on CPU, the same seed and the same
 batches give bit-identical parameters. Thread count is the caller's business.
@@ -199,7 +202,8 @@ class TorchDQN:
         self.target.requires_grad_(False)
         # The fused kernel does one pass over all parameters instead of a Python loop over each
         # tensor: about 25% more updates/s for the small rays MLP on one CPU thread.
-        self._optim = torch.optim.Adam(self.online.parameters(), lr=config.lr, fused=True)
+        self._optim = torch.optim.Adam(self.online.parameters(), lr=config.lr, eps=config.adam_eps,
+                                       fused=True)
         self._obs_dtype = np.uint8 if arch.name == "nature_dueling_cnn" else np.float32
         self.n_updates = 0  # [updates] Adam steps taken
 
@@ -210,8 +214,16 @@ class TorchDQN:
         obs, next_obs = self._tensor(batch.obs), self._tensor(batch.next_obs)
         actions = self._tensor(batch.actions)
         with torch.no_grad():
+            if cfg.al_alpha:  # the target net on s too, for the advantage-learning term
+                q_target = self.target(torch.cat([obs, next_obs]))
+                q_target_s, next_q_target = q_target[:len(obs)], q_target[len(obs):]
+            else:
+                next_q_target = self.target(next_obs)
             target = td_target(self._tensor(batch.rewards) * cfg.reward_scale, self.online(next_obs),
-                               self.target(next_obs), self._tensor(batch.terminated), cfg.gamma)
+                               next_q_target, self._tensor(batch.terminated), cfg.gamma)
+            if cfg.al_alpha:
+                gap = q_target_s.max(dim=1).values - q_target_s.gather(1, actions[:, None])[:, 0]
+                target = target - cfg.al_alpha * gap
         q = self.online(obs).gather(1, actions[:, None]).squeeze(1)
         loss = F.huber_loss(q, target, delta=cfg.huber_delta)
         self._optim.zero_grad(set_to_none=True)
@@ -221,7 +233,12 @@ class TorchDQN:
         self._optim.step()
         self.n_updates += 1
         if self.n_updates % cfg.target_update_period == 0:
-            self.target.load_state_dict(self.online.state_dict())
+            if cfg.target_tau == 1.0:
+                self.target.load_state_dict(self.online.state_dict())
+            else:  # Polyak: target += tau (online - target), float32 like numpy_dqn's
+                with torch.no_grad():
+                    for t, o in zip(self.target.parameters(), self.online.parameters()):
+                        t.add_((o - t).mul_(cfg.target_tau))
         return {"loss": loss.item(), "q_mean": q.detach().mean().item() / cfg.reward_scale,
                 "grad_norm": float(grad_norm)}
 
@@ -231,8 +248,9 @@ class TorchDQN:
             return self.online(self._tensor(np.asarray(obs))).cpu().numpy()
 
     def params(self) -> dict[str, np.ndarray]:
-        """Online weights, CPU float32 copies in protocol order (what the game acts with)."""
-        return export_params(self.online)
+        """The policy's weights (online, or target if ``config.policy_net`` says so), CPU float32
+        copies in protocol order (what the game acts with)."""
+        return export_params(self.target if self.config.policy_net == "target" else self.online)
 
     def load_params(self, params: Mapping[str, np.ndarray]) -> None:
         """Set online AND target weights (e.g. a student starting from an expert).
