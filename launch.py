@@ -577,6 +577,29 @@ def bench_eval(frames: int, repeats: int, backend: str) -> None:
     main(frames, repeats, backend)
 
 
+@bench.command("stability")
+@click.option("--seeds", type=click.IntRange(min=1), default=10, show_default=True)
+@click.option("--frames", type=click.IntRange(min=1), default=60_000, show_default=True)
+@click.option("--backend", default="numpy-dqn", show_default=True, help="Learner backend.")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Directory of the runs (default runs/stability-BACKEND-FRAMES).")
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
+              help="Change a config field by its dotted path (VALUE as JSON), repeatable.")
+@click.option("--train/--no-train", default=True, show_default=True,
+              help="Train the missing seeds first (else only read the curves in --out).")
+def bench_stability(seeds: int, frames: int, backend: str, out: Path | None,
+                    sets: tuple[str, ...], train: bool) -> None:
+    """Train seeds of the quick profile and summarise their evaluation curves (does learning
+    hold?)."""
+    from benchmarks.stability import main
+
+    out = out or Path("runs") / f"stability-{backend}-{frames}"
+    try:
+        main(out, seeds, frames, backend, sets, train)
+    except ValueError as exc:
+        fail(str(exc))
+
+
 @bench.command("replay")
 def bench_replay() -> None:
     """Bytes per stored pixel transition in replay at the paper's capacity."""

@@ -21,7 +21,7 @@ from typing import Any
 
 from game.config import ActingConfig, EnvConfig
 from game.policy import EpsilonSchedule
-from learner.config import LearnerConfig
+from learner.config import DQNConfig, LearnerConfig
 
 
 @dataclass(frozen=True)
@@ -68,9 +68,16 @@ class RunConfig:
 
 def quick_profile() -> RunConfig:
     """Rays, a budget that trains the source task in minutes on a CPU: 60,000 frames, ε annealed
-    over the first 30,000, one update every 2 frames (16 samples per stored transition)."""
+    over the first 30,000, one update every 2 frames (16 samples per stored transition).
+
+    Its DQN differs from the paper profile's where the evaluation curves said so (issue 11; the
+    README gives the curves): advantage learning (alpha 0.9) against the tiny action gaps of a
+    per-frame unicycle, a Polyak-averaged target (tau 0.005 every update) instead of a hard sync
+    every 1,000 updates, and the games act with that averaged network. Adam 0.001, batch 32,
+    replay 50,000, γ 0.99 and ε → 0.1 are the paper's, as in the paper profile."""
+    dqn = DQNConfig(al_alpha=0.9, target_update_period=1, target_tau=0.005, policy_net="target")
     return RunConfig(acting=ActingConfig(epsilon=EpsilonSchedule(1.0, 0.1, 30_000)),
-                     learner=LearnerConfig(train_period=2), total_frames=60_000,
+                     learner=LearnerConfig(dqn=dqn, train_period=2), total_frames=60_000,
                      eval=EvalConfig(period=2_500, episodes=50))
 
 

@@ -4,6 +4,10 @@
 Choices the paper leaves open, and why:
 
 * ``target_update_period`` 1,000 updates: the usual hard sync of DQN-family code at this scale.
+  The quick profile (``experiment/config.py``) averages instead (``target_tau`` 0.005 every
+  update), acts with that average (``policy_net`` "target") and uses advantage learning
+  (``al_alpha`` 0.9): its evaluation curves swung between 100% and 0% greedy success without
+  them (README, "Learning that holds").
 * ``train_period`` and ``updates_per_train`` 1: one update per received frame by default. The quick
   profile updates every 2 frames (it learned as fast and more stably in our tuning runs) and the
   paper profile every 4 frames, as Nature DQN does.

@@ -211,3 +211,44 @@ def test_evaluator_command_by_hand(tmp_path):
                          cwd=ROOT)
     assert bad.returncode == 1 and "error: evaluator:" in bad.stderr
     assert "Traceback" not in bad.stderr
+
+
+def test_the_progress_line_shows_the_latest_point(tmp_path):
+    from types import SimpleNamespace
+
+    from learner.server import LearnerServer
+
+    server = SimpleNamespace(run_dir=tmp_path, _eval_seen=(0.0, None))
+    assert LearnerServer._eval_progress(server) == ""
+    write_snapshot(tmp_path, 2_500, 1)
+    point = evaluator(tmp_path).run(follow=False)[-1]
+    shown = LearnerServer._eval_progress(server)
+    assert shown == f" | eval {point['success_rate']:.0%} at 2,500"
+    with (tmp_path / EVAL_LOG).open("a") as f:
+        f.write('{"frame": 5000, "succ')  # being written: the last whole point stays shown
+    import os
+    os.utime(tmp_path / EVAL_LOG, (1, 1))
+    assert LearnerServer._eval_progress(server) == shown
+
+
+def test_plot_draws_one_run_or_several(with_and_without, tmp_path):
+    on, off = with_and_without["on"], with_and_without["off"]
+    launch = [sys.executable, str(ROOT / "launch.py"), "plot"]
+    out = tmp_path / "curve.png"
+    done = subprocess.run([*launch, str(on), str(off), "--out", str(out), "--label", "eval on",
+                           "--label", "eval off"], capture_output=True, text=True, timeout=120,
+                          cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 20_000
+    single = tmp_path / "one.png"
+    assert subprocess.run([*launch, str(on), "--out", str(single)], capture_output=True,
+                          timeout=120, cwd=ROOT).returncode == 0 and single.is_file()
+    labels = subprocess.run([*launch, str(on), str(off), "--label", "a"], capture_output=True,
+                            text=True, timeout=120, cwd=ROOT)
+    assert labels.returncode == 2 and "1 --label for 2 run directories" in labels.stderr
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    bad = subprocess.run([*launch, str(empty), "--out", str(tmp_path / "x.png")],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert bad.returncode == 1 and "not a run directory" in bad.stderr
+    assert "Traceback" not in bad.stderr
