@@ -316,8 +316,9 @@ def evaluate(checkpoint, task, episodes, seed, n_rays) -> None:  # type: ignore[
 @click.option("--follow/--no-follow", default=True, show_default=True,
               help="Wait for the learner's snapshots until it finishes (else: evaluate what is "
                    "there and exit).")
-@click.option("--idle-timeout", type=click.FloatRange(min=1), default=600.0, show_default=True,
-              help="[s] give up when no snapshot comes and the learner has not finished.")
+@click.option("--idle-timeout", type=click.FloatRange(min=0), default=600.0, show_default=True,
+              help="[s] give up when no snapshot comes and the learner has not finished (0: "
+                   "never).")
 @click.option("--nice", "niceness", type=click.IntRange(0, 19), default=0, show_default=True,
               help="Lower this process's CPU priority by this much (train uses 10).")
 def evaluator(run_dir: Path, follow: bool, idle_timeout: float, niceness: int) -> None:
@@ -334,17 +335,19 @@ def evaluator(run_dir: Path, follow: bool, idle_timeout: float, niceness: int) -
         os.nice(niceness)
     try:
         config = load_config(run_dir / "config.json")
-        points = Evaluator.of(config, run_dir).run(follow=follow, idle_timeout=idle_timeout)
+        evaluator = Evaluator.of(config, run_dir)
+        points = evaluator.run(follow=follow, idle_timeout=idle_timeout)
     except (ValueError, CheckpointError, TimeoutError) as exc:
         fail(f"evaluator: {exc}")
     except KeyboardInterrupt:
         fail("evaluator: interrupted")
     if points:
-        best = max(points, key=lambda p: (p["success_rate"], p["mean_return"], -p["frame"]))
+        best = evaluator.best
+        kept = "" if best is None else (f", best {best['success_rate']:.0%} at "
+                                        f"{best['frame']:,} ({run_dir / 'checkpoints' / 'best.safetensors'})")
         click.echo(f"evaluator: {len(points)} points in {run_dir / 'eval.jsonl'}; last "
-                   f"{points[-1]['success_rate']:.0%} at {points[-1]['frame']:,} frames, best "
-                   f"{best['success_rate']:.0%} at {best['frame']:,} "
-                   f"({run_dir / 'checkpoints' / 'best.safetensors'})", err=True)
+                   f"{points[-1]['success_rate']:.0%} at {points[-1]['frame']:,} frames{kept}",
+                   err=True)
 
 
 @cli.command()

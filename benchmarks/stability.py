@@ -22,7 +22,9 @@ import sys
 import time
 from pathlib import Path
 
-from experiment.config import quick_profile, save_config, with_overrides
+from experiment.config import (
+    RunConfig, from_dict, quick_profile, save_config, to_dict, with_overrides,
+)
 from experiment.evaluator import EVAL_LOG, read_points
 from experiment.run import DONE, ROOT
 
@@ -50,6 +52,8 @@ def train_seeds(out: Path, seeds: list[int], frames: int, backend: str,
             continue
         config = with_overrides(quick_profile(), seed=seed, total_frames=frames,
                                 **{"eval.final_episodes": 0, **overrides})
+        # Through JSON and back: a --set 0 for a float field becomes 0.0, as config.json reads it
+        config = from_dict(RunConfig, to_dict(config))
         run_dir.mkdir(parents=True, exist_ok=True)
         save_config(config, run_dir / "config.json")
         started = time.monotonic()

@@ -7,7 +7,9 @@ the expert's driving) nor by where it happens to stop. The roles (Acme's evaluat
   (all games together; F a multiple of ``eval.period``), after the updates that frame triggers:
   ``RUN_DIR/eval/frames_F.safetensors`` (atomic, with its update count in the metadata). Writing
   a file changes nothing of what is trained: a run with evaluation on and off gives the same
-  episodes and weights (tested). At its finish it writes ``RUN_DIR/eval/END``.
+  episodes and weights (tested). At its finish it writes one more snapshot if its last frame is
+  not a multiple (the end of a run is a point too), then ``RUN_DIR/eval/END``. A resumed
+  learner deletes the snapshots past its state first: it writes its own.
 * **The evaluator** (this module; a process of its own, numpy only, started by ``train`` at a
   lower CPU priority than the game and the learner, or by hand with ``launch.py evaluator``)
   takes the snapshots in frame order. Each is played greedily for ``eval.episodes`` episodes on
@@ -18,7 +20,10 @@ the expert's driving) nor by where it happens to stop. The roles (Acme's evaluat
   per outcome), ``episodes``, ``weights_sha256`` (of the parameters). No timings: the same run
   gives a byte-identical ``eval.jsonl``.
 
-  Then the snapshot is deleted. When ``END`` is there and no snapshot is left, it exits.
+  A snapshot is renamed (``.playing-frames_F...``) before it is played and deleted after, so a
+  snapshot that the learner writes again meanwhile is never deleted unplayed. When ``END`` is
+  there and no snapshot is left, it exits. ``train`` clears what an earlier run left (END; for a
+  new run also the points, best and snapshots) before it starts any process.
 
 **Best checkpoint.** ``checkpoints/best.safetensors`` holds the weights of the best point so
 far: the highest success rate; among equal rates the highest mean return; among those the
@@ -52,6 +57,7 @@ from protocol.checkpoint import load_weights, save_weights
 
 SNAPSHOT_DIR = "eval"
 END = "END"
+CLAIMED = ".playing-"  # prefix of the snapshot being played
 EVAL_LOG = "eval.jsonl"
 BEST = Path("checkpoints") / "best.safetensors"
 _SNAPSHOT = re.compile(r"frames_(\d{9,})\.safetensors")
@@ -114,6 +120,12 @@ class Evaluator:
         self.points = read_points(self.log)
         self._rewrite(self.points)  # drops a partial last line
         self.best = self._best_on_disk()
+        folder = self.run_dir / SNAPSHOT_DIR
+        for claimed in folder.glob(CLAIMED + "frames_*") if folder.is_dir() else []:
+            # Left by an evaluator that died while playing it: back in the queue, unless the
+            # learner has written that frame again since.
+            again = folder / claimed.name[len(CLAIMED):]
+            claimed.unlink() if again.exists() else os.replace(claimed, again)
 
     @classmethod
     def of(cls, config, run_dir: Path) -> Evaluator:  # type: ignore[no-untyped-def]
@@ -127,7 +139,14 @@ class Evaluator:
         if not waiting:
             return False
         frame, path = waiting[0]
-        self.evaluate_snapshot(frame, path)
+        claimed = path.with_name(CLAIMED + path.name)
+        try:
+            # Renamed first: a snapshot the learner writes again meanwhile (a resume) is a new
+            # file under the old name, evaluated in its turn, never deleted unplayed.
+            os.replace(path, claimed)
+        except FileNotFoundError:
+            return True
+        self.evaluate_snapshot(frame, claimed)
         return True
 
     def evaluate_snapshot(self, frame: int, path: Path) -> dict | None:  # type: ignore[type-arg]
@@ -165,7 +184,7 @@ class Evaluator:
             poll: float = 0.2) -> list[dict]:  # type: ignore[type-arg]
         """Evaluate every snapshot; with ``follow``, go on until the learner's END and no
         snapshot left (a TimeoutError after ``idle_timeout`` s with neither a new snapshot nor
-        END). Returns the points, in frame order."""
+        END; 0: no limit). Returns the points, in frame order."""
         last = time.monotonic()
         while True:
             if self.step():
@@ -175,7 +194,7 @@ class Evaluator:
                 if not pending(self.run_dir):  # END is written after the last snapshot
                     return self.points
                 continue
-            if time.monotonic() - last > idle_timeout:
+            if idle_timeout and time.monotonic() - last > idle_timeout:
                 raise TimeoutError(f"evaluator: no new snapshot in {self.run_dir / SNAPSHOT_DIR} "
                                    f"and no END for {idle_timeout:g} s; is the learner running?")
             time.sleep(poll)
@@ -209,6 +228,12 @@ class Evaluator:
         os.replace(tmp, self.log)
 
 
-def latest_point(run_dir: Path) -> dict | None:  # type: ignore[type-arg]
-    points = read_points(run_dir / EVAL_LOG)
-    return points[-1] if points else None
+def prepare(run_dir: Path, fresh: bool) -> None:
+    """Before a run's processes start: no END of an earlier learner (an evaluator would take it
+    for this one's) and, for a ``fresh`` run, no points, best or snapshots of an earlier one."""
+    folder = run_dir / SNAPSHOT_DIR
+    (folder / END).unlink(missing_ok=True)
+    if fresh:
+        for path in [run_dir / EVAL_LOG, run_dir / BEST,
+                     *(folder.glob("*frames_*.safetensors") if folder.is_dir() else [])]:
+            path.unlink(missing_ok=True)

@@ -327,7 +327,10 @@ def run_experiment(exp_dir: Path, profile_name: str | ExperimentProfile = "quick
     own_expert = expert is None
     # The expert is the best source-task checkpoint by the source run's evaluator (its path is
     # fixed before the run, since every target run's config names it).
-    expert_path = (exp_dir / "expert" / "checkpoints" / "best.safetensors") if own_expert \
+    base = profile.base
+    evaluated = base.eval.period and base.total_frames * base.learner.games >= base.eval.period
+    expert_path = (exp_dir / "expert" / "checkpoints" /
+                   ("best.safetensors" if evaluated else "final.safetensors")) if own_expert \
         else Path(expert)
     runs = plan(exp_dir, profile, seeds, expert_path, student_init)
     manifest = exp_dir / "experiment.json"

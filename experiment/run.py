@@ -169,6 +169,9 @@ def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str 
     if not resume:
         save_config(config, config_path)
     endpoint = endpoint or free_endpoint()
+    from experiment.evaluator import prepare
+
+    prepare(run_dir, fresh=not resume)  # before any child: the evaluator must not read stale files
     where = ["--resume", str(run_dir)] if resume else ["--config", str(config_path), "--run-dir",
                                                          str(run_dir)]
     procs = {
@@ -184,7 +187,9 @@ def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str 
              "--index", str(index), *recording])
     if config.eval.period:
         # Below the game and the learner in CPU priority: it catches up when they leave time.
-        procs["evaluator"] = _child(["evaluator", str(run_dir), "--nice", "10"])
+        # No idle limit: train watches its children (and they their parent).
+        procs["evaluator"] = _child(["evaluator", str(run_dir), "--nice", "10",
+                                     "--idle-timeout", "0"])
     failure = ""
     try:
         # Until every child has exited (each has timeouts of its own, so this ends), stopping

@@ -614,6 +614,11 @@ class LearnerServer:
 
     def _restore(self, path: Path, arrays: dict, state: dict) -> None:  # type: ignore[type-arg]
         restore(self, arrays, state)
+        # Snapshots past the state are the dead learner's: this one writes its own (the same
+        # weights if its games are the same processes; the evaluator tells).
+        for snapshot in (self.run_dir / "eval").glob("frames_*.safetensors"):
+            if int(snapshot.stem.split("_")[1]) > self.frames:
+                snapshot.unlink(missing_ok=True)
         self._state_frames = self.frames
         self._kept.append(self._positions())
         self.state_path = path
@@ -626,6 +631,8 @@ class LearnerServer:
         if self.frames != self._state_frames:
             self._save_state()
         path = self._save("final")
+        if self.eval_period and self.frames % self.eval_period:
+            self._save(f"frames_{self.frames:09d}", folder="eval")  # the run's end is a point too
         if self.eval_period:  # after the last snapshot: the evaluator may finish
             (self.run_dir / "eval").mkdir(exist_ok=True)
             (self.run_dir / "eval" / "END").write_text(json.dumps({"frames": self.frames}) + "\n")

@@ -252,3 +252,31 @@ def test_plot_draws_one_run_or_several(with_and_without, tmp_path):
                          capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert bad.returncode == 1 and "not a run directory" in bad.stderr
     assert "Traceback" not in bad.stderr
+
+
+def test_a_snapshot_written_again_while_it_is_played_is_not_lost(tmp_path):
+    """A resumed learner (new games) writes frame 500 again while the old one is being played:
+    the new file is played in its turn and replaces the old course's point."""
+    write_snapshot(tmp_path, 500, 1)
+    ev = evaluator(tmp_path)
+    real_play = ev.evaluate_snapshot
+
+    def play_while_rewritten(frame, path):
+        new = write_snapshot(tmp_path, 500, 9)  # the learner, meanwhile
+        play_while_rewritten.new = new
+        return real_play(frame, path)
+
+    ev.evaluate_snapshot = play_while_rewritten
+    assert ev.step()
+    ev.evaluate_snapshot = real_play
+    assert [p["frame"] for p in ev.run(follow=False)] == [500]
+    assert ev.points[0]["weights_sha256"] == weights_digest(play_while_rewritten.new)
+    assert pending(tmp_path) == []
+
+
+def test_a_snapshot_left_half_played_goes_back_in_the_queue(tmp_path):
+    write_snapshot(tmp_path, 500, 1)
+    snapshot = snapshot_path(tmp_path, 500)
+    snapshot.rename(snapshot.with_name(".playing-" + snapshot.name))  # an evaluator died here
+    assert [p["frame"] for p in evaluator(tmp_path).run(follow=False)] == [500]
+    assert list((tmp_path / "eval").iterdir()) == []

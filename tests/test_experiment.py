@@ -46,7 +46,9 @@ def test_every_run_is_complete_with_its_branches(tiny):
             run = tiny / "runs" / configuration["name"] / f"seed_{seed}"
             assert (run / "DONE").is_file()
             frames = [json.loads(line)["frame"] for line in (run / "eval.jsonl").open()]
-            assert frames and frames == list(range(500, frames[-1] + 1, 500))
+            total = json.loads((run / "learner_summary.json").read_text())["frames"]
+            # every 500 frames, and the run's last frame (when it is not a multiple)
+            assert frames == list(range(500, total + 1, 500)) + ([total] if total % 500 else [])
             assert not (run / "state").exists()  # a complete run's learner states are pruned
             episodes = [json.loads(line) for line in (run / "episodes.jsonl").open()]
             transfer = sum(e["branches"]["transfer"] for e in episodes)
