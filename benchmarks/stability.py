@@ -17,6 +17,7 @@ dotted path, e.g. ``--set learner.dqn.al_alpha=0`` to measure the settings of an
 from __future__ import annotations
 
 import json
+import statistics
 import subprocess
 import sys
 import time
@@ -91,8 +92,7 @@ def summarise(out: Path, level: float = 0.9, hold_from: int = 40_000,
     for m in MARKS:
         values = [r["marks"][m] for r in rows if r["marks"][m] is not None]
         if values:
-            values.sort()
-            print(f"  at {m // 1000}k: median {values[len(values) // 2]:.2f}, mean "
+            print(f"  at {m // 1000}k: median {statistics.median(values):.2f}, mean "
                   f"{sum(values) / len(values):.2f}, seeds >= {level:.0%}: "
                   f"{sum(v >= level for v in values)} of {len(values)}")
     every = sum(r["held_min"] is not None and r["held_min"] >= level for r in rows)
