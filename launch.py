@@ -405,8 +405,9 @@ def demo(task: str, obs: str, episodes: int, seed: int) -> None:
 
 @cli.command()
 @click.option("--profile", type=click.Choice(["quick", "paper"]), default="quick", show_default=True,
-              help="quick: rays, frame counts scaled by 0.015, 5 seeds, about 11 min on 2 cores "
-                   "(numpy-dqn); paper: the paper's table, for a GPU and days.")
+              help="quick: rays, frame counts scaled by 0.015, 5 seeds (numpy-dqn), 34 min on "
+                   "2 cores shared with three other runs; paper: the paper's table, for a GPU "
+                   "and days.")
 @click.option("--out", "exp_dir", type=click.Path(file_okay=False, path_type=Path),
               help="Experiment directory (default: runs/experiment-PROFILE).")
 @click.option("--seeds", type=click.IntRange(min=1), help="Seeds per configuration "
