@@ -162,7 +162,7 @@ def keys(out_dir: Path, name: str, force: bool) -> None:
 @progress_option
 def train(config_path, profile, task, obs, seed, frames, games, async_mode, run_dir, endpoint, device,
           backend, resume_dir, progress) -> None:  # type: ignore[no-untyped-def]
-    """Train: start a learner and a game as two child processes, then evaluate the network.
+    """Train: a learner, a game and an evaluator as child processes, then evaluate the network.
 
     With --resume RUN_DIR the learner goes on from its newest state and new game processes go on
     from its count, each with a new episode."""

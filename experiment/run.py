@@ -1,8 +1,9 @@
 """Starting a run's processes: the learner, the game, and ``train``, which runs both as children.
 
 ``train`` writes the resolved config into the run directory, starts ``launch.py learner`` and
-``launch.py game`` as child processes on a free loopback port, and waits. If either child fails,
-the other is stopped and the failure is reported plainly; Ctrl-C stops both. Children watch their
+``launch.py game`` as child processes on a free loopback port, and ``launch.py evaluator`` (when
+``config.eval.period`` > 0; ``experiment/evaluator.py``), and waits. If a child fails, the others
+are stopped and the failure is reported plainly; Ctrl-C stops them all. Children watch their
 parent and exit if it disappears, so no orphan outlives a killed ``train``. After training, the
 final network is evaluated greedily and the result written to ``eval.json``.
 """
