@@ -45,7 +45,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import re
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -53,27 +52,12 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol.checkpoint import load_weights, save_weights
+from protocol.checkpoint import (  # noqa: F401  (the layout's names, for the evaluator's users)
+    BEST, EVAL_DIR, EVAL_END, EVAL_LOG, load_weights, save_weights, snapshot_path,
+)
+from protocol.checkpoint import snapshots as pending
 
-SNAPSHOT_DIR = "eval"
-END = "END"
 CLAIMED = ".playing-"  # prefix of the snapshot being played
-EVAL_LOG = "eval.jsonl"
-BEST = Path("checkpoints") / "best.safetensors"
-_SNAPSHOT = re.compile(r"frames_(\d{9,})\.safetensors")
-
-
-def snapshot_path(run_dir: Path, frame: int) -> Path:
-    return run_dir / SNAPSHOT_DIR / f"frames_{frame:09d}.safetensors"
-
-
-def pending(run_dir: Path) -> list[tuple[int, Path]]:
-    """The snapshots waiting to be evaluated, in frame order."""
-    folder = run_dir / SNAPSHOT_DIR
-    if not folder.is_dir():
-        return []
-    found = ((_SNAPSHOT.fullmatch(p.name), p) for p in folder.iterdir())
-    return sorted((int(m.group(1)), p) for m, p in found if m)
 
 
 def weights_digest(params: Mapping[str, np.ndarray]) -> str:
@@ -120,7 +104,7 @@ class Evaluator:
         self.points = read_points(self.log)
         self._rewrite(self.points)  # drops a partial last line
         self.best = self._best_on_disk()
-        folder = self.run_dir / SNAPSHOT_DIR
+        folder = self.run_dir / EVAL_DIR
         for claimed in folder.glob(CLAIMED + "frames_*") if folder.is_dir() else []:
             # Left by an evaluator that died while playing it: back in the queue, unless the
             # learner has written that frame again since.
@@ -190,12 +174,12 @@ class Evaluator:
             if self.step():
                 last = time.monotonic()
                 continue
-            if not follow or (self.run_dir / SNAPSHOT_DIR / END).is_file():
+            if not follow or (self.run_dir / EVAL_DIR / EVAL_END).is_file():
                 if not pending(self.run_dir):  # END is written after the last snapshot
                     return self.points
                 continue
             if idle_timeout and time.monotonic() - last > idle_timeout:
-                raise TimeoutError(f"evaluator: no new snapshot in {self.run_dir / SNAPSHOT_DIR} "
+                raise TimeoutError(f"evaluator: no new snapshot in {self.run_dir / EVAL_DIR} "
                                    f"and no END for {idle_timeout:g} s; is the learner running?")
             time.sleep(poll)
 
@@ -226,14 +210,3 @@ class Evaluator:
         tmp = self.log.with_name(f".{self.log.name}.tmp")
         tmp.write_text(text, encoding="utf-8")
         os.replace(tmp, self.log)
-
-
-def prepare(run_dir: Path, fresh: bool) -> None:
-    """Before a run's processes start: no END of an earlier learner (an evaluator would take it
-    for this one's) and, for a ``fresh`` run, no points, best or snapshots of an earlier one."""
-    folder = run_dir / SNAPSHOT_DIR
-    (folder / END).unlink(missing_ok=True)
-    if fresh:
-        for path in [run_dir / EVAL_LOG, run_dir / BEST,
-                     *(folder.glob("*frames_*.safetensors") if folder.is_dir() else [])]:
-            path.unlink(missing_ok=True)

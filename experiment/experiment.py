@@ -186,19 +186,19 @@ def expert_summary(expert: Path, n_rays: int, episodes: int = 300,
                    seed: int = HELD_OUT_LAYOUT_SEED) -> dict[str, object]:
     """The expert's greedy success on the source and the target task, on held-out layouts, with
     95% Wilson intervals; and, if it is a best checkpoint, the evaluation point it came from."""
-    from experiment.evaluate import evaluate, wilson_interval
+    from experiment.evaluate import check_fits, obs_mode_of, play, wilson_interval
+    from experiment.evaluator import weights_digest
     from protocol.checkpoint import load_weights
 
-    _, params, meta = load_weights(expert)
-    from experiment.evaluator import weights_digest
-
+    arch, params, meta = load_weights(expert)
+    check_fits(arch.in_shape, obs_mode_of(arch.name), n_rays, expert)
     summary: dict[str, object] = {"checkpoint": str(expert), "weights_sha256": weights_digest(params),
                                   "episodes": episodes, "layout_seed": seed}
     if "eval_frame" in meta:
         summary["selected_at_frame"] = int(meta["eval_frame"])
         summary["selection_success_rate"] = float(meta["eval_success_rate"])
     for task in ("source", "target"):
-        result = evaluate(expert, task=task, episodes=episodes, seed=seed, n_rays=n_rays)
+        result = play(arch, params, task, episodes, seed, n_rays)
         wins = int(result["outcomes"].get("goal", 0))
         low, high = wilson_interval(wins, episodes)
         summary[task] = {"success_rate": result["success_rate"], "ci95": [low, high],

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from experiment.config import RunConfig, config_hash, save_config
+from protocol.checkpoint import clear_evaluation
 
 ROOT = Path(__file__).resolve().parents[1]
 PARENT_ENV = "TRL_PARENT_PID"
@@ -170,9 +171,8 @@ def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str 
     if not resume:
         save_config(config, config_path)
     endpoint = endpoint or free_endpoint()
-    from experiment.evaluator import prepare
-
-    prepare(run_dir, fresh=not resume)  # before any child: the evaluator must not read stale files
+    # Before any child starts: the evaluator must not read an earlier run's files.
+    clear_evaluation(run_dir, fresh=not resume)
     where = ["--resume", str(run_dir)] if resume else ["--config", str(config_path), "--run-dir",
                                                          str(run_dir)]
     procs = {

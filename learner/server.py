@@ -73,7 +73,10 @@ from learner.metrics import EpisodeLog
 from learner.replay import FrameReplay, ShardedReplay
 from learner.resume import LOGS, Stream, capture, check_resumable, restore
 from learner.state import latest_state, list_states, save_state, state_dir
-from protocol.checkpoint import CheckpointError, save_weights
+from protocol.checkpoint import (
+    EVAL_DIR, EVAL_END, EVAL_LOG, CheckpointError, clear_evaluation, save_weights, snapshot_path,
+    snapshots,
+)
 from protocol.messages import (
     Ack, Bye, EnvSpec, Error, GetWeights, Hello, Message, ProtocolError, Transitions, Weights,
     WeightsMsg, Welcome,
@@ -137,11 +140,8 @@ class LearnerServer:
         else:  # a new learner: logs of one that died before its first state go
             for name in LOGS:
                 (run_dir / name).unlink(missing_ok=True)
-            # ... and so does the evaluation of its weights (experiment/evaluator.py)
-            for path in [run_dir / "eval.jsonl", run_dir / "checkpoints" / "best.safetensors",
-                         *(run_dir / "eval").glob("frames_*.safetensors")]:
-                path.unlink(missing_ok=True)
-        (run_dir / "eval" / "END").unlink(missing_ok=True)  # this learner has not finished
+        # This learner has not finished; a new one's weights were never evaluated.
+        clear_evaluation(run_dir, fresh=not restored)
         self._eval_seen: tuple[float, dict | None] = (0.0, None)  # eval.jsonl's mtime, last point
         self.episodes = EpisodeLog(run_dir / "episodes.jsonl")
         self.frames = 0  # transitions processed, all games together
@@ -423,7 +423,7 @@ class LearnerServer:
             if self.eval_period and self.frames % self.eval_period == 0:
                 # The weights after exactly this many frames' updates, for the evaluator
                 # (experiment/evaluator.py); nothing of the run reads them back.
-                self._save(f"frames_{self.frames:09d}", folder="eval")
+                self._save_to(snapshot_path(self.run_dir, self.frames))
         stream.episode_open = not bool(batch.terminated[-1] or batch.truncated[-1])
         session.credit = stream.next_seq + cfg.credit_window
         self.channel.send(session.identity, self._ack(stream, cfg.credit_window))
@@ -566,7 +566,7 @@ class LearnerServer:
 
     def _eval_progress(self) -> str:
         """The evaluator's latest point, for the progress line ("" when there is none)."""
-        path = self.run_dir / "eval.jsonl"
+        path = self.run_dir / EVAL_LOG
         try:
             mtime = path.stat().st_mtime
         except FileNotFoundError:
@@ -581,9 +581,11 @@ class LearnerServer:
         return "" if point is None else \
             f" | eval {point['success_rate']:.0%} at {point['frame']:,}"
 
-    def _save(self, name: str, folder: str = "checkpoints") -> Path:
-        return save_weights(self.run_dir / folder / f"{name}.safetensors",
-                            self.arch, self.backend.params(),
+    def _save(self, name: str) -> Path:
+        return self._save_to(self.run_dir / "checkpoints" / f"{name}.safetensors")
+
+    def _save_to(self, path: Path) -> Path:
+        return save_weights(path, self.arch, self.backend.params(),
                             {"version": self.frames, "updates": self.backend.n_updates,
                              "config_hash": self.config_hash,
                              "task": self.spec.task, "obs_mode": self.spec.obs_mode,
@@ -616,8 +618,8 @@ class LearnerServer:
         restore(self, arrays, state)
         # Snapshots past the state are the dead learner's: this one writes its own (the same
         # weights if its games are the same processes; the evaluator tells).
-        for snapshot in (self.run_dir / "eval").glob("frames_*.safetensors"):
-            if int(snapshot.stem.split("_")[1]) > self.frames:
+        for frame, snapshot in snapshots(self.run_dir):
+            if frame > self.frames:
                 snapshot.unlink(missing_ok=True)
         self._state_frames = self.frames
         self._kept.append(self._positions())
@@ -631,11 +633,13 @@ class LearnerServer:
         if self.frames != self._state_frames:
             self._save_state()
         path = self._save("final")
-        if self.eval_period and self.frames % self.eval_period:
-            self._save(f"frames_{self.frames:09d}", folder="eval")  # the run's end is a point too
-        if self.eval_period:  # after the last snapshot: the evaluator may finish
-            (self.run_dir / "eval").mkdir(exist_ok=True)
-            (self.run_dir / "eval" / "END").write_text(json.dumps({"frames": self.frames}) + "\n")
+        if self.eval_period:
+            if self.frames % self.eval_period:  # the run's end is a point too
+                self._save_to(snapshot_path(self.run_dir, self.frames))
+            # After the last snapshot: the evaluator may finish.
+            end = self.run_dir / EVAL_DIR / EVAL_END
+            end.parent.mkdir(exist_ok=True)
+            end.write_text(json.dumps({"frames": self.frames}) + "\n")
         elapsed = time.monotonic() - self.accounting.started
         summary = {"frames": self.frames, "updates": self.backend.n_updates,
                    "episodes": self.episodes.episodes, "seconds": round(elapsed, 3),

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -100,3 +101,38 @@ def load_weights(path: Path) -> tuple[ArchSpec, dict[str, np.ndarray], dict[str,
                                             if n in tensors) or set(tensors) != set(order):
         raise CheckpointError(f"checkpoint {path}: parameters do not match {arch}")
     return arch, {name: tensors[name] for name in order}, meta
+
+
+# ------------------------------------------------------------------------------- evaluation files
+# The run directory's evaluation files (PROTOCOL.md, section 12): the learner writes snapshots and
+# END, the evaluator (experiment/evaluator.py) plays the snapshots into EVAL_LOG and BEST.
+EVAL_DIR = "eval"  # the snapshots' folder in a run directory
+EVAL_END = "END"  # written there by a learner that has finished, after its last snapshot
+EVAL_LOG = "eval.jsonl"  # one line per evaluation point
+BEST = Path("checkpoints") / "best.safetensors"  # the best point's weights
+_SNAPSHOT = re.compile(r"frames_(\d{9,})\.safetensors")
+
+
+def snapshot_path(run_dir: Path, frame: int) -> Path:
+    """Where the weights after ``frame`` frames go for the evaluator."""
+    return run_dir / EVAL_DIR / f"frames_{frame:09d}.safetensors"
+
+
+def snapshots(run_dir: Path) -> list[tuple[int, Path]]:
+    """The evaluation snapshots in ``run_dir``, as (frame, path) in frame order."""
+    folder = run_dir / EVAL_DIR
+    if not folder.is_dir():
+        return []
+    found = ((_SNAPSHOT.fullmatch(p.name), p) for p in folder.iterdir())
+    return sorted((int(m.group(1)), p) for m, p in found if m)
+
+
+def clear_evaluation(run_dir: Path, fresh: bool) -> None:
+    """No END of an earlier learner (an evaluator would take it for this one's) and, for a
+    ``fresh`` run, no points, best or snapshots (played or not) of an earlier one."""
+    folder = run_dir / EVAL_DIR
+    (folder / EVAL_END).unlink(missing_ok=True)
+    if fresh:
+        for path in [run_dir / EVAL_LOG, run_dir / BEST,
+                     *(folder.glob("*frames_*.safetensors") if folder.is_dir() else [])]:
+            path.unlink(missing_ok=True)
