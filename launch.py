@@ -404,10 +404,12 @@ def demo(task: str, obs: str, episodes: int, seed: int) -> None:
 
 
 @cli.command()
-@click.option("--profile", type=click.Choice(["quick", "paper"]), default="quick", show_default=True,
-              help="quick: rays, frame counts scaled by 0.015, 5 seeds (numpy-dqn), 34 min on "
-                   "2 cores shared with three other runs; paper: the paper's table, for a GPU "
-                   "and days.")
+@click.option("--profile", type=click.Choice(["quick", "smoke", "paper"]), default="quick",
+              show_default=True,
+              help="quick: rays, frame counts scaled by 0.015, 3 experts, 10 seeds on the target "
+                   "task and 5 on the clutter task (numpy-dqn), about 1.5 h on 2 cores; smoke: "
+                   "the same schedules, 1 expert, 2 seeds, target task only, minutes; paper: the "
+                   "paper's table, for a GPU and days.")
 @click.option("--out", "exp_dir", type=click.Path(file_okay=False, path_type=Path),
               help="Experiment directory (default: runs/experiment-PROFILE).")
 @click.option("--seeds", type=click.IntRange(min=1), help="Seeds per configuration "
@@ -428,15 +430,17 @@ def demo(task: str, obs: str, episodes: int, seed: int) -> None:
 @progress_option
 def experiment(profile, exp_dir, seeds, parallel, expert, student_init, print_commands, backend,
                progress) -> None:  # type: ignore[no-untyped-def]
-    """The paper's experiment: the expert, then bootstrap, copy expert and ε_T-greedy with four
-    transfer periods on the target task, then the report. Rerun to resume."""
+    """The paper's experiment: the source-task experts, then bootstrap, copy expert and ε_T-greedy
+    with four transfer periods on the target task (and the profile's sensitivity tasks), then
+    the report. Rerun to resume."""
     from experiment.experiment import run_experiment
 
     exp_dir = exp_dir or Path("runs") / f"experiment-{profile}"
     started = time.monotonic()
     try:
         failed = run_experiment(exp_dir, profile, seeds, backend, parallel, expert,
-                                student_init, print_commands, progress)
+                                student_init, print_commands, progress,
+                                command=" ".join(["python", "launch.py", *sys.argv[1:]]))
     except KeyboardInterrupt:
         fail(f"interrupted; rerun the same command to resume ({exp_dir})")
     except FileNotFoundError as exc:
@@ -450,21 +454,27 @@ def experiment(profile, exp_dir, seeds, parallel, expert, student_init, print_co
     _write_report(exp_dir)
 
 
-def _write_report(exp_dir: Path, block: int = 100) -> None:
+def _write_report(exp_dir: Path, resamples: int = 2000) -> None:
     from experiment.report import write_report
 
-    path = write_report(exp_dir, block=block)
+    click.echo("report: analysing the runs and simulating the decision rules' error rates "
+               "(about a minute) ...")
+    try:
+        path = write_report(exp_dir, resamples=resamples)
+    except FileNotFoundError as exc:
+        fail(str(exc))
     click.echo(f"report: {path}")
 
 
 @cli.command()
 @click.argument("exp_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
-@click.option("--block", type=click.IntRange(min=1), default=100, show_default=True,
-              help="Episodes per point of the curves (the paper's x axis is in units of 100).")
-def report(exp_dir, block) -> None:  # type: ignore[no-untyped-def]
-    """Figures 6 to 8, transfer metrics with confidence intervals and the claims table, from
-    whatever run directories EXP_DIR holds (REPORT.md)."""
-    _write_report(exp_dir, block)
+@click.option("--resamples", type=click.IntRange(min=100), default=2000, show_default=True,
+              help="Bootstrap resamples (and permutations of the variance test) per interval.")
+def report(exp_dir, resamples) -> None:  # type: ignore[no-untyped-def]
+    """Figs. 6 to 8 per task, the claims table with paired tests, Holm-adjusted verdicts and
+    sizes, and the decision rules' simulated error rates, from whatever run directories EXP_DIR
+    holds (REPORT.md, metrics.json)."""
+    _write_report(exp_dir, resamples)
 
 
 @cli.group()

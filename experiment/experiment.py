@@ -1,4 +1,4 @@
-"""The paper's experiment: a source-task expert, then the target task under six configurations.
+"""The paper's experiment: source-task experts, then target tasks under six configurations.
 
 Configurations (section 5 of the paper)
     * ``bootstrap``: the student starts from random weights and follows ε-greedy;
@@ -8,25 +8,40 @@ Configurations (section 5 of the paper)
       random weights with ``student_init="random"`` (the JSRL-style variant that separates the two
       effects).
 
+Experts and tasks
+    ``experts`` source-task experts are trained independently (expert k with seed k); target run
+    seed s learns from expert ``s % experts``, so with 3 experts and 10 seeds experts 0, 1 and 2
+    teach seeds {0, 3, 6, 9}, {1, 4, 7} and {2, 5, 8}, the same in every configuration (runs of
+    one seed share their expert, their layouts and their random streams: they are paired). The
+    main target task is the paper's ``target`` (two obstacles); a profile may add sensitivity
+    tasks (``clutter``: eight small obstacles, which the source experts solve less often than the
+    target task) with fewer configurations.
+
 Profiles
     * ``paper``: the paper's table, exactly (pixels, ε 1 → 0.1 over 1M frames, about 4.3M frames
       = 50,000 episodes per run, 10 seeds). For a GPU and days of compute.
     * ``quick``: rays, and every schedule's frame count (ε annealing, T_tran, the run's budget)
       scaled by one factor, 0.015, so each T_tran keeps its ratio to the annealing period. The
-      replay capacity (50,000) and learning start (1,000 frames) are kept. 5 seeds.
+      replay capacity (50,000) and learning start (1,000 frames) are kept. 3 experts, 10 seeds on
+      the target task; bootstrap, copy expert and T_tran 150k and 1M with 10 seeds on ``clutter``
+      (at 5 seeds a paired sign-flip test cannot reach p < 0.05: its smallest p is 2/32).
+    * ``smoke``: the quick profile's schedules with 1 expert and 2 seeds on the target task only:
+      the whole pipeline in minutes (the README's test of the main job).
 
 Layout of the experiment directory
-    ``experiment.json`` (profile, scale, seeds, configurations, the random and expert levels on the
-    target task), ``expert/`` (the source-task run, unless an expert was given), and
-    ``runs/<configuration>/seed_<s>/``, each an ordinary run directory (config, episodes,
-    checkpoints, ``DONE`` once complete). Rerunning the same command skips complete runs and
-    reruns the others from their start; ``print_commands`` lists one ``launch.py train`` command
-    per run for a scheduler, and ``launch.py report`` merges whatever run directories exist.
+    ``experiment.json`` (profile, scale, the command, experts, tasks with their seeds and
+    configurations, each task's levels; paths relative to the directory), ``experts/expert_<k>/``
+    (the source-task runs), and ``runs/<task>/<configuration>/seed_<s>/``, each an ordinary run
+    directory (config, episodes, evaluation points, checkpoints, ``DONE`` once complete). Rerunning
+    the same command skips complete runs and reruns the others from their start;
+    ``print_commands`` lists one ``launch.py train`` command per run for a scheduler, and
+    ``launch.py report`` merges whatever run directories exist.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shlex
 import shutil
 import subprocess
@@ -37,6 +52,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiment import paper
 from experiment.config import (
     RunConfig, config_hash, paper_profile, quick_profile, save_config, with_overrides,
 )
@@ -44,10 +60,23 @@ from experiment.run import DONE, ROOT
 from game.policy import EpsilonSchedule, TransferSchedule
 from protocol.progress import ProgressLine
 
-PAPER_ANNEAL = 1_000_000  # [frames]
-PAPER_BUDGET = 4_300_000  # [frames] about 50,000 episodes at the paper's ~87 frames an episode
-PAPER_TRANSFER_PERIODS = {"150k": 150_000, "300k": 300_000, "700k": 700_000, "1m": 1_000_000}
-TRANSFER_BELIEF = 0.9
+CONFIGURATION_NAMES = ("bootstrap", "copy_expert",
+                       *(f"transfer_{tag}" for tag in paper.TRANSFER_PERIODS))
+
+
+@dataclass(frozen=True)
+class TargetTask:
+    """One target task of an experiment and the runs it gets."""
+
+    task: str  # a game.world task name
+    role: str  # "main" (the paper's question) or "sensitivity"
+    seeds: int  # runs per configuration (seeds 0 .. seeds - 1)
+    configurations: tuple[str, ...] = CONFIGURATION_NAMES
+
+    def __post_init__(self) -> None:
+        unknown = set(self.configurations) - set(CONFIGURATION_NAMES)
+        if unknown:
+            raise ValueError(f"TargetTask {self.task}: unknown configuration(s) {sorted(unknown)}")
 
 
 @dataclass(frozen=True)
@@ -56,16 +85,30 @@ class ExperimentProfile:
 
     name: str
     frame_scale: float  # every schedule's frame count is the paper's times this
-    seeds: int  # target-task runs per configuration
+    seeds: int  # runs per configuration on the main target task
     base: RunConfig  # the source-task (expert) run's config; target runs derive from it
     backend: str = "torch-dqn"  # the learner backend of every run
+    experts: int = 1  # independently trained source-task experts
+    sensitivity: tuple[TargetTask, ...] = ()  # further target tasks
+    eval_points: int = 50  # greedy evaluation points per target run (evenly spaced in frames)
+
+    def tasks(self, seeds: int | None = None) -> list[TargetTask]:
+        """The main target task (with ``seeds`` seeds if given), then the sensitivity tasks
+        (with at most that many)."""
+        seeds = self.seeds if seeds is None else seeds
+        return [TargetTask("target", "main", seeds),
+                *(replace(t, seeds=min(t.seeds, seeds)) for t in self.sensitivity)]
 
 
 PROFILES = {
     # numpy-dqn: the same dueling double DQN (a parity test holds it to torch's), about twice as
     # many updates/s as torch for the rays MLP on one CPU thread.
-    "quick": ExperimentProfile("quick", 0.015, 5, quick_profile(), "numpy-dqn"),
-    "paper": ExperimentProfile("paper", 1.0, 10, paper_profile(), "torch-dqn"),
+    "quick": ExperimentProfile(
+        "quick", 0.015, 10, quick_profile(), "numpy-dqn", experts=3,
+        sensitivity=(TargetTask("clutter", "sensitivity", 10,
+                                ("bootstrap", "copy_expert", "transfer_150k", "transfer_1m")),)),
+    "smoke": ExperimentProfile("smoke", 0.015, 2, quick_profile(), "numpy-dqn"),
+    "paper": ExperimentProfile("paper", 1.0, 10, paper_profile(), "torch-dqn", experts=3),
 }
 
 
@@ -78,31 +121,41 @@ class Configuration:
     paper_transfer_period: int = 0  # [frames] the paper's T_tran
 
 
-def configurations(profile: ExperimentProfile) -> list[Configuration]:
+def configurations(profile: ExperimentProfile,
+                   names: tuple[str, ...] = CONFIGURATION_NAMES) -> list[Configuration]:
     found = [Configuration("bootstrap", "bootstrap", "bootstrap"),
              Configuration("copy_expert", "copy expert", "copy_expert")]
-    for tag, frames in PAPER_TRANSFER_PERIODS.items():
+    for tag, frames in paper.TRANSFER_PERIODS.items():
         found.append(Configuration(f"transfer_{tag}", f"T_tran {tag}", "transfer",
                                    max(1, round(frames * profile.frame_scale)), frames))
-    return found
+    return [c for c in found if c.name in names]
+
+
+def budget(profile: ExperimentProfile) -> int:
+    """A target run's frame budget."""
+    return round(paper.BUDGET * profile.frame_scale)
 
 
 def target_config(profile: ExperimentProfile, configuration: Configuration, seed: int,
-                  expert: Path, student_init: str = "expert") -> RunConfig:
+                  expert: Path, student_init: str = "expert", task: str = "target") -> RunConfig:
     """The RunConfig of one target-task run."""
     base = profile.base
     scale = profile.frame_scale
-    epsilon = EpsilonSchedule(1.0, 0.1, round(PAPER_ANNEAL * scale))
+    epsilon = EpsilonSchedule(paper.EPSILON_START, paper.EPSILON_FINAL,
+                              round(paper.ANNEAL * scale))
     transfer, init = TransferSchedule(), ""
     if configuration.kind == "transfer":
-        transfer = TransferSchedule(TRANSFER_BELIEF, configuration.transfer_period, 3)
+        transfer = TransferSchedule(paper.TRANSFER_BELIEF, configuration.transfer_period,
+                                    paper.TOP_K)
         init = str(expert) if student_init == "expert" else ""
     elif configuration.kind == "copy_expert":
         init = str(expert)
     acting = replace(base.acting, epsilon=epsilon, transfer=transfer,
                      expert=str(expert) if configuration.kind == "transfer" else "")
+    frames = budget(profile)
+    period = max(1, frames // profile.eval_points) if base.eval.period else 0
     return with_overrides(base, **{
-        "env.task": "target", "seed": seed, "total_frames": round(PAPER_BUDGET * scale),
+        "env.task": task, "seed": seed, "total_frames": frames, "eval.period": period,
         "acting": acting, "learner.init_from": init})
 
 
@@ -132,60 +185,73 @@ class Run:
                 "--no-progress"]
 
 
-def plan(exp_dir: Path, profile: ExperimentProfile, seeds: int, expert: Path,
-         student_init: str) -> list[Run]:
+def expert_index(seed: int, experts: int) -> int:
+    """The expert that target run ``seed`` learns from (the same in every configuration)."""
+    return seed % experts
+
+
+def plan(exp_dir: Path, profile: ExperimentProfile, tasks: list[TargetTask],
+         experts: list[Path], student_init: str) -> list[Run]:
     """Every target-task run, with its config written into its run directory."""
     runs = []
-    for configuration in configurations(profile):
-        for seed in range(seeds):
-            run_dir = exp_dir / "runs" / configuration.name / f"seed_{seed}"
-            config = target_config(profile, configuration, seed, expert, student_init)
-            runs.append(Run(f"{configuration.name}/seed_{seed}", config, run_dir,
-                            profile.backend))
+    for target in tasks:
+        for configuration in configurations(profile, target.configurations):
+            for seed in range(target.seeds):
+                run_dir = exp_dir / "runs" / target.task / configuration.name / f"seed_{seed}"
+                expert = experts[expert_index(seed, len(experts))]
+                config = target_config(profile, configuration, seed, expert, student_init,
+                                       target.task)
+                runs.append(Run(f"{target.task}/{configuration.name}/seed_{seed}", config,
+                                run_dir, profile.backend))
     return runs
 
 
-# Layouts for what is reported of the expert and for the target task's levels: from a seed that
+# Layouts for what is reported of the experts and of each task's levels: from a seed that
 # neither training (small seeds, SeedSequence draws) nor the evaluator (EvalConfig.layout_seed,
-# which chose the best checkpoint) uses, so the expert's figures are not those it was selected on.
+# which chose the best checkpoint) uses, so the experts' figures are not those they were selected on.
 HELD_OUT_LAYOUT_SEED = 3_000_000_019
+STRAIGHT = 3  # action a4: full speed straight ahead
 
 
-def random_return(task: str, n_rays: int, episodes: int = 300,
-                  seed: int = HELD_OUT_LAYOUT_SEED) -> float:
-    """Mean return of a uniform-random policy on ``task``."""
+def scripted(task: str, n_rays: int, action: int | None, episodes: int = 300,
+             seed: int = HELD_OUT_LAYOUT_SEED) -> dict[str, float]:
+    """Success rate and mean return on ``task`` of a policy that always takes ``action``, or of a
+    uniform-random one for ``None``."""
     from game.env import CollisionAvoidanceEnv
 
     env = CollisionAvoidanceEnv(task, "rays", n_rays=n_rays)
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
-    returns = []
+    returns, wins = [], 0
     for episode in range(episodes):
         if episode:
             env.reset()
-        total, done = 0.0, False
+        total, done, info = 0.0, False, {}
         while not done:
-            _, reward, terminated, truncated, _ = env.step(int(rng.integers(7)))
+            chosen = int(rng.integers(paper.ACTIONS)) if action is None else action
+            _, reward, terminated, truncated, info = env.step(chosen)
             total += reward
             done = terminated or truncated
         returns.append(total)
-    return float(np.mean(returns))
+        wins += info["outcome"] == "goal"
+    return {"success_rate": wins / episodes, "mean_return": float(np.mean(returns))}
 
 
-def target_levels(expert_eval: dict, n_rays: int) -> dict[str, float]:  # type: ignore[type-arg]
-    """The target task's levels for competence: a uniform-random policy's mean return and the
-    greedy expert's (from :func:`expert_summary`), on the same held-out layouts."""
-    episodes, seed = int(expert_eval["episodes"]), int(expert_eval["layout_seed"])
-    target = expert_eval["target"]
-    return {"random_return": random_return("target", n_rays, episodes, seed),
-            "expert_return": target["mean_return"], "expert_success_rate": target["success_rate"],
-            "episodes": episodes, "layout_seed": seed}
+def task_levels(task: str, n_rays: int, episodes: int = 300,
+                seed: int = HELD_OUT_LAYOUT_SEED) -> dict[str, object]:
+    """What a task asks, on held-out layouts: a uniform-random policy's success and return, and
+    the share of layouts solved by driving straight ahead (the task's easy part)."""
+    rnd, straight = (scripted(task, n_rays, a, episodes, seed) for a in (None, STRAIGHT))
+    return {"random_return": rnd["mean_return"], "random_success_rate": rnd["success_rate"],
+            "straight_success_rate": straight["success_rate"],
+            "straight_return": straight["mean_return"], "episodes": episodes, "layout_seed": seed}
 
 
 def expert_summary(expert: Path, n_rays: int, episodes: int = 300,
-                   seed: int = HELD_OUT_LAYOUT_SEED) -> dict[str, object]:
-    """The expert's greedy success on the source and the target task, on held-out layouts, with
-    95% Wilson intervals; and, if it is a best checkpoint, the evaluation point it came from."""
+                   seed: int = HELD_OUT_LAYOUT_SEED,
+                   tasks: tuple[str, ...] = ("source", "target")) -> dict[str, object]:
+    """The expert's greedy success on each of ``tasks``, on held-out layouts, with 95% Wilson
+    intervals; and, if it is a best checkpoint, the evaluation point it came from."""
     from experiment.evaluate import check_fits, obs_mode_of, play, wilson_interval
     from experiment.evaluator import weights_digest
     from protocol.checkpoint import load_weights
@@ -197,7 +263,7 @@ def expert_summary(expert: Path, n_rays: int, episodes: int = 300,
     if "eval_frame" in meta:
         summary["selected_at_frame"] = int(meta["eval_frame"])
         summary["selection_success_rate"] = float(meta["eval_success_rate"])
-    for task in ("source", "target"):
+    for task in tasks:
         result = play(arch, params, task, episodes, seed, n_rays)
         wins = int(result["outcomes"].get("goal", 0))
         low, high = wilson_interval(wins, episodes)
@@ -280,79 +346,104 @@ def execute(runs: list[Run], parallel: int, progress: ProgressLine) -> list[str]
     return failed
 
 
-def write_manifest(exp_dir: Path, profile: ExperimentProfile, seeds: int, expert: Path,
-                   student_init: str, levels: dict[str, float] | None,
-                   expert_eval: dict[str, object] | None = None) -> None:
-    manifest = {
-        "profile": profile.name, "frame_scale": profile.frame_scale, "seeds": list(range(seeds)),
-        "student_init": student_init, "expert": str(expert), "backend": profile.backend,
-        "transfer_belief": TRANSFER_BELIEF,
+def _relative(path: Path, exp_dir: Path) -> str:
+    return os.path.relpath(path, exp_dir)
+
+
+def write_manifest(exp_dir: Path, profile: ExperimentProfile, tasks: list[TargetTask],
+                   experts: list[Path], student_init: str, command: str = "",
+                   experts_eval: list | None = None,  # type: ignore[type-arg]
+                   levels: dict | None = None) -> None:  # type: ignore[type-arg]
+    """experiment.json: what the report needs to read the runs (paths relative to EXP_DIR)."""
+    manifest: dict[str, object] = {
+        "edition": 2, "profile": profile.name, "frame_scale": profile.frame_scale,
+        "budget_frames": budget(profile), "eval_points": profile.eval_points,
+        "student_init": student_init, "backend": profile.backend,
+        "transfer_belief": paper.TRANSFER_BELIEF, "top_k": paper.TOP_K,
+        "command": command,
+        "expert_of_seed": f"seed % {len(experts)}",
+        "experts": [{"name": p.parents[1].name, "seed": k, "checkpoint": _relative(p, exp_dir),
+                     **({"eval": experts_eval[k]} if experts_eval else {})}
+                    for k, p in enumerate(experts)],
         "configurations": [
             {"name": c.name, "label": c.label, "kind": c.kind,
              **({"transfer_period": c.transfer_period,
                  "paper_transfer_period": c.paper_transfer_period,
-                 "transfer_belief": TRANSFER_BELIEF} if c.kind == "transfer" else {})}
+                 "transfer_belief": paper.TRANSFER_BELIEF} if c.kind == "transfer" else {})}
             for c in configurations(profile)],
+        "tasks": [{"task": t.task, "role": t.role, "seeds": list(range(t.seeds)),
+                   "configurations": list(t.configurations),
+                   **({"levels": levels[t.task]} if levels and t.task in levels else {})}
+                  for t in tasks],
     }
-    if levels:
-        manifest["levels"] = levels
-    if expert_eval:
-        manifest["expert_eval"] = expert_eval
     (exp_dir / "experiment.json").write_text(json.dumps(manifest, indent=2) + "\n")
 
 
-def expert_run(exp_dir: Path, profile: ExperimentProfile) -> Run:
-    base = profile.base
-    return Run("expert", base, exp_dir / "expert", profile.backend)
+def expert_runs(exp_dir: Path, profile: ExperimentProfile) -> list[Run]:
+    """The source-task experts: expert k is the base config with seed k."""
+    return [Run(f"expert_{k}", with_overrides(profile.base, seed=k),
+                exp_dir / "experts" / f"expert_{k}", profile.backend)
+            for k in range(profile.experts)]
 
 
 def run_experiment(exp_dir: Path, profile_name: str | ExperimentProfile = "quick",
                    seeds: int | None = None, backend: str | None = None,
                    parallel: int = 2, expert: Path | None = None, student_init: str = "expert",
-                   print_commands: bool = False, progress: bool = True) -> list[str]:
-    """Train (or reuse) the expert, then every target run not yet complete; returns failures.
+                   print_commands: bool = False, progress: bool = True,
+                   command: str = "") -> list[str]:
+    """Train (or reuse) the experts, then every target run not yet complete; returns failures.
 
-    With ``print_commands`` nothing is trained: the configs are written and one command is
-    printed per run not yet complete (the expert's first, when it is to be trained here)."""
+    With ``expert`` that one checkpoint teaches every run (no expert is trained). With
+    ``print_commands`` nothing is trained: the configs are written and one command is printed
+    per run not yet complete (the experts' first, when they are to be trained here)."""
     profile = PROFILES[profile_name] if isinstance(profile_name, str) else profile_name
     if backend:
         profile = replace(profile, backend=backend)
-    seeds = profile.seeds if seeds is None else seeds
     # Absolute paths: the expert's path is part of every target run's config (and hash), so the
     # same directory spelled another way must not make complete runs look incomplete.
     exp_dir = Path(exp_dir).resolve()
-    expert = Path(expert).resolve() if expert is not None else None
     exp_dir.mkdir(parents=True, exist_ok=True)
     line = ProgressLine(progress)
-    own_expert = expert is None
-    # The expert is the best source-task checkpoint by the source run's evaluator (its path is
-    # fixed before the run, since every target run's config names it).
+    tasks = profile.tasks(seeds)
+    own = expert_runs(exp_dir, profile) if expert is None else []
+    # An expert is the best source-task checkpoint by its run's evaluator (its path is fixed
+    # before the run, since every target run's config names it).
     base = profile.base
     evaluated = base.eval.period and base.total_frames * base.learner.games >= base.eval.period
-    expert_path = (exp_dir / "expert" / "checkpoints" /
-                   ("best.safetensors" if evaluated else "final.safetensors")) if own_expert \
-        else Path(expert)
-    runs = plan(exp_dir, profile, seeds, expert_path, student_init)
+    name = "best.safetensors" if evaluated else "final.safetensors"
+    experts = [run.run_dir / "checkpoints" / name for run in own] or [Path(expert).resolve()]
+    runs = plan(exp_dir, profile, tasks, experts, student_init)
     manifest = exp_dir / "experiment.json"
     earlier = json.loads(manifest.read_text()) if manifest.is_file() else {}
-    write_manifest(exp_dir, profile, seeds, expert_path, student_init, None)
+    write_manifest(exp_dir, profile, tasks, experts, student_init, command)
     if print_commands:
-        listed = ([expert_run(exp_dir, profile)] if own_expert else []) + runs
-        for run in (run for run in listed if not run.done):
+        for run in (run for run in own + runs if not run.done):
             run.run_dir.mkdir(parents=True, exist_ok=True)
             save_config(run.config, run.run_dir / "config.json")
             print(" ".join(shlex.quote(arg) for arg in run.command("python", "auto")))
         return []
-    if own_expert:
-        failed = execute([expert_run(exp_dir, profile)], 1, line)
+    if own:
+        failed = execute(own, parallel, line)
         if failed:
             return failed
-    if not expert_path.is_file():
-        raise FileNotFoundError(f"expert checkpoint {expert_path} does not exist")
+    for path in experts:
+        if not path.is_file():
+            raise FileNotFoundError(f"expert checkpoint {path} does not exist")
     n_rays = profile.base.env.n_rays
-    expert_eval, levels = earlier.get("expert_eval"), earlier.get("levels")
-    if not expert_eval or expert_eval.get("weights_sha256") != _digest(expert_path) or not levels:
-        expert_eval = expert_summary(expert_path, n_rays)  # a few seconds; not again on a rerun
-        levels = target_levels(expert_eval, n_rays)
-    write_manifest(exp_dir, profile, seeds, expert_path, student_init, levels, expert_eval)
+    names = ("source", *(t.task for t in tasks))
+    # A few seconds each; not again on a rerun with the same experts and tasks.
+    before = {e.get("checkpoint"): e.get("eval") for e in earlier.get("experts", [])}
+    experts_eval = []
+    for path in experts:
+        found = before.get(_relative(path, exp_dir))
+        if (not found or found.get("weights_sha256") != _digest(path)
+                or any(task not in found for task in names)):
+            found = expert_summary(path, n_rays, tasks=names)
+        found["checkpoint"] = _relative(path, exp_dir)
+        experts_eval.append(found)
+    levels = {t["task"]: t["levels"] for t in earlier.get("tasks", []) if "levels" in t}
+    for target in tasks:
+        if target.task not in levels:
+            levels[target.task] = task_levels(target.task, n_rays)
+    write_manifest(exp_dir, profile, tasks, experts, student_init, command, experts_eval, levels)
     return execute(runs, parallel, line)

@@ -1,16 +1,19 @@
 """The paper's Figs. 6, 7 and 8 from already-computed curves (matplotlib, Agg backend, PNG files).
 
-fig6_mean_reward  mean smoothed total reward per configuration with its 95% bootstrap band
-fig7_seeds        one panel per transfer period: its per-seed curves and the baselines' means
-fig8_std          standard deviation across seeds of the smoothed curves, per configuration
+fig6  (a) training return per configuration: the raw mean over seeds at the paper's 500 points
+      (faint) and its 0.9 smoothing (solid) with a 95% band over seeds; (b) greedy success at
+      the evaluation points, mean over seeds with its 95% band
+fig7  one panel per transfer period: its per-seed smoothed curves and the baselines' means
+fig8  standard deviation across seeds of the measured (2% block) training-return curves, the
+      range of the variance claim shaded
 
-The x axis is the block index, in units of `block` episodes (the paper's "×100 episodes").
-Colours follow the paper: 150k yellow, 300k blue, 700k green, 1M pink, copy expert red,
-bootstrap dark red. Nothing here computes statistics; `experiment.report` does.
+The x axis is the run's frames. Colours follow the paper: 150k yellow, 300k blue, 700k green,
+1M pink, copy expert red, bootstrap dark red. Nothing here decides anything; the analysis does.
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,18 +32,18 @@ SPARE_COLOURS = ("#9467bd", "#17becf", "#7f7f7f", "#bcbd22", "#8c564b")
 
 
 @dataclass(frozen=True)
-class CurveSet:
-    """One configuration's curves, ready to draw; every array has one value per block."""
+class Series:
+    """One configuration's curves, ready to draw."""
 
-    name: str  # configuration name, e.g. "transfer_300k"
-    label: str  # legend label, e.g. "T_tran 300k"
-    colour: str  # matplotlib colour
-    runs: np.ndarray  # (seeds × x) smoothed total reward of each run   [return]
-    seeds: tuple[int, ...]  # seed of each row of runs
-    mean: np.ndarray  # (x,) mean over seeds                             [return]
-    low: np.ndarray  # (x,) lower end of the 95% bootstrap band           [return]
-    high: np.ndarray  # (x,) upper end                                    [return]
-    std: np.ndarray  # (x,) standard deviation across seeds (ddof 1)      [return]
+    name: str
+    label: str
+    colour: str
+    kind: str
+    seeds: tuple[int, ...]
+    raw: np.ndarray  # (S, 500) training return per 1/500 of the budget
+    smoothed: np.ndarray  # (S, 500) the same smoothed (0.9)
+    blocks: np.ndarray  # (S, 50) training return per 2% block
+    greedy: np.ndarray  # (S, 50) greedy success at each block's end (NaN where none)
 
 
 def colour_for(kind: str, paper_transfer_period: int | None, index: int) -> str:
@@ -52,8 +55,24 @@ def colour_for(kind: str, paper_transfer_period: int | None, index: int) -> str:
     return SPARE_COLOURS[index % len(SPARE_COLOURS)]
 
 
-def _x_label(block: int) -> str:
-    return f"episodes (×{block})"
+def band(runs: np.ndarray, rng: np.random.Generator, n: int = 1000) -> tuple[np.ndarray, ...]:
+    """Mean over seeds and its 95% percentile-bootstrap band, ignoring NaN points."""
+    runs = np.atleast_2d(runs)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean = np.nanmean(runs, axis=0) if len(runs) else np.zeros(runs.shape[1])
+    if len(runs) < 2:
+        return mean, mean, mean
+    draws = rng.integers(0, len(runs), size=(n, len(runs)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # points with no evaluation yet
+        means = np.nanmean(runs[draws], axis=1)
+        low, high = np.nanpercentile(means, [2.5, 97.5], axis=0)
+    return mean, low, high
+
+
+def _x(points: int, budget: int) -> np.ndarray:
+    return budget * np.arange(1, points + 1) / points / 1000.0
 
 
 def _no_data(ax: plt.Axes, what: str) -> None:
@@ -69,39 +88,50 @@ def _save(fig: plt.Figure, path: Path) -> Path:
     return path
 
 
-def fig6_mean_reward(curves: Sequence[CurveSet], block: int, path: Path,
-                     levels: tuple[float, float] | None = None) -> Path:
-    """Fig. 6: mean smoothed total reward per configuration vs episodes/block, with bands;
-    `levels` (random, expert return) are drawn as dotted reference lines when known."""
-    fig, ax = plt.subplots(figsize=(8.0, 5.0))
-    for c in curves:
-        x = np.arange(len(c.mean))
-        ax.fill_between(x, c.low, c.high, color=c.colour, alpha=0.18, linewidth=0)
-        ax.plot(x, c.mean, color=c.colour, linewidth=2.0, label=f"{c.label} (n={len(c.seeds)})")
-    if levels is not None:
-        for value, text, style in zip(levels, ("random policy", "expert"), (":", "-.")):
-            ax.axhline(value, color="0.35", linestyle=style, linewidth=1.0,
-                       label=f"{text} level ({value:.0f})")
-    if not curves:
+def fig6(series: Sequence[Series], budget: int, task: str, path: Path,
+         rng: np.random.Generator, random_return: float | None = None) -> Path:
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(13.0, 5.0))
+    for s in series:
+        x = _x(s.raw.shape[1], budget)
+        ax.plot(x, np.mean(s.raw, axis=0), color=s.colour, linewidth=0.6, alpha=0.35)
+        mean, low, high = band(s.smoothed, rng)
+        ax.fill_between(x, low, high, color=s.colour, alpha=0.15, linewidth=0)
+        ax.plot(x, mean, color=s.colour, linewidth=2.0, label=f"{s.label} (n={len(s.seeds)})")
+        xg = _x(s.greedy.shape[1], budget)
+        mean, low, high = band(s.greedy, rng)
+        bx.fill_between(xg, low, high, color=s.colour, alpha=0.15, linewidth=0)
+        bx.plot(xg, mean, color=s.colour, linewidth=2.0, marker=".", markersize=3,
+                label=s.label)
+    if random_return is not None:
+        ax.axhline(random_return, color="0.35", linestyle=":", linewidth=1.0,
+                   label=f"uniform-random policy ({random_return:.0f})")
+    if not series:
         _no_data(ax, "nothing to plot")
-    ax.set_title("Fig. 6 — mean learning curve per configuration (target task)\n"
-                 "smoothed total reward, mean over seeds, 95% bootstrap band", fontsize=11)
-    ax.set_xlabel(_x_label(block))
-    ax.set_ylabel("total reward per episode (smoothed)")
-    ax.grid(alpha=0.3)
-    if curves:
-        ax.legend(loc="best", fontsize=9, framealpha=0.9)
+        _no_data(bx, "nothing to plot")
+    ax.set_title(f"(a) training return, {task} task: mean over seeds at 500 points\n"
+                 "faint: raw; solid: smoothed 0.9 as in the paper, 95% band over seeds",
+                 fontsize=10)
+    bx.set_title(f"(b) greedy success, {task} task: evaluation points, mean over seeds\n"
+                 "with its 95% band (50 held-out layouts a point, the same at every point)",
+                 fontsize=10)
+    for a in (ax, bx):
+        a.set_xlabel("frames (×1000)")
+        a.grid(alpha=0.3)
+    ax.set_ylabel("total reward per episode")
+    bx.set_ylabel("greedy success rate")
+    bx.set_ylim(-0.02, 1.02)
+    if series:
+        ax.legend(loc="lower right", fontsize=8, framealpha=0.9)
+    fig.suptitle(f"Fig. 6 — learning curves per configuration ({task} task)", fontsize=12)
     return _save(fig, path)
 
 
-def fig7_seeds(transfer: Sequence[CurveSet], baselines: Sequence[CurveSet], block: int,
-               path: Path) -> Path:
-    """Fig. 7: one panel per transfer configuration with its per-seed curves (one colour per
-    seed) and the baselines' mean curves (red: copy expert, dark red: bootstrap)."""
+def fig7(transfer: Sequence[Series], baselines: Sequence[Series], budget: int, task: str,
+         path: Path) -> Path:
     panels = max(1, len(transfer))
     cols = 2 if panels > 1 else 1
     rows = int(np.ceil(panels / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(5.5 * cols, 3.8 * rows), sharex=True,
+    fig, axes = plt.subplots(rows, cols, figsize=(5.8 * cols, 3.9 * rows), sharex=True,
                              sharey=True, squeeze=False)
     letters = "abcdefghijklmnopqrstuvwxyz"
     for i, ax in enumerate(axes.flat):
@@ -111,46 +141,45 @@ def fig7_seeds(transfer: Sequence[CurveSet], baselines: Sequence[CurveSet], bloc
             else:
                 ax.set_visible(False)
             continue
-        c = transfer[i]
-        seed_colours = plt.cm.viridis(np.linspace(0.0, 0.9, max(1, len(c.seeds))))
-        for run, seed, colour in zip(c.runs, c.seeds, seed_colours):
-            ax.plot(np.arange(len(run)), run, color=colour, linewidth=1.0, alpha=0.85,
-                    label=f"seed {seed}")
+        s = transfer[i]
+        x = _x(s.smoothed.shape[1], budget)
+        colours = plt.cm.viridis(np.linspace(0.0, 0.9, max(1, len(s.seeds))))
+        for run, seed, colour in zip(s.smoothed, s.seeds, colours):
+            ax.plot(x, run, color=colour, linewidth=0.9, alpha=0.85, label=f"seed {seed}")
         for b in baselines:
-            ax.plot(np.arange(len(b.mean)), b.mean, color=b.colour, linewidth=2.2,
+            ax.plot(x, np.mean(b.smoothed, axis=0), color=b.colour, linewidth=2.2,
                     linestyle="--", label=f"{b.label} (mean)")
-        ax.set_title(f"({letters[i % 26]}) {c.label}", fontsize=11)
+        ax.set_title(f"({letters[i % 26]}) {s.label}", fontsize=11)
         ax.grid(alpha=0.3)
-        ax.legend(loc="lower right", fontsize=7, ncol=2, framealpha=0.9)
+        ax.legend(loc="lower right", fontsize=6, ncol=3, framealpha=0.9)
     for ax in axes[-1]:
-        ax.set_xlabel(_x_label(block))
+        ax.set_xlabel("frames (×1000)")
     for ax in axes[:, 0]:
-        ax.set_ylabel("total reward (smoothed)")
-    fig.suptitle("Fig. 7 — learning curves of every seed, per transfer period", fontsize=12)
+        ax.set_ylabel("total reward (smoothed 0.9)")
+    fig.suptitle(f"Fig. 7 — learning curves of every seed, per transfer period ({task} task)",
+                 fontsize=12)
     return _save(fig, path)
 
 
-def fig8_std(curves: Sequence[CurveSet], block: int, path: Path,
-             variance_stop: int | None = None) -> Path:
-    """Fig. 8: standard deviation across seeds of the smoothed curves vs episodes/block;
-    `variance_stop` marks the end of the range averaged for the variance claim."""
+def fig8(series: Sequence[Series], budget: int, task: str, path: Path,
+         variance_blocks: int) -> Path:
     fig, ax = plt.subplots(figsize=(9.5, 5.0))
-    drawn = [c for c in curves if len(c.seeds) >= 2]
-    for c in drawn:
-        ax.plot(np.arange(len(c.std)), c.std, color=c.colour, linewidth=2.0,
-                label=f"{c.label} (n={len(c.seeds)})")
-    if variance_stop is not None and drawn:
-        ax.axvspan(-0.5, variance_stop - 0.5, color="0.5", alpha=0.08, linewidth=0,
-                   label="range averaged for the variance claim")
-    if not drawn:
+    drawn = [s for s in series if len(s.seeds) >= 2]
+    for s in drawn:
+        x = _x(s.blocks.shape[1], budget)
+        ax.plot(x, np.std(s.blocks, axis=0, ddof=1), color=s.colour, linewidth=2.0,
+                label=f"{s.label} (n={len(s.seeds)})")
+    if drawn:
+        ax.axvspan(0, budget * variance_blocks / drawn[0].blocks.shape[1] / 1000.0, color="0.5",
+                   alpha=0.1, linewidth=0, label="range of the variance claim (first 40%)")
+    else:
         _no_data(ax, "needs two seeds or more")
-    ax.set_title("Fig. 8 — standard deviation across seeds of the smoothed learning curves",
-                 fontsize=11)
-    ax.set_xlabel(_x_label(block))
-    ax.set_ylabel("std across seeds of total reward (smoothed)")
+    ax.set_title(f"Fig. 8 — standard deviation across seeds of the training return "
+                 f"({task} task)\nper 2% block of the budget, unsmoothed", fontsize=11)
+    ax.set_xlabel("frames (×1000)")
+    ax.set_ylabel("std across seeds of total reward")
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
     if drawn:
-        # Outside the axes: the peaks of the std curves sit wherever learning is fastest.
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=9, frameon=False)
     return _save(fig, path)

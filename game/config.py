@@ -16,7 +16,7 @@ MODES = ("deterministic", "async")
 class EnvConfig:
     """Which environment the game runs."""
 
-    task: str = "source"  # "source" or "target"
+    task: str = "source"  # a game.world.TASKS name: "source", "target" or "clutter"
     obs: str = "rays"  # "pixels" or "rays"
     n_rays: int = DEFAULT_N_RAYS  # rays for obs="rays"
 

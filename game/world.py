@@ -38,7 +38,8 @@ Episode end, checked after the move, in this order
 Tasks
     A :class:`Task` is data: a user can define a third task (three obstacles, a wider area) with no
     code change. ``TASKS["source"]`` is the paper's one-obstacle task with a small obstacle area;
-    ``TASKS["target"]`` always has two obstacles anywhere in a much wider area. Obstacle centres are
+    ``TASKS["target"]`` always has two obstacles anywhere in a much wider area; ``TASKS["clutter"]``
+    has eight small ones over the whole field between start and goal. Obstacle centres are
     drawn uniformly in ``obstacle_area`` by rejection sampling so that obstacles never overlap each
     other, the agent's start (with ``start_clearance``) or the goal rectangle.
 """
@@ -183,6 +184,11 @@ def sample_layout(task: Task, rng: np.random.Generator) -> Layout:
 TASKS: dict[str, Task] = {
     "source": Task("source", n_obstacles=1, obstacle_area=(170.0, 170.0, 230.0, 230.0)),
     "target": Task("target", n_obstacles=2, obstacle_area=(60.0, 110.0, 340.0, 290.0)),
+    # A low-similarity target (the experiment's sensitivity task): eight small obstacles over the
+    # field between start and goal. A source expert solves about a third of its layouts (the
+    # target task: 65-97%), driving straight about a sixth (target: about half).
+    "clutter": Task("clutter", n_obstacles=8, obstacle_area=(30.0, 100.0, 370.0, 310.0),
+                    obstacle_radius=20.0),
 }
 
 

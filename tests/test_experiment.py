@@ -1,4 +1,5 @@
-"""A tiny experiment end to end: the expert, 6 configurations x 2 seeds, resume, the report."""
+"""A tiny experiment end to end: two experts, 6 configurations x 2 seeds on the target task and
+2 x 1 on the clutter task, resume, the report."""
 
 from __future__ import annotations
 
@@ -10,12 +11,14 @@ from pathlib import Path
 import pytest
 
 from experiment.config import quick_profile, with_overrides
-from experiment.experiment import ExperimentProfile, run_experiment
+from experiment.experiment import ExperimentProfile, TargetTask, run_experiment
 
 TINY = ExperimentProfile("tiny", 0.001, 2, with_overrides(quick_profile(), **{
     "total_frames": 1_500, "learner.learning_starts": 300, "acting.weight_period": 100,
     "acting.weight_lag": 100, "acting.send_batch": 50, "eval.final_episodes": 5,
-    "eval.period": 500, "eval.episodes": 5}))
+    "eval.period": 500, "eval.episodes": 5}), "numpy-dqn", experts=2,
+    sensitivity=(TargetTask("clutter", "sensitivity", 1, ("bootstrap", "transfer_1m")),),
+    eval_points=5)
 
 
 @pytest.fixture(scope="module")
@@ -29,35 +32,62 @@ def test_every_run_is_complete_with_its_branches(tiny):
     manifest = json.loads((tiny / "experiment.json").read_text())
     assert [c["name"] for c in manifest["configurations"]] == [
         "bootstrap", "copy_expert", "transfer_150k", "transfer_300k", "transfer_700k", "transfer_1m"]
-    assert set(manifest["levels"]) >= {"random_return", "expert_return"}
-    # The expert is the source run's best evaluation point, reported on held-out layouts.
-    expert = manifest["expert_eval"]
-    assert manifest["expert"].endswith("expert/checkpoints/best.safetensors")
-    assert expert["selected_at_frame"] in (500, 1_000, 1_500)
-    points = [json.loads(line) for line in (tiny / "expert" / "eval.jsonl").open()]
-    assert [p["frame"] for p in points] == [500, 1_000, 1_500]
-    assert expert["layout_seed"] != json.loads((tiny / "expert" / "config.json").read_text())[
-        "config"]["eval"]["layout_seed"]
-    for task in ("source", "target"):
-        low, high = expert[task]["ci95"]
-        assert 0.0 <= low <= expert[task]["success_rate"] <= high <= 1.0
-    for configuration in manifest["configurations"]:
-        for seed in (0, 1):
-            run = tiny / "runs" / configuration["name"] / f"seed_{seed}"
-            assert (run / "DONE").is_file()
-            frames = [json.loads(line)["frame"] for line in (run / "eval.jsonl").open()]
-            total = json.loads((run / "learner_summary.json").read_text())["frames"]
-            # every 500 frames, and the run's last frame (when it is not a multiple)
-            assert frames == list(range(500, total + 1, 500)) + ([total] if total % 500 else [])
-            assert not (run / "state").exists()  # a complete run's learner states are pruned
-            episodes = [json.loads(line) for line in (run / "episodes.jsonl").open()]
-            transfer = sum(e["branches"]["transfer"] for e in episodes)
-            if configuration["kind"] == "transfer":
-                # p1 = 0.9 (1 - t/T) integrates to 0.45 T transfer frames in expectation.
-                expected = 0.45 * configuration["transfer_period"]
-                assert 0.6 * expected < transfer < 1.4 * expected
-            else:
-                assert transfer == 0
+    assert [(t["task"], t["role"], t["seeds"], t["configurations"]) for t in manifest["tasks"]] == [
+        ("target", "main", [0, 1], [c["name"] for c in manifest["configurations"]]),
+        ("clutter", "sensitivity", [0], ["bootstrap", "transfer_1m"])]
+    for task in manifest["tasks"]:
+        levels = task["levels"]
+        assert 0.0 <= levels["straight_success_rate"] <= 1.0 and levels["random_return"] < 0
+    # Straight ahead solves about half of the target task's layouts and few of clutter's.
+    straight = {t["task"]: t["levels"]["straight_success_rate"] for t in manifest["tasks"]}
+    assert straight["target"] > 0.3 > straight["clutter"]
+    assert manifest["command"] == "" and manifest["expert_of_seed"] == "seed % 2"
+    # Each expert is its source run's best evaluation point, reported on held-out layouts; the
+    # manifest's paths are relative to the experiment directory.
+    assert [e["checkpoint"] for e in manifest["experts"]] == [
+        f"experts/expert_{k}/checkpoints/best.safetensors" for k in (0, 1)]
+    for k, entry in enumerate(manifest["experts"]):
+        expert, run = entry["eval"], tiny / "experts" / f"expert_{k}"
+        assert json.loads((run / "config.json").read_text())["config"]["seed"] == k
+        assert expert["selected_at_frame"] in (500, 1_000, 1_500)
+        points = [json.loads(line) for line in (run / "eval.jsonl").open()]
+        assert [p["frame"] for p in points] == [500, 1_000, 1_500]
+        assert expert["layout_seed"] != json.loads((run / "config.json").read_text())[
+            "config"]["eval"]["layout_seed"]
+        for task in ("source", "target", "clutter"):
+            low, high = expert[task]["ci95"]
+            assert 0.0 <= low <= expert[task]["success_rate"] <= high <= 1.0
+    assert manifest["experts"][0]["eval"]["weights_sha256"] != \
+        manifest["experts"][1]["eval"]["weights_sha256"]
+    for task in manifest["tasks"]:
+        kinds = {c["name"]: c for c in manifest["configurations"]}
+        for name in task["configurations"]:
+            configuration = kinds[name]
+            for seed in task["seeds"]:
+                run = tiny / "runs" / task["task"] / name / f"seed_{seed}"
+                assert (run / "DONE").is_file()
+                config = json.loads((run / "config.json").read_text())["config"]
+                assert config["env"]["task"] == task["task"]
+                # seed s learns from expert s % 2
+                if configuration["kind"] != "bootstrap":
+                    assert config["learner"]["init_from"].endswith(
+                        f"experts/expert_{seed % 2}/checkpoints/best.safetensors")
+                frames = [json.loads(line)["frame"] for line in (run / "eval.jsonl").open()]
+                total = json.loads((run / "learner_summary.json").read_text())["frames"]
+                period = config["eval"]["period"]
+                assert period == 4_300 // 5
+                # every period, and the run's last frame (when it is not a multiple)
+                assert frames == list(range(period, total + 1, period)) + (
+                    [total] if total % period else [])
+                assert not (run / "state").exists()  # a complete run's states are pruned
+                episodes = [json.loads(line) for line in (run / "episodes.jsonl").open()]
+                transfer = sum(e["branches"]["transfer"] for e in episodes)
+                if configuration["kind"] == "transfer":
+                    # p1 = 0.9 (1 - t/T) integrates to 0.45 T transfer frames in expectation.
+                    expected = 0.45 * configuration["transfer_period"]
+                    assert 0.6 * expected < transfer < 1.4 * expected
+                else:
+                    assert transfer == 0
 
 
 def test_rerun_skips_complete_runs_and_redoes_an_incomplete_one(tiny):
@@ -66,7 +96,7 @@ def test_rerun_skips_complete_runs_and_redoes_an_incomplete_one(tiny):
     spelled_otherwise = Path(os.path.relpath(tiny)) / "runs" / ".."  # the same directory
     assert run_experiment(spelled_otherwise, TINY, parallel=2, progress=False) == []
     assert time.monotonic() - started < 10  # nothing to train, either way
-    victim = tiny / "runs" / "copy_expert" / "seed_1"
+    victim = tiny / "runs" / "target" / "copy_expert" / "seed_1"
     before = (victim / "episodes.jsonl").read_text()
     (victim / "DONE").unlink()
     (victim / "episodes.jsonl").write_text("half a line")
@@ -79,9 +109,9 @@ def test_print_commands_lists_one_train_command_per_run_not_yet_complete(tiny, t
     fresh = tmp_path / "fresh"
     run_experiment(fresh, TINY, parallel=2, print_commands=True, progress=False)
     lines = capsys.readouterr().out.strip().splitlines()
-    assert len(lines) == 13  # the expert first, then 6 configurations x 2 seeds
+    assert len(lines) == 16  # the two experts first, then 6 configurations x 2 seeds and 2 x 1
     assert all(line.startswith("python launch.py train --config ") for line in lines)
-    assert "expert/config.json" in lines[0]
+    assert "experts/expert_0/config.json" in lines[0] and "experts/expert_1/config" in lines[1]
     assert not list(fresh.glob("**/DONE"))  # nothing was trained
     run_experiment(tiny, TINY, parallel=2, print_commands=True, progress=False)
     assert capsys.readouterr().out.strip() == ""  # all complete
@@ -90,14 +120,19 @@ def test_print_commands_lists_one_train_command_per_run_not_yet_complete(tiny, t
 def test_report_has_every_figure_and_table(tiny):
     from experiment.report import write_report
 
-    report = write_report(tiny, block=5, resamples=200)
+    report = write_report(tiny, resamples=200, sims=200, variance_sims=10)
     text = report.read_text()
-    for figure in ("fig6_mean_reward.png", "fig7_seeds.png", "fig8_std.png"):
+    for figure in ("fig6_mean_reward.png", "fig7_seeds.png", "fig8_std.png",
+                   "fig6_mean_reward_clutter.png", "fig8_std_clutter.png"):
         path = tiny / figure
         assert path.is_file() and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert figure in text
-    assert "jumpstart" in text.lower() and "claim" in text.lower()
-    assert json.loads((tiny / "metrics.json").read_text())
+    assert "## target task (main)" in text and "## clutter task (sensitivity)" in text
+    metrics = json.loads((tiny / "metrics.json").read_text())
+    assert set(metrics["tasks"]) == {"target", "clutter"}
+    # the greedy curves come from the runs' evaluation points
+    greedy = metrics["tasks"]["target"]["curves"]["bootstrap"]["greedy_success"]
+    assert len(greedy) == 2 and all(v is not None for v in greedy[0][-10:])
 
 
 def test_a_run_whose_learner_dies_is_reported_the_others_go_on_and_a_rerun_redoes_it(tiny):
@@ -105,7 +140,8 @@ def test_a_run_whose_learner_dies_is_reported_the_others_go_on_and_a_rerun_redoe
     import subprocess
     import threading
 
-    victim, other = (tiny / "runs" / name / "seed_0" for name in ("bootstrap", "transfer_1m"))
+    victim, other = (tiny / "runs" / "target" / name / "seed_0"
+                     for name in ("bootstrap", "transfer_1m"))
     for run in (victim, other):
         (run / "DONE").unlink()
     result: dict[str, list[str]] = {}
@@ -123,7 +159,7 @@ def test_a_run_whose_learner_dies_is_reported_the_others_go_on_and_a_rerun_redoe
         time.sleep(0.02)
     thread.join(240)
     assert killed is not None and not thread.is_alive()
-    assert result["failed"] == ["bootstrap/seed_0"]
+    assert result["failed"] == ["target/bootstrap/seed_0"]
     assert "learner process exited with code -9" in (victim / "train.log").read_text()
     assert (other / "DONE").is_file() and not (victim / "DONE").exists()  # the other went on
     assert run_experiment(tiny, TINY, parallel=2, progress=False) == []  # resumed: redone

@@ -1,7 +1,8 @@
 """The report end to end on synthetic experiment directories: figures, metrics.json, REPORT.md.
 
-Learning curves are logistic in the episode index, from the random policy's level towards the
-expert's, with per-episode noise and a per-seed jitter of the midpoint; the data are seeded.
+Learning curves are logistic in the frame count, from the random policy's level towards a
+plateau, with per-episode noise and a per-seed jitter of the midpoint; greedy success follows the
+same logistic. The data are seeded, so every verdict below is deterministic.
 """
 
 from __future__ import annotations
@@ -13,9 +14,11 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
-from experiment.report import load_experiment, write_report
+from experiment.load import load_experiment
+from experiment.report import write_report
 
-RANDOM, EXPERT = -905.3, 120.4
+RANDOM, PLATEAU = -905.3, 120.4
+BUDGET = 20_000  # [frames]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 CONFIGS = [("bootstrap", "bootstrap", "bootstrap", None),
            ("copy_expert", "copy expert", "copy_expert", None),
@@ -23,35 +26,43 @@ CONFIGS = [("bootstrap", "bootstrap", "bootstrap", None),
            ("transfer_300k", "T_tran 300k", "transfer", 300_000),
            ("transfer_700k", "T_tran 700k", "transfer", 700_000),
            ("transfer_1m", "T_tran 1M", "transfer", 1_000_000)]
-FAST = {"bootstrap": 260.0, "copy_expert": 180.0, "transfer_150k": 110.0,
-        "transfer_300k": 90.0, "transfer_700k": 70.0, "transfer_1m": 95.0}  # midpoints [episodes]
+# midpoints of the learning curves [frames]: transfer is clearly faster than bootstrap, copy
+# expert in between; 150k < 300k < 700k > 1M in speed
+FAST = {"bootstrap": 9_000.0, "copy_expert": 6_000.0, "transfer_150k": 3_000.0,
+        "transfer_300k": 2_600.0, "transfer_700k": 2_200.0, "transfer_1m": 2_800.0}
+SEEDS = tuple(range(10))
 
 
-def write_run(run_dir: Path, rng: np.random.Generator, midpoint: float, done: bool = True) -> None:
-    """One run's episodes.jsonl (and DONE): a noisy logistic learning curve."""
+def write_run(run_dir: Path, rng: np.random.Generator, midpoint: float, done: bool = True,
+              evaluated: bool = True) -> None:
+    """One run's episodes.jsonl, eval.jsonl (and DONE): a noisy logistic learning curve."""
     run_dir.mkdir(parents=True)
-    episodes = 500 + int(rng.integers(0, 60))  # fixed frame budgets: episode counts differ
-    mid = midpoint + rng.normal(0.0, 12.0)
-    frames = 0
-    lines = []
-    for e in range(episodes):
-        level = RANDOM + 0.95 * (EXPERT - RANDOM) / (1.0 + np.exp(-(e - mid) / 25.0))
+    mid = midpoint + rng.normal(0.0, 300.0)
+    frames, lines = 0, []
+    while True:
         length = int(rng.integers(15, 60))
+        if frames + length > BUDGET:
+            break
         frames += length
-        ret = float(level + rng.normal(0.0, 80.0))
-        lines.append(json.dumps({"episode": e, "return": ret, "length": length,
-                                 "outcome": "goal" if ret > 0 else "collision",
-                                 "collided_with": None if ret > 0 else "obstacle",
-                                 "epsilon": 0.5, "frames": frames,
-                                 "branches": {"exploit": length, "explore": 0, "transfer": 0}}))
+        level = 1.0 / (1.0 + np.exp(-(frames - mid) / 800.0))
+        ret = float(RANDOM + level * (PLATEAU - RANDOM) + rng.normal(0.0, 80.0))
+        lines.append(json.dumps({"episode": len(lines), "return": ret, "length": length,
+                                 "outcome": "goal" if ret > -400 else "collision",
+                                 "frames": frames}))
     (run_dir / "episodes.jsonl").write_text("\n".join(lines) + "\n")
+    if evaluated:
+        points = [json.dumps({"frame": f, "success_rate": float(np.clip(
+            1.0 / (1.0 + np.exp(-(f - mid) / 800.0)) + rng.normal(0, 0.05), 0, 1))})
+            for f in range(BUDGET // 50, BUDGET + 1, BUDGET // 50)]
+        (run_dir / "eval.jsonl").write_text("\n".join(points) + "\n")
     if done:
         (run_dir / "DONE").write_text("{}\n")
 
 
-def make_experiment(root: Path, midpoints: dict[str, float], seeds: tuple[int, ...] = (0, 1, 2),
+def make_experiment(root: Path, midpoints: dict[str, float], seeds: tuple[int, ...] = SEEDS,
                     same_data: bool = False, levels: bool = True) -> Path:
-    """An experiment directory; with `same_data` every configuration gets identical runs."""
+    """A second-edition experiment directory; with `same_data` every configuration gets
+    identical runs."""
     configs = []
     for name, label, kind, period in CONFIGS:
         entry = {"name": name, "label": label, "kind": kind}
@@ -62,114 +73,167 @@ def make_experiment(root: Path, midpoints: dict[str, float], seeds: tuple[int, .
         for seed in seeds:
             # Same data: the Generator depends on the seed only, not on the configuration.
             key = [seed] if same_data else [seed, len(configs)]
-            write_run(root / "runs" / name / f"seed_{seed}", np.random.default_rng(key),
-                      midpoints[name])
-    spec = {"profile": "quick", "frame_scale": 0.02, "seeds": list(seeds),
-            "configurations": configs}
+            write_run(root / "runs" / "target" / name / f"seed_{seed}",
+                      np.random.default_rng(key), midpoints[name])
+    task = {"task": "target", "role": "main", "seeds": list(seeds),
+            "configurations": [c["name"] for c in configs]}
     if levels:
-        spec["levels"] = {"random_return": RANDOM, "expert_return": EXPERT}
+        task["levels"] = {"random_return": RANDOM, "straight_success_rate": 0.5,
+                          "random_success_rate": 0.05}
+    spec = {"edition": 2, "profile": "quick", "frame_scale": 0.02, "budget_frames": BUDGET,
+            "configurations": configs, "tasks": [task], "command": "python launch.py test",
+            "experts": [{"name": "expert_0", "seed": 0, "checkpoint": "e0",
+                         "eval": {"episodes": 300, "layout_seed": 3,
+                                  "source": {"success_rate": 1.0, "ci95": [0.99, 1.0]},
+                                  "target": {"success_rate": 0.8, "ci95": [0.75, 0.85]}}},
+                        {"name": "expert_1", "seed": 1, "checkpoint": "e1",
+                         "eval": {"episodes": 300, "layout_seed": 3,
+                                  "source": {"success_rate": 0.9, "ci95": [0.86, 0.93]},
+                                  "target": {"success_rate": 0.6, "ci95": [0.54, 0.65]}}}]}
     (root / "experiment.json").write_text(json.dumps(spec))
     return root
 
 
-def claim_row(report: str, number: int) -> str:
-    return next(line for line in report.splitlines() if line.startswith(f"| {number} |"))
+def claim(metrics: dict, key: str) -> dict:  # type: ignore[type-arg]
+    return next(c for c in metrics["tasks"]["target"]["claims"] if c["key"] == key)
+
+
+FAST_ARGS = {"resamples": 300, "sims": 300, "variance_sims": 20}
 
 
 @pytest.fixture(scope="module")
 def fast_report(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     exp = make_experiment(tmp_path_factory.mktemp("fast"), FAST)
-    path = write_report(exp, block=10, resamples=500)
+    path = write_report(exp, **FAST_ARGS)
     return exp, path.read_text()
 
 
 def test_figures_are_valid_pngs(fast_report: tuple[Path, str]) -> None:
-    exp, _ = fast_report
+    exp, report = fast_report
     for name in ("fig6_mean_reward.png", "fig7_seeds.png", "fig8_std.png"):
         data = (exp / name).read_bytes()
         assert data[:8] == PNG_MAGIC
         assert len(data) > 20_000, name  # a drawn figure, not an empty canvas
         height, width = mpimg.imread(exp / name).shape[:2]
         assert width >= 800 and height >= 500, (name, width, height)
+        assert f"]({name})" in report
 
 
-def test_report_has_tables_and_reproduces_the_clear_speed_up(fast_report: tuple[Path, str]) -> None:
+def test_the_rules_come_before_the_numbers_and_state_their_error_rates(fast_report) -> None:
+    _, report = fast_report
+    rules = report.index("## How the verdicts are decided")
+    assert rules < report.index("### Claims") < report.index("### Every configuration")
+    assert "**10 seeds**" in report and "false positive" in report and "power" in report
+    assert "first edition's variance rule" in report
+    assert "target: 9 primary tests" in report
+    assert "Made by `python launch.py test`" in report
+
+
+def test_clear_effects_are_reproduced_in_direction_with_sizes_apart(fast_report) -> None:
     exp, report = fast_report
-    for heading in ("## What was run", "## Definitions", "## Metrics", "## Claims of the paper",
-                    "## Missing runs", "## Summary"):
-        assert heading in report
-    assert "| configuration | runs | jumpstart |" in report
-    assert "![Fig. 6: mean smoothed total reward](fig6_mean_reward.png)" in report
-    assert "**Transfer sped up learning in our setting**" in report
-    assert "did not speed up" not in report
-    assert "**reproduced**" in claim_row(report, 1)
-    assert "**reproduced**" in claim_row(report, 5)  # copy expert's midpoint is clearly earlier
-    assert "**reproduced**" in claim_row(report, 3)  # 150k < 300k < 700k > 1M by construction
     metrics = json.loads((exp / "metrics.json").read_text())
-    speed = metrics["configurations"]["transfer_700k"]["vs_bootstrap"]["speedups"]["0.25"]
-    assert speed["episodes"]["low"] > 0.25
-    assert metrics["claims"][0]["verdict"] == "reproduced"
-    assert metrics["aligned_episodes"] == 10 * (metrics["aligned_episodes"] // 10)
-    shortest = min(n for c in metrics["configurations"].values() for n in c["episodes_per_run"])
-    assert metrics["aligned_episodes"] == shortest // 10 * 10
-    assert "None: every listed run is complete." in report
+    for key in ("1", "2", "5", "6a", "6b"):
+        assert claim(metrics, key)["verdict"] == "direction reproduced", key
+        assert claim(metrics, key)["p_holm"] < 0.05
+    # 10 seeds all in one direction: the exact sign-flip p is 2 / 2^10
+    assert claim(metrics, "5")["p"] == pytest.approx(2 / 1024)
+    # speed-ups are sized against the paper's figures, separately from the direction
+    speed = claim(metrics, "1")
+    assert speed["estimate"]["low"] > 0.5 and "larger than the paper's 50%" in speed["size"]
+    # 150k < 300k < 700k > 1M by construction
+    for key in ("3a", "3b", "3c"):
+        assert claim(metrics, key)["estimate"]["estimate"] > 0, key
+    # secondary rows exist per period and are not adjusted
+    rows = [c for c in metrics["tasks"]["target"]["claims"] if not c["primary"]]
+    assert {c["key"] for c in rows} >= {"1·150k", "1·1M", "6a·700k", "6b·300k"}
+    assert all(c["p_holm"] == c["p"] for c in rows)
+    assert "**direction reproduced**" in report
 
 
-def test_identical_transfer_did_not_speed_up(tmp_path: Path) -> None:
-    exp = make_experiment(tmp_path, {name: 200.0 for name in FAST}, same_data=True)
-    report = write_report(exp, block=10, resamples=500).read_text()
-    top = report.split("## What was run")[0]
-    assert "In our setting transfer did not speed up learning:" in top
-    assert "**reproduced**" not in claim_row(report, 1)
-    assert "**reproduced**" not in claim_row(report, 5)
+def test_a_run_is_read_over_its_whole_budget_at_the_papers_resolution(fast_report) -> None:
+    exp, _ = fast_report
+    metrics = json.loads((exp / "metrics.json").read_text())
+    assert metrics["blocks"] == 50 and metrics["points"] == 500 and metrics["smoothing"] == 0.9
+    curves = metrics["tasks"]["target"]["curves"]["bootstrap"]
+    assert len(curves["returns_blocks"]) == 10 and all(len(r) == 50 for r in curves["returns_blocks"])
+    # no truncation: the last block of every run holds its last episodes (near the plateau)
+    assert np.mean([r[-1] for r in curves["returns_blocks"]]) > 0
+    assert all(len(r) == 50 for r in curves["greedy_success"])
+
+
+def test_identical_configurations_decide_nothing(tmp_path: Path) -> None:
+    exp = make_experiment(tmp_path, {name: 5_000.0 for name in FAST}, same_data=True)
+    write_report(exp, **FAST_ARGS)
+    metrics = json.loads((exp / "metrics.json").read_text())
+    for c in metrics["tasks"]["target"]["claims"]:
+        assert c["verdict"] == "inconclusive", c["key"]
+
+
+def test_censored_bootstrap_makes_the_speed_up_a_lower_bound(tmp_path: Path) -> None:
+    slow = {**FAST, "bootstrap": 60_000.0}  # bootstrap never reaches 75% within the budget
+    exp = make_experiment(tmp_path, slow)
+    report = write_report(exp, **FAST_ARGS).read_text()
+    metrics = json.loads((exp / "metrics.json").read_text())
+    speed = claim(metrics, "2")
+    assert speed["bound"] == "at least"
+    assert "at least" in speed["size"] and "censored 10/10" in speed["note"]
+    assert "at least +" in report
 
 
 def test_missing_runs_are_listed_not_fatal(tmp_path: Path) -> None:
-    exp = make_experiment(tmp_path, FAST, seeds=(0, 1))
-    (exp / "runs" / "transfer_300k" / "seed_1" / "DONE").unlink()
-    (exp / "runs" / "copy_expert" / "seed_0" / "episodes.jsonl").unlink()
-    bad = exp / "runs" / "transfer_1m" / "seed_0" / "episodes.jsonl"
+    exp = make_experiment(tmp_path, FAST, seeds=(0, 1, 2))
+    runs = exp / "runs" / "target"
+    (runs / "transfer_300k" / "seed_1" / "DONE").unlink()
+    (runs / "copy_expert" / "seed_0" / "episodes.jsonl").unlink()
+    bad = runs / "transfer_1m" / "seed_0" / "episodes.jsonl"
     bad.write_text(bad.read_text() + "{not json\n")
-    write_run(exp / "runs" / "bootstrap" / "seed_7", np.random.default_rng(7), 100.0)
+    write_run(runs / "bootstrap" / "seed_7", np.random.default_rng(7), 100.0)
     loaded = load_experiment(exp)
-    assert len(loaded.runs["transfer_300k"]) == 1 and len(loaded.runs["copy_expert"]) == 1
-    report = write_report(exp, block=10, resamples=200).read_text()
-    missing = report.split("## Missing runs")[1].split("## Summary")[0]
-    assert "transfer_300k seed 1: DONE marker absent" in missing
-    assert "copy_expert seed 0: episodes.jsonl missing" in missing
-    assert "transfer_1m seed 0: episodes.jsonl line" in missing
-    assert "bootstrap seed_7: ignored" in missing
+    target = loaded.main()
+    assert target is not None
+    assert len(target.runs["transfer_300k"]) == 2 and len(target.runs["copy_expert"]) == 2
+    report = write_report(exp, **FAST_ARGS).read_text()
+    missing = report.split("## Missing runs")[1]
+    assert "target/transfer_300k seed 1: DONE marker absent" in missing
+    assert "target/copy_expert seed 0: episodes.jsonl missing" in missing
+    assert "target/transfer_1m seed 0: episodes.jsonl line" in missing
+    assert "target/bootstrap seed_7: ignored" in missing
     assert json.loads((exp / "metrics.json").read_text())["missing"]
+    # 3 seeds: the sign-flip test cannot reject, and the report says so
+    assert "this seed count can never reject" in report
 
 
-def test_small_block_degrades_and_no_levels_says_so(tmp_path: Path) -> None:
-    exp = make_experiment(tmp_path, FAST, seeds=(0, 1), levels=False)
-    report = write_report(exp, block=200, resamples=200).read_text()
-    assert "block size 200 gives only 2 points" in report
-    assert "experiment.json gives no levels" in report
-    assert "not computable (no levels)" in claim_row(report, 1)
+def test_no_levels_and_no_complete_run_still_write_a_report(tmp_path: Path) -> None:
+    exp = make_experiment(tmp_path / "a", FAST, seeds=(0, 1), levels=False)
+    report = write_report(exp, **FAST_ARGS).read_text()
+    assert "no random-policy level" in report
     metrics = json.loads((exp / "metrics.json").read_text())
-    assert metrics["block"] == metrics["aligned_episodes"] // 5
-    assert metrics["configurations"]["copy_expert"]["vs_bootstrap"]["auc_ratio"] is None
-
-
-def test_no_complete_run_still_writes_a_report(tmp_path: Path) -> None:
-    exp = make_experiment(tmp_path, FAST, seeds=(0,))
-    for done in exp.glob("runs/*/seed_0/DONE"):
+    assert "not computable" in claim(metrics, "1")["note"]
+    empty = make_experiment(tmp_path / "b", FAST, seeds=(0,))
+    for done in empty.glob("runs/target/*/seed_0/DONE"):
         done.unlink()
-    report = write_report(exp, block=10, resamples=100).read_text()
-    assert "cannot say whether transfer speeds up learning" in report
-    assert all((exp / n).is_file() for n in ("fig6_mean_reward.png", "fig7_seeds.png",
-                                             "fig8_std.png", "metrics.json"))
+    report = write_report(empty, **FAST_ARGS).read_text()
+    assert "nothing could be compared" in report
+    assert all((empty / n).is_file() for n in ("fig6_mean_reward.png", "fig7_seeds.png",
+                                               "fig8_std.png", "metrics.json"))
 
 
-def test_unusable_levels_are_reported_and_bad_block_rejected(tmp_path: Path) -> None:
-    exp = make_experiment(tmp_path, FAST, seeds=(0, 1))
-    spec = json.loads((exp / "experiment.json").read_text())
-    spec["levels"] = {"random_return": 100.0, "expert_return": -100.0}
-    (exp / "experiment.json").write_text(json.dumps(spec))
-    report = write_report(exp, block=10, resamples=100).read_text()
-    assert "levels are unusable" in report
-    assert "Time to threshold is not computed" in report
-    with pytest.raises(ValueError, match="block"):
-        write_report(exp, block=0)
+def test_a_first_edition_directory_is_read_as_one_task(tmp_path: Path) -> None:
+    exp = tmp_path / "old"
+    for name, *_ in CONFIGS:
+        for seed in (0, 1):
+            write_run(exp / "runs" / name / f"seed_{seed}", np.random.default_rng([seed]),
+                      FAST[name], evaluated=False)
+    (exp / "experiment.json").write_text(json.dumps({
+        "profile": "quick", "frame_scale": 0.02, "seeds": [0, 1],
+        "configurations": [{"name": n, "label": lab, "kind": k,
+                            **({"paper_transfer_period": p} if p else {})}
+                           for n, lab, k, p in CONFIGS],
+        "levels": {"random_return": RANDOM, "expert_return": PLATEAU}}))
+    loaded = load_experiment(exp)
+    assert [t.task for t in loaded.tasks] == ["target"]
+    assert all(len(loaded.tasks[0].runs[n]) == 2 for n, *_ in CONFIGS)
+    report = write_report(exp, **FAST_ARGS).read_text()
+    assert "### Claims" in report
+    metrics = json.loads((exp / "metrics.json").read_text())
+    assert claim(metrics, "6b")["note"] == "no evaluation points"

@@ -1,0 +1,296 @@
+"""The paper's claims, each decided by a stated rule on paired seeds.
+
+Rules (written in REPORT.md before any number; their error rates are simulated by
+``experiment/simulate.py`` at the seed counts used)
+    * **Direction.** Every claim is a signed statistic whose sign the paper predicts. It is tested
+      against "no difference" by an exact paired test: a sign-flip test on per-seed differences
+      (all 2^n sign patterns) or, for the variance claim, a permutation test of centred curves
+      within seeds. The claims of one task form a family, and their p-values are Holm-adjusted:
+      "direction reproduced" if the adjusted p is below 0.05 and the sign is the paper's,
+      "direction reversed" if it is below 0.05 and the sign is the other, else "inconclusive".
+      Rows marked *secondary* (each transfer period on its own) are shown with unadjusted p and
+      decide nothing.
+    * **Size.** Reported apart from the direction, as the statistic's 95% paired-bootstrap
+      interval against the paper's figure where the paper gives one: "consistent" if the
+      interval holds it, else "larger" or "smaller" with the ratio. A statistic that censoring or
+      the resolution floor makes a bound is reported as "at least" or "at most", never as a
+      precise figure, and a bound cannot call a size smaller (or larger) than it can see.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from experiment import paper
+from experiment.analysis import (
+    BLOCKS, NAN_TEST, VARIANCE_BLOCKS, TaskAnalysis, PairedTest, auc, holm, mean_difference,
+    paired_bootstrap, speedup_test, variance_test,
+)
+from experiment.stats import Interval
+
+ALPHA = 0.05
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One claim of the paper on one task, what we measured and the verdict."""
+
+    key: str  # "1", "3a", "6b", "6b·300k" ...
+    claim: str  # the claim in a few words
+    paper: str  # the paper's figure or words
+    measure: str  # what the statistic is
+    test: PairedTest
+    expected: int  # +1 if the paper predicts a positive statistic
+    primary: bool  # in the Holm family
+    bound: str = ""  # "", "at least", "at most" or "undetermined"
+    size: str = ""  # the size against the paper's figure
+    note: str = ""  # censoring, floors, seeds
+    unit: str = "return"  # how the statistic reads: "pct" (a fraction), "return" or "log"
+    p_holm: float = float("nan")
+    verdict: str = "inconclusive"
+
+
+def _direction(test: PairedTest, expected: int, p: float) -> str:
+    if not np.isfinite(p) or p >= ALPHA or test.direction == 0:
+        return "inconclusive"
+    return "direction reproduced" if test.direction == expected else "direction reversed"
+
+
+def _fmt(x: float, unit: str) -> str:
+    if not np.isfinite(x):
+        return "n/a"
+    return {"pct": f"{100 * x:+.0f}%", "points": f"{100 * x:+.1f} pts", "log": f"{x:+.2f}",
+            "ratio": f"{x:.2f}"}.get(unit, f"{x:+.0f}")
+
+
+def interval_text(i: Interval, unit: str = "return") -> str:
+    """``estimate [low, high]`` in ``unit``: "pct" (fraction as %), "points" (fraction as
+    percentage points), "log", "ratio" or "return"."""
+    if not np.isfinite(i.estimate):
+        return "n/a"
+    if not (np.isfinite(i.low) and np.isfinite(i.high)):
+        return f"{_fmt(i.estimate, unit)} [n/a]"
+    return f"{_fmt(i.estimate, unit)} [{_fmt(i.low, unit)}, {_fmt(i.high, unit)}]"
+
+
+def size_against(test: PairedTest, figure: float, bound: str, ceiling: float | None = None) -> str:
+    """The statistic's size against the paper's ``figure`` (both speed-ups, fractions)."""
+    i = test.interval
+    if not (np.isfinite(i.low) and np.isfinite(i.high)):
+        return "size not computable"
+    ratio = f"{test.estimate / figure:.1f}× it"
+    touches = (f"; the interval reaches the measurable ceiling {ceiling:.0%}"
+               if ceiling is not None and i.high >= ceiling - 1e-9 else "")
+    if bound == "undetermined":
+        return f"size undetermined (censored on both sides){touches}"
+    if bound == "at least":
+        if i.low > figure:
+            return f"at least {i.low:.0%}: larger than the paper's {figure:.0%}{touches}"
+        return (f"at least {test.estimate:.0%} (a lower bound): whether smaller than the paper's "
+                f"{figure:.0%} cannot be told{touches}")
+    if bound == "at most":
+        if i.high < figure:
+            return f"at most {i.high:.0%}: smaller than the paper's {figure:.0%}"
+        return (f"at most {test.estimate:.0%} (an upper bound): whether larger than the paper's "
+                f"{figure:.0%} cannot be told")
+    if i.low <= figure <= i.high:
+        return f"consistent with the paper's {figure:.0%} ({ratio}){touches}"
+    return f"{'larger' if i.low > figure else 'smaller'} than the paper's {figure:.0%} ({ratio}){touches}"
+
+
+def _transfer(ta: TaskAnalysis, exp_configurations) -> list:  # type: ignore[no-untyped-def]
+    found = [exp_configurations[n] for n in ta.curves if exp_configurations[n].kind == "transfer"]
+    return sorted(found, key=lambda c: c.paper_transfer_period or 0)
+
+
+def _named(ta: TaskAnalysis, exp_configurations, kind: str) -> str | None:  # type: ignore[no-untyped-def]
+    return next((n for n in ta.curves if exp_configurations[n].kind == kind), None)
+
+
+def _speed_claims(ta: TaskAnalysis, configurations, rng: np.random.Generator,  # type: ignore[no-untyped-def]
+                  resamples: int) -> list[Claim]:
+    claims = []
+    boot = _named(ta, configurations, "bootstrap")
+    transfer = _transfer(ta, configurations)
+    block = ta.budget / BLOCKS
+    for key, threshold in (("1", 0.25), ("2", 0.75)):
+        figure = paper.PAPER_SPEEDUP[threshold]
+        text = (f"ε_T-greedy, averaged over transfer periods, reaches {threshold:.0%} competence "
+                f"faster than bootstrap")
+        wording = f"~{figure:.0%} faster at ~{threshold:.0%} competence (on average)"
+        measure = ("speed-up 1 − mean t(transfer) / mean t(bootstrap), t the frames to the "
+                   "threshold, transfer's t averaged over its periods per seed")
+        if boot is None or not transfer or not ta.times:
+            claims.append(Claim(key, text, wording, measure, NAN_TEST, +1, True,
+                                note="not computable (no bootstrap or transfer runs, or no levels)"))
+            continue
+        names = [c.name for c in transfer]
+        seeds = ta.common_seeds([boot, *names])
+        if not seeds:
+            claims.append(Claim(key, text, wording, measure, NAN_TEST, +1, True,
+                                note="no seed has both bootstrap and every transfer period"))
+            continue
+
+        def rows(name: str, field: str) -> np.ndarray:
+            times = ta.times[name][threshold]
+            return getattr(times, field)[ta.curves[name].rows(seeds)]
+
+        t_boot = rows(boot, "frames")
+        t_tr = np.mean([rows(n, "frames") for n in names], axis=0)
+        censored_boot = int(rows(boot, "censored").sum())
+        floor_tr = int(sum(rows(n, "floor").sum() for n in names))
+        censored_tr = int(sum(rows(n, "censored").sum() for n in names))
+        bound = _bound(censored_boot + floor_tr, censored_tr)
+        ceiling = 1.0 - block / float(t_boot.mean())
+        test = speedup_test(t_tr, t_boot, rng, resamples)
+        note = (f"{len(seeds)} seeds; bootstrap censored {censored_boot}/{len(seeds)}; transfer "
+                f"runs at the one-block floor {floor_tr}/{len(seeds) * len(names)}, censored "
+                f"{censored_tr}/{len(seeds) * len(names)}; threshold {ta.times[boot][threshold].level:.0f}")
+        claims.append(Claim(key, text, wording, measure, test, +1, True, bound,
+                            size_against(test, figure, bound, ceiling), note, unit="pct"))
+        for c in transfer:
+            t_c = rows(c.name, "frames")
+            b = _bound(censored_boot + int(rows(c.name, "floor").sum()),
+                       int(rows(c.name, "censored").sum()))
+            t = speedup_test(t_c, t_boot, rng, resamples)
+            claims.append(Claim(f"{key}·{c.label.split()[-1]}", f"{c.label} against bootstrap",
+                                wording, "speed-up", t, +1, False, b,
+                                size_against(t, figure, b, ceiling),
+                                f"floor {int(rows(c.name, 'floor').sum())}/{len(seeds)}, "
+                                f"censored {int(rows(c.name, 'censored').sum())}/{len(seeds)}",
+                                unit="pct"))
+    return claims
+
+
+def _bound(toward_larger: int, toward_smaller: int) -> str:
+    """Censored bootstrap runs and transfer runs at the floor make the true speed-up larger than
+    measured; censored transfer runs make it smaller."""
+    if toward_larger and toward_smaller:
+        return "undetermined"
+    return "at least" if toward_larger else "at most" if toward_smaller else ""
+
+
+def _auc_rows(ta: TaskAnalysis, names: Sequence[str], seeds: Sequence[int],
+              what: str = "returns") -> list[np.ndarray]:
+    return [auc(getattr(ta.curves[n], what)[ta.curves[n].rows(seeds)]) for n in names]
+
+
+def _ordering_claims(ta: TaskAnalysis, configurations, rng: np.random.Generator,  # type: ignore[no-untyped-def]
+                     resamples: int) -> list[Claim]:
+    by_period = {c.paper_transfer_period: c.name for c in _transfer(ta, configurations)}
+    periods = list(paper.TRANSFER_PERIODS.values())
+    if any(p not in by_period for p in periods):
+        return []
+    seeds = ta.common_seeds([by_period[p] for p in periods])
+    a150, a300, a700, a1m = _auc_rows(ta, [by_period[p] for p in periods], seeds)
+    claims = []
+    for key, text, hi, lo in (("3a", "T_tran 300k learns faster than 150k", a300, a150),
+                              ("3b", "T_tran 700k learns faster than 300k", a700, a300),
+                              ("3c", "T_tran 1M learns slower than 700k", a700, a1m)):
+        test = mean_difference(hi, lo, rng, resamples)
+        claims.append(Claim(key, text, "longer periods faster up to 700k; 1M slower",
+                            "paired difference of the area under the training-return curve "
+                            "(mean return over the 50 blocks)", test, +1, True,
+                            note=f"{len(seeds)} seeds"))
+    return claims
+
+
+def _variance_claim(ta: TaskAnalysis, configurations, rng: np.random.Generator,  # type: ignore[no-untyped-def]
+                    resamples: int) -> list[Claim]:
+    by_period = {c.paper_transfer_period: c.name for c in _transfer(ta, configurations)}
+    periods = list(paper.TRANSFER_PERIODS.values())
+    if any(p not in by_period for p in periods):
+        return []
+    names = [by_period[p] for p in periods]
+    seeds = ta.common_seeds(names)
+    groups = [ta.curves[n].returns[ta.curves[n].rows(seeds), :VARIANCE_BLOCKS] for n in names]
+    test = variance_test(groups, outer=(0, 3), inner=(1, 2), rng=rng, permutations=resamples) \
+        if len(seeds) >= 2 else NAN_TEST
+    spreads = ", ".join(f"{configurations[n].label.split()[-1]} {np.std(g, axis=0, ddof=1).mean():.0f}"
+                        for n, g in zip(names, groups)) if len(seeds) >= 2 else "n/a"
+    return [Claim("4", "spread across seeds is larger for 150k and 1M than for 300k and 700k",
+                  "std(300k), std(700k) < std(150k), std(1M) before convergence",
+                  f"log(mean std of 150k, 1M / mean std of 300k, 700k) over the first "
+                  f"{VARIANCE_BLOCKS} blocks (40%, the paper's 0–200 of 500)", test, +1, True,
+                  note=f"{len(seeds)} seeds; std across seeds: {spreads}", unit="log")]
+
+
+def _baseline_claims(ta: TaskAnalysis, configurations, rng: np.random.Generator,  # type: ignore[no-untyped-def]
+                     resamples: int) -> list[Claim]:
+    boot = _named(ta, configurations, "bootstrap")
+    copy = _named(ta, configurations, "copy_expert")
+    transfer = _transfer(ta, configurations)
+    claims = []
+    if boot and copy:
+        seeds = ta.common_seeds([boot, copy])
+        a_copy, a_boot = _auc_rows(ta, [copy, boot], seeds)
+        test = mean_difference(a_copy, a_boot, rng, resamples)
+        size = ""
+        if ta.random_return is not None:
+            above = [a_copy - ta.random_return, a_boot - ta.random_return]
+            ratio = paired_bootstrap(above, lambda x, y: float(x.mean() / y.mean())
+                                     if y.mean() > 0 else float("nan"), rng, resamples)
+            size = f"AUC above the random policy's, copy / bootstrap: {interval_text(ratio, 'ratio')}"
+        claims.append(Claim("5", "copy expert learns faster than bootstrap",
+                            "copy expert above bootstrap", "paired difference of the area under "
+                            "the training-return curve", test, +1, True, size=size,
+                            note=f"{len(seeds)} seeds"))
+    if copy and transfer:
+        names = [c.name for c in transfer]
+        for key, what, label in (("6a", "returns", "training return"),
+                                 ("6b", "greedy", "greedy success")):
+            seeds = ta.common_seeds([copy, *names])
+            rows = _auc_rows(ta, [copy, *names], seeds, what)
+            if not seeds or not all(np.all(np.isfinite(r)) for r in rows):
+                claims.append(Claim(key, f"ε_T-greedy beats copy expert ({label})",
+                                    "\"still faster than the baselines\"", "n/a", NAN_TEST, +1,
+                                    True, note="no evaluation points" if seeds else "no seeds"))
+                continue
+            test = mean_difference(np.mean(rows[1:], axis=0), rows[0], rng, resamples)
+            measure = (f"paired difference of the area under the {label} curve, transfer "
+                       f"averaged over its periods, minus copy expert")
+            unit = "points" if what == "greedy" else "return"
+            claims.append(Claim(key, f"ε_T-greedy, averaged over periods, beats copy expert "
+                                f"({label})", "\"still faster than the baselines\"", measure,
+                                test, +1, True, note=f"{len(seeds)} seeds", unit=unit))
+            for c, row in zip(transfer, rows[1:]):
+                t = mean_difference(row, rows[0], rng, resamples)
+                claims.append(Claim(f"{key}·{c.label.split()[-1]}", f"{c.label} against copy "
+                                    f"expert ({label})", "", "paired AUC difference", t, +1,
+                                    False, unit=unit))
+    return claims
+
+
+def task_claims(ta: TaskAnalysis, configurations, rng: np.random.Generator,  # type: ignore[no-untyped-def]
+                resamples: int = 2000) -> list[Claim]:
+    """Every claim that ``ta``'s configurations allow, with Holm-adjusted verdicts."""
+    claims = (_speed_claims(ta, configurations, rng, resamples)
+              + _ordering_claims(ta, configurations, rng, resamples)
+              + _variance_claim(ta, configurations, rng, resamples)
+              + _baseline_claims(ta, configurations, rng, resamples))
+    primary = [c for c in claims if c.primary]
+    adjusted = holm([c.test.p for c in primary])
+    p_of = {id(c): p for c, p in zip(primary, adjusted)}
+    out = []
+    for c in claims:
+        p = p_of.get(id(c), c.test.p)
+        out.append(Claim(**{**c.__dict__, "p_holm": p,
+                            "verdict": _direction(c.test, c.expected, p)}))
+    return out
+
+
+def family_size(claims: Sequence[Claim]) -> int:
+    return sum(1 for c in claims if c.primary and np.isfinite(c.test.p))
+
+
+def ordering_verdict(claims: Sequence[Claim]) -> str:
+    """Claim 3 as a whole: reproduced if 3a-3c all are, reversed if any is, else inconclusive."""
+    parts = [c.verdict for c in claims if c.key in ("3a", "3b", "3c")]
+    if not parts:
+        return "not computable"
+    if all(v == "direction reproduced" for v in parts):
+        return "direction reproduced"
+    return "direction reversed" if "direction reversed" in parts else "inconclusive"

@@ -1,0 +1,29 @@
+"""The paper's constants, defined once (Liu and Jin, sections 3.2 and 5, Table 1).
+
+The experiment (``experiment/experiment.py``) scales its frame counts from these and the report
+(``experiment/analysis.py``, ``experiment/claims.py``) reads its curves and claims against them;
+nothing else spells them.
+"""
+
+from __future__ import annotations
+
+from game.world import N_ACTIONS
+
+ACTIONS = N_ACTIONS  # the seven (v, ω) actions of Table 1
+TRANSFER_BELIEF = 0.9  # β0: probability of the transfer branch at frame 0
+TOP_K = 3  # the transfer action is one of the expert's top three actions
+# T_tran of the four ε_T-greedy configurations [frames], keyed by the tag of their names
+TRANSFER_PERIODS = {"150k": 150_000, "300k": 300_000, "700k": 700_000, "1m": 1_000_000}
+EPSILON_START, EPSILON_FINAL = 1.0, 0.1  # ε-greedy, annealed linearly ...
+ANNEAL = 1_000_000  # ... over this many frames
+EPISODES = 50_000  # a run's length in the paper [episodes]
+BUDGET = 4_300_000  # [frames] those 50,000 episodes at the paper's ~87 frames an episode
+CURVE_BLOCK = 100  # [episodes] the paper's curves average blocks of 100 episodes ...
+CURVE_POINTS = EPISODES // CURVE_BLOCK  # ... so a curve has 500 points ...
+SMOOTHING = 0.9  # ... smoothed exponentially with this factor (a window of ~2% of the run)
+# Claims 1 and 2 (section 6): "the transfer learnings on average had a ~50% increase at ~25%
+# competence level and ~30% increase at 75% competence level" against bootstrap.
+PAPER_SPEEDUP = {0.25: 0.5, 0.75: 0.3}
+# Fig. 8: the standard deviation across seeds "before convergence (t from 0 to 200)" of 500 points
+VARIANCE_WINDOW = 200 / CURVE_POINTS  # the first 40% of the run
+FRAMES_PER_EPISODE = 87  # "1 million frames = 115 (x100) episodes"
