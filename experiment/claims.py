@@ -165,6 +165,12 @@ def _speed_claims(ta: TaskAnalysis, configurations, rng: np.random.Generator,  #
     return claims
 
 
+def _wins(x: np.ndarray, y: np.ndarray) -> str:
+    """How many paired seeds favour x (ties half): the paired probability of improvement."""
+    wins = float(np.sum(x > y) + 0.5 * np.sum(x == y))
+    return f"better in {wins:g} of {len(x)} seeds"
+
+
 def _bound(toward_larger: int, toward_smaller: int) -> str:
     """Censored bootstrap runs and transfer runs at the floor make the true speed-up larger than
     measured; censored transfer runs make it smaller."""
@@ -194,7 +200,7 @@ def _ordering_claims(ta: TaskAnalysis, configurations, rng: np.random.Generator,
         claims.append(Claim(key, text, "longer periods faster up to 700k; 1M slower",
                             "paired difference of the area under the training-return curve "
                             "(mean return over the 50 blocks)", test, +1, True,
-                            note=f"{len(seeds)} seeds"))
+                            note=f"{len(seeds)} seeds; {_wins(hi, lo)}"))
     return claims
 
 
@@ -237,7 +243,7 @@ def _baseline_claims(ta: TaskAnalysis, configurations, rng: np.random.Generator,
         claims.append(Claim("5", "copy expert learns faster than bootstrap",
                             "copy expert above bootstrap", "paired difference of the area under "
                             "the training-return curve", test, +1, True, size=size,
-                            note=f"{len(seeds)} seeds"))
+                            note=f"{len(seeds)} seeds; {_wins(a_copy, a_boot)}"))
     if copy and transfer:
         names = [c.name for c in transfer]
         for key, what, label in (("6a", "returns", "training return"),
@@ -249,18 +255,20 @@ def _baseline_claims(ta: TaskAnalysis, configurations, rng: np.random.Generator,
                                     "\"still faster than the baselines\"", "n/a", NAN_TEST, +1,
                                     True, note="no evaluation points" if seeds else "no seeds"))
                 continue
-            test = mean_difference(np.mean(rows[1:], axis=0), rows[0], rng, resamples)
+            mean_transfer = np.mean(rows[1:], axis=0)
+            test = mean_difference(mean_transfer, rows[0], rng, resamples)
             measure = (f"paired difference of the area under the {label} curve, transfer "
                        f"averaged over its periods, minus copy expert")
             unit = "points" if what == "greedy" else "return"
             claims.append(Claim(key, f"ε_T-greedy, averaged over periods, beats copy expert "
                                 f"({label})", "\"still faster than the baselines\"", measure,
-                                test, +1, True, note=f"{len(seeds)} seeds", unit=unit))
+                                test, +1, True, unit=unit,
+                                note=f"{len(seeds)} seeds; {_wins(mean_transfer, rows[0])}"))
             for c, row in zip(transfer, rows[1:]):
                 t = mean_difference(row, rows[0], rng, resamples)
                 claims.append(Claim(f"{key}·{c.label.split()[-1]}", f"{c.label} against copy "
                                     f"expert ({label})", "", "paired AUC difference", t, +1,
-                                    False, unit=unit))
+                                    False, unit=unit, note=_wins(row, rows[0])))
     return claims
 
 

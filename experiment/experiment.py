@@ -56,6 +56,7 @@ from experiment import paper
 from experiment.config import (
     RunConfig, config_hash, paper_profile, quick_profile, save_config, with_overrides,
 )
+from experiment.load import Configuration
 from experiment.run import DONE, ROOT
 from game.policy import EpsilonSchedule, TransferSchedule
 from protocol.progress import ProgressLine
@@ -112,22 +113,14 @@ PROFILES = {
 }
 
 
-@dataclass(frozen=True)
-class Configuration:
-    name: str
-    label: str
-    kind: str  # "bootstrap", "copy_expert" or "transfer"
-    transfer_period: int = 0  # [frames] scaled T_tran, for kind "transfer"
-    paper_transfer_period: int = 0  # [frames] the paper's T_tran
-
-
 def configurations(profile: ExperimentProfile,
                    names: tuple[str, ...] = CONFIGURATION_NAMES) -> list[Configuration]:
     found = [Configuration("bootstrap", "bootstrap", "bootstrap"),
              Configuration("copy_expert", "copy expert", "copy_expert")]
     for tag, frames in paper.TRANSFER_PERIODS.items():
         found.append(Configuration(f"transfer_{tag}", f"T_tran {tag}", "transfer",
-                                   max(1, round(frames * profile.frame_scale)), frames))
+                                   max(1, round(frames * profile.frame_scale)), frames,
+                                   paper.TRANSFER_BELIEF))
     return [c for c in found if c.name in names]
 
 
@@ -145,7 +138,7 @@ def target_config(profile: ExperimentProfile, configuration: Configuration, seed
                               round(paper.ANNEAL * scale))
     transfer, init = TransferSchedule(), ""
     if configuration.kind == "transfer":
-        transfer = TransferSchedule(paper.TRANSFER_BELIEF, configuration.transfer_period,
+        transfer = TransferSchedule(paper.TRANSFER_BELIEF, int(configuration.transfer_period or 0),
                                     paper.TOP_K)
         init = str(expert) if student_init == "expert" else ""
     elif configuration.kind == "copy_expert":
@@ -376,6 +369,8 @@ def write_manifest(exp_dir: Path, profile: ExperimentProfile, tasks: list[Target
                    **({"levels": levels[t.task]} if levels and t.task in levels else {})}
                   for t in tasks],
     }
+    if levels and "source" in levels:
+        manifest["source_levels"] = levels["source"]
     (exp_dir / "experiment.json").write_text(json.dumps(manifest, indent=2) + "\n")
 
 
@@ -442,8 +437,10 @@ def run_experiment(exp_dir: Path, profile_name: str | ExperimentProfile = "quick
         found["checkpoint"] = _relative(path, exp_dir)
         experts_eval.append(found)
     levels = {t["task"]: t["levels"] for t in earlier.get("tasks", []) if "levels" in t}
-    for target in tasks:
-        if target.task not in levels:
-            levels[target.task] = task_levels(target.task, n_rays)
+    if "source_levels" in earlier:
+        levels["source"] = earlier["source_levels"]
+    for task in names:
+        if task not in levels:
+            levels[task] = task_levels(task, n_rays)
     write_manifest(exp_dir, profile, tasks, experts, student_init, command, experts_eval, levels)
     return execute(runs, parallel, line)

@@ -27,7 +27,8 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Configuration:
-    """One configuration as experiment.json describes it."""
+    """One configuration of a target task: what ``experiment/experiment.py`` runs (from
+    :func:`experiment.experiment.configurations`) and experiment.json records."""
 
     name: str  # directory name under runs/<task>/
     label: str  # legend label

@@ -249,6 +249,7 @@ def experts_text(exp: Experiment, analyses: Sequence[TaskAnalysis]) -> str:
                      f"seed s learns from expert s mod {exp.n_experts}.")
     else:
         lines.append("experiment.json names no evaluated expert.")
+    source = exp.spec.get("source_levels") or {}
     lines += ["", _table(["task", "role", "solved by driving straight", "uniform-random policy: "
                           "success / mean return", "runs"],
                          [[ta.task.task, ta.task.role,
@@ -256,7 +257,12 @@ def experts_text(exp: Experiment, analyses: Sequence[TaskAnalysis]) -> str:
                            f"{_pct(ta.task.levels.get('random_success_rate'))} / "
                            f"{ta.task.levels.get('random_return', float('nan')):.0f}",
                            f"{len(ta.task.configurations)} configurations × "
-                           f"{len(ta.task.seeds)} seeds"] for ta in analyses]), ""]
+                           f"{len(ta.task.seeds)} seeds"] for ta in analyses]
+                         + ([["source", "the experts' task",
+                              _pct(source.get("straight_success_rate")),
+                              f"{_pct(source.get('random_success_rate'))} / "
+                              f"{source.get('random_return', float('nan')):.0f}", "—"]]
+                            if source else [])), ""]
     return "\n".join(lines)
 
 
@@ -336,7 +342,12 @@ def report_markdown(exp: Experiment, analyses: Sequence[TaskAnalysis],
                       f"plateau {ta.plateau:.0f} ({exp.configurations[ta.plateau_of].label}); "
                       f"{levels}. One block (the resolution) is {exp.budget / BLOCKS:,.0f} "
                       f"frames.", ""]
-        lines += ["### Claims", "", claims_table(claims[task], True), ""]
+        lines += ["### Claims", "",
+                  "Read with: the training return is the return of the *acting* policy. Under "
+                  "ε_T-greedy it includes the expert's actions (β0 = 0.9 at frame 0, falling to 0 "
+                  "at T_tran), as in the paper's Figs. 6 and 7, so claims 1 to 3 measure the "
+                  "behaviour; claim 6b (greedy success) measures the student alone.", "",
+                  claims_table(claims[task], True), ""]
         if any(c.key.startswith("3") for c in claims[task]):
             lines += [f"Claim 3 as a whole (3a, 3b and 3c all in the paper's direction): "
                       f"**{ordering_verdict(claims[task])}**.", ""]

@@ -14,6 +14,9 @@ Choices the paper leaves open, and why:
 * ``learning_starts`` 1,000 frames: enough for the first mini-batches to span many episodes.
 * ``reward_scale`` 0.01: the rewards are +200, -900 and -1; scaled, the TD errors stay within a
   few units, where the Huber loss (delta 1) and Adam at 0.001 behave.
+* ``huber_delta`` 1: a deviation, not a choice left open: the paper's loss is the squared TD
+  error, L_i = E[(y_i - Q(s, a))^2]. Huber is quadratic within δ of the target, so on scaled
+  rewards the two differ only for TD errors above one unit (100 reward points).
 * ``grad_clip_norm`` 10: a guard against the rare -900 surprise, not a tuning knob.
 """
 

@@ -41,6 +41,7 @@ def test_every_run_is_complete_with_its_branches(tiny):
     # Straight ahead solves about half of the target task's layouts and few of clutter's.
     straight = {t["task"]: t["levels"]["straight_success_rate"] for t in manifest["tasks"]}
     assert straight["target"] > 0.3 > straight["clutter"]
+    assert manifest["source_levels"]["straight_success_rate"] < 0.1  # the obstacle is in the way
     assert manifest["command"] == "" and manifest["expert_of_seed"] == "seed % 2"
     # Each expert is its source run's best evaluation point, reported on held-out layouts; the
     # manifest's paths are relative to the experiment directory.
@@ -164,3 +165,23 @@ def test_a_run_whose_learner_dies_is_reported_the_others_go_on_and_a_rerun_redoe
     assert (other / "DONE").is_file() and not (victim / "DONE").exists()  # the other went on
     assert run_experiment(tiny, TINY, parallel=2, progress=False) == []  # resumed: redone
     assert (victim / "DONE").is_file()
+
+
+def test_the_quick_profile_plans_three_experts_ten_seeds_and_the_clutter_task(tmp_path):
+    from experiment.experiment import PROFILES, expert_runs, plan
+
+    profile = PROFILES["quick"]
+    experts = [r.run_dir / "checkpoints" / "best.safetensors"
+               for r in expert_runs(tmp_path, profile)]
+    assert [r.config.seed for r in expert_runs(tmp_path, profile)] == [0, 1, 2]
+    runs = plan(tmp_path, profile, profile.tasks(), experts, "expert")
+    target = [r for r in runs if r.config.env.task == "target"]
+    clutter = [r for r in runs if r.config.env.task == "clutter"]
+    assert len(target) == 6 * 10 and len(clutter) == 4 * 10
+    for run in runs:
+        assert run.config.total_frames == 64_500 and run.config.eval.period == 1_290
+        if run.config.learner.init_from:  # seed s learns from expert s mod 3
+            assert run.config.learner.init_from == str(experts[run.config.seed % 3])
+    smoke = PROFILES["smoke"]
+    assert smoke.experts == 1 and [t.task for t in smoke.tasks()] == ["target"]
+    assert smoke.tasks()[0].seeds == 2
