@@ -14,13 +14,14 @@ Measures, per run
     * AUC: mean over the 50 blocks (training return) or over the evaluation points (greedy
       success rate);
     * final: the mean over the last ``FINAL_BLOCKS`` blocks (10% of the run);
-    * time to threshold: the end frame of the first block whose mean training return reaches
-      ``random + c · (plateau − random)``, c in ``THRESHOLDS``. ``random`` is a uniform-random
+    * time to threshold: the first episode end f (at the resolution of the episodes) at which
+      the mean training return of the episodes ending in the trailing window (f − 2% of the
+      budget, f] reaches ``random + c · (plateau − random)``, c in ``THRESHOLDS``. ``random`` is a uniform-random
       policy's mean return on the task (held-out layouts); ``plateau`` is the best final training
       return of any configuration on the task (mean over its seeds), so the thresholds hang on no
       one expert. A run that never reaches it is *censored* (its time, the budget, is a lower
-      bound); one that reaches it in the first block is at the *floor* (its time, one block, is an
-      upper bound).
+      bound); one that reaches it in the first full window is at the *floor* (its time, about one
+      window, is an upper bound).
 
 Pairing
     Runs of one seed share their layouts, action draws, replay sampling and expert, in every
@@ -125,16 +126,36 @@ class Times:
 
     threshold: float
     level: float  # [return] the threshold as a training return
-    frames: np.ndarray  # (S,) end frame of the first block at or above it (budget if never)
+    frames: np.ndarray  # (S,) the episode end where it is first reached (budget if never)
     censored: np.ndarray  # (S,) bool: never reached; the time is a lower bound
-    floor: np.ndarray  # (S,) bool: reached in the first block; the time is an upper bound
+    floor: np.ndarray  # (S,) bool: reached at the first full window; the time is an upper bound
 
 
-def threshold_times(returns: np.ndarray, level: float, threshold: float, budget: int) -> Times:
-    hit = returns >= level
-    first = np.where(hit.any(axis=1), hit.argmax(axis=1), returns.shape[1] - 1)
-    frames = budget * (first + 1) / returns.shape[1]
-    return Times(threshold, level, frames, ~hit.any(axis=1), hit.any(axis=1) & (first == 0))
+def episode_time(frames: np.ndarray, returns: np.ndarray, level: float, window: float,
+                 budget: int) -> tuple[float, bool, bool]:
+    """(time, censored, floor) of one run at the resolution of its episodes: the first episode
+    end f >= ``window`` at which the mean return of the episodes ending in (f − window, f]
+    reaches ``level``. Censored: never (time = budget); floor: at the first full window."""
+    frames = np.asarray(frames, dtype=float)
+    returns = np.asarray(returns, dtype=float)
+    ends = np.flatnonzero(frames >= window)
+    if not ends.size:
+        return float(budget), True, False
+    total = np.concatenate([[0.0], np.cumsum(returns)])
+    start = np.searchsorted(frames, frames[ends] - window, side="right")
+    means = (total[ends + 1] - total[start]) / (ends + 1 - start)
+    hit = np.flatnonzero(means >= level)
+    if not hit.size:
+        return float(budget), True, False
+    return float(frames[ends[hit[0]]]), False, bool(hit[0] == 0)
+
+
+def run_times(runs: Sequence[RunData], level: float, threshold: float, budget: int) -> Times:
+    """:func:`episode_time` of each run, the window 2% of the budget (one block)."""
+    found = [episode_time(r.frames, r.returns, level, budget / BLOCKS, budget) for r in runs]
+    return Times(threshold, level, np.array([f[0] for f in found], dtype=float),
+                 np.array([f[1] for f in found], dtype=bool),
+                 np.array([f[2] for f in found], dtype=bool))
 
 
 def auc(values: np.ndarray) -> np.ndarray:
@@ -189,9 +210,9 @@ def analyse_task(exp: Experiment, task: TaskData) -> TaskAnalysis:
                      "time to threshold is computed.")
     else:
         for name, c in curves.items():
-            times[name] = {th: threshold_times(c.returns, random_return
-                                               + th * (plateau - random_return), th, exp.budget)
-                           for th in THRESHOLDS}
+            runs = [task.runs[name][seed] for seed in c.seeds]
+            times[name] = {th: run_times(runs, random_return + th * (plateau - random_return),
+                                         th, exp.budget) for th in THRESHOLDS}
     return TaskAnalysis(task, exp.budget, curves, random_return, plateau, plateau_of, times,
                         tuple(notes))
 
@@ -199,50 +220,79 @@ def analyse_task(exp: Experiment, task: TaskData) -> TaskAnalysis:
 # ------------------------------------------------------------------------------ paired tests
 @dataclass(frozen=True)
 class PairedTest:
-    """A paired comparison: the statistic, its paired-bootstrap interval and an exact test."""
+    """A paired comparison: the statistic, its paired-bootstrap interval and a test of it."""
 
     estimate: float
     interval: Interval  # 95% percentile bootstrap, seeds resampled jointly
-    p: float  # two-sided p-value of the sign-flip (or permutation) test of no difference
+    p: float  # two-sided p-value of the test of no difference (see ``method``)
     seeds: int  # paired seeds used
-    method: str  # "sign-flip" (exact, all 2^n patterns), "sign-flip (Monte Carlo)", ...
+    method: str  # "sign-flip" (exact: all 2^n patterns), "label permutation (Monte Carlo)", ...
 
     @property
     def direction(self) -> int:
         return int(np.sign(self.estimate)) if np.isfinite(self.estimate) else 0
 
 
-NAN_TEST = PairedTest(float("nan"), Interval(float("nan"), float("nan"), float("nan")), float("nan"), 0,
-                "none")
+NAN_TEST = PairedTest(float("nan"), Interval(float("nan"), float("nan"), float("nan")),
+                      float("nan"), 0, "none")
 EXACT_UP_TO = 12  # seeds: up to 2^12 sign patterns are enumerated, beyond that sampled
+DRAWS = 4096  # random relabellings of a Monte Carlo permutation test
 
 
-def sign_patterns(n: int, rng: np.random.Generator, draws: int = 4096) -> np.ndarray:
+def sign_patterns(n: int, rng: np.random.Generator, draws: int = DRAWS) -> np.ndarray:
     """(K, n) matrix of ±1: all 2^n patterns for small n, else ``draws`` random ones."""
     if n <= EXACT_UP_TO:
         return np.array(list(product((1.0, -1.0), repeat=n))).reshape(-1, n)
     return rng.choice((1.0, -1.0), size=(draws, n))
 
 
+def monte_carlo_p(null: np.ndarray, observed: float) -> float:
+    """Two-sided p of ``observed`` against sampled null statistics, counting the observed one
+    among them, (1 + #{|null| >= |observed|}) / (1 + N), so that it is never 0."""
+    hits = int(np.sum(np.abs(null) >= abs(observed) - 1e-12 * max(1.0, abs(observed))))
+    return (1 + hits) / (1 + len(null))
+
+
 def sign_flip_p(differences: np.ndarray, rng: np.random.Generator) -> float:
     """Two-sided p-value of the paired sign-flip test of mean ``differences`` = 0: under no
-    difference the two runs of a seed are exchangeable, so each difference's sign is a coin."""
+    difference the two runs of a seed are exchangeable, so each difference's sign is a coin.
+    Exact (every pattern, the observed one among them) up to ``EXACT_UP_TO`` seeds."""
     d = np.asarray(differences, dtype=float)
     if d.size == 0:
         return float("nan")
     observed = abs(d.mean())
-    null = np.abs(sign_patterns(d.size, rng) @ d) / d.size
-    return float(np.mean(null >= observed - 1e-12 * max(1.0, observed)))
+    patterns = sign_patterns(d.size, rng)
+    null = np.abs(patterns @ d) / d.size
+    if d.size <= EXACT_UP_TO:
+        return float(np.mean(null >= observed - 1e-12 * max(1.0, observed)))
+    return monte_carlo_p(null, observed)
+
+
+def permutation_p(values: np.ndarray, statistic: Callable[[np.ndarray], np.ndarray],
+                  rng: np.random.Generator, draws: int = DRAWS) -> float:
+    """Two-sided p of no difference between the K configurations of ``values`` (K × S, columns
+    paired by seed): under it the K runs of a seed are exchangeable, so their labels are
+    permuted within each seed. ``statistic`` maps a (..., K, S) array to (...) statistics."""
+    values = np.asarray(values, dtype=float)
+    k, seeds = values.shape
+    observed = float(statistic(values[None])[0])
+    order = np.argsort(rng.random((draws, k, seeds)), axis=1)
+    null = statistic(np.take_along_axis(values[None], order, axis=1))
+    return monte_carlo_p(null, observed)
 
 
 def paired_bootstrap(arrays: Sequence[np.ndarray], statistic: Callable[..., float],
                      rng: np.random.Generator, n: int = 2000) -> Interval:
     """Percentile interval of ``statistic(*arrays)``, the seeds (first axis, shared by every
-    array) resampled jointly."""
+    array) resampled jointly; seeds where any array is not finite are left out."""
+    arrays = [np.asarray(a, dtype=float) for a in arrays]
+    keep = np.all([np.isfinite(a).reshape(len(a), -1).all(axis=1) for a in arrays], axis=0) \
+        if len(arrays[0]) else np.zeros(0, dtype=bool)
+    arrays = [a[keep] for a in arrays]
     seeds = len(arrays[0])
-    point = statistic(*arrays)
     if seeds == 0:
         return Interval(float("nan"), float("nan"), float("nan"))
+    point = statistic(*arrays)
     draws = rng.integers(0, seeds, size=(n, seeds))
     values = np.array([statistic(*(a[d] for a in arrays)) for d in draws], dtype=float)
     values = values[np.isfinite(values)]
@@ -254,29 +304,56 @@ def paired_bootstrap(arrays: Sequence[np.ndarray], statistic: Callable[..., floa
 
 def mean_difference(x: np.ndarray, y: np.ndarray, rng: np.random.Generator,
                     n: int = 2000) -> PairedTest:
-    """Paired mean of x − y over seeds (rows aligned by seed)."""
+    """Paired mean of x − y over seeds (rows aligned by seed), by the sign-flip test."""
     d = np.asarray(x, dtype=float) - np.asarray(y, dtype=float)
     if d.size == 0:
         return NAN_TEST
     return PairedTest(float(d.mean()), paired_bootstrap([d], lambda v: float(v.mean()), rng, n),
-                sign_flip_p(d, rng), d.size,
-                "sign-flip" if d.size <= EXACT_UP_TO else "sign-flip (Monte Carlo)")
+                      sign_flip_p(d, rng), d.size,
+                      "sign-flip" if d.size <= EXACT_UP_TO else "sign-flip (Monte Carlo)")
+
+
+def group_difference(group: np.ndarray, other: np.ndarray, rng: np.random.Generator,
+                     n: int = 2000) -> PairedTest:
+    """Mean over seeds of (the mean of ``group``'s configurations − ``other``), ``group`` (G × S)
+    and ``other`` (S,) paired by seed. With G = 1 this is :func:`mean_difference`; with more, the
+    difference of a mean of G runs and one run is not symmetric under no difference, so the test
+    permutes all G + 1 labels within each seed instead of flipping signs."""
+    group = np.atleast_2d(np.asarray(group, dtype=float))
+    other = np.asarray(other, dtype=float)
+    if len(group) == 1:
+        return mean_difference(group[0], other, rng, n)
+    if other.size == 0:
+        return NAN_TEST
+    values = np.vstack([other[None], group])  # label 0: other
+
+    def statistic(v: np.ndarray) -> np.ndarray:
+        return (v[..., 1:, :].mean(axis=-2) - v[..., 0, :]).mean(axis=-1)
+
+    estimate = float(statistic(values[None])[0])
+    interval = paired_bootstrap([group.T, other], lambda g, o: float((g.mean(axis=1) - o).mean()),
+                                rng, n)
+    return PairedTest(estimate, interval, permutation_p(values, statistic, rng), other.size,
+                      "label permutation within seeds (Monte Carlo)")
 
 
 def speedup_test(config_times: np.ndarray, bootstrap_times: np.ndarray,
                  rng: np.random.Generator, n: int = 2000) -> PairedTest:
-    """Speed-up 1 − mean t_config / mean t_bootstrap, paired by seed; tested through the
-    paired difference t_bootstrap − t_config (the speed-up is 0 exactly when it is)."""
-    c, b = np.asarray(config_times, dtype=float), np.asarray(bootstrap_times, dtype=float)
-    if c.size == 0:
+    """Speed-up 1 − mean t_config / mean t_bootstrap, paired by seed. ``config_times`` is (S,)
+    or (G × S) for G configurations averaged per seed; the test is that of the paired difference
+    t_bootstrap − t_config (the speed-up is 0 exactly when it is), by :func:`group_difference`."""
+    c = np.atleast_2d(np.asarray(config_times, dtype=float))
+    b = np.asarray(bootstrap_times, dtype=float)
+    if b.size == 0:
         return NAN_TEST
 
     def speedup(x: np.ndarray, y: np.ndarray) -> float:
         return 1.0 - x.mean() / y.mean() if y.mean() > 0 else float("nan")
 
-    return PairedTest(speedup(c, b), paired_bootstrap([c, b], speedup, rng, n),
-                sign_flip_p(b - c, rng), c.size,
-                "sign-flip" if c.size <= EXACT_UP_TO else "sign-flip (Monte Carlo)")
+    difference = group_difference(c, b, rng, n)  # mean(config) − bootstrap: negative if faster
+    return PairedTest(speedup(c.mean(axis=0), b),
+                      paired_bootstrap([c.mean(axis=0), b], speedup, rng, n), difference.p,
+                      b.size, difference.method)
 
 
 def spread(curves: np.ndarray) -> float:
@@ -286,54 +363,31 @@ def spread(curves: np.ndarray) -> float:
     return float(np.std(curves, axis=0, ddof=1).mean())
 
 
-def _log_ratio(spreads: np.ndarray, outer: Sequence[int], inner: Sequence[int]) -> np.ndarray:
-    """log(mean of the ``outer`` spreads / mean of the ``inner`` ones), along the last axis."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.log(spreads[..., list(outer)].mean(axis=-1)
-                      / spreads[..., list(inner)].mean(axis=-1))
-
-
-def variance_statistic(groups: Sequence[np.ndarray], outer: Sequence[int],
-                       inner: Sequence[int]) -> float:
-    """log of (mean spread of the ``outer`` groups / mean spread of the ``inner`` ones)."""
-    return float(_log_ratio(np.array([spread(g) for g in groups]), outer, inner))
+def deviations(groups: Sequence[np.ndarray]) -> np.ndarray:
+    """(K × S) mean absolute deviation of each run from its configuration's mean curve (over
+    seeds), averaged over the points: each run's share of its configuration's spread."""
+    return np.stack([np.abs(np.asarray(g, dtype=float) - np.asarray(g, dtype=float).mean(axis=0))
+                     .mean(axis=1) for g in groups])
 
 
 def variance_test(groups: Sequence[np.ndarray], outer: Sequence[int], inner: Sequence[int],
-                  rng: np.random.Generator, permutations: int = 2000) -> PairedTest:
+                  rng: np.random.Generator, n: int = 2000) -> PairedTest:
     """Are the ``outer`` configurations' runs more spread across seeds than the ``inner`` ones?
 
-    ``groups`` are (S × x) curves of each configuration, rows paired by seed. The statistic is
-    :func:`variance_statistic`. The test permutes, within each seed, which configuration a
-    *centred* curve (its configuration's mean curve subtracted, which leaves its spread as it
-    is) belongs to: with equal spreads the centred curves of a seed are exchangeable, whatever
-    the configurations' means. The interval resamples seeds jointly."""
-    centred = np.stack([np.asarray(g, dtype=float) - np.asarray(g, dtype=float).mean(axis=0)
-                        for g in groups])  # (K, S, x)
-    k, seeds = centred.shape[:2]
+    ``groups`` are (S × x) curves of each configuration, rows paired by seed. A Levene-type
+    contrast: each run's mean absolute deviation from its configuration's mean curve; per seed,
+    the mean over ``outer`` minus the mean over ``inner`` (in return units); the test is a
+    sign-flip test of these per-seed contrasts (with equal spreads the outer and inner runs of a
+    seed are exchangeable, so swapping them flips the contrast's sign). The statistic reported
+    is their mean; its interval resamples seeds."""
+    seeds = len(groups[0]) if len(groups) else 0
     if seeds < 2:
         return NAN_TEST
-    observed = float(_log_ratio(np.std(centred, axis=1, ddof=1).mean(axis=-1), outer, inner))
-    null = permuted_statistics(centred, outer, inner, rng, permutations)
-    p = float(np.mean(np.abs(null) >= abs(observed) - 1e-12))
-    interval = paired_bootstrap([np.asarray(g, dtype=float) for g in groups],
-                                lambda *g: variance_statistic(g, outer, inner), rng, permutations)
-    return PairedTest(observed, interval, p, seeds, "permutation of centred curves within seeds")
-
-
-def permuted_statistics(centred: np.ndarray, outer: Sequence[int], inner: Sequence[int],
-                        rng: np.random.Generator, permutations: int) -> np.ndarray:
-    """The variance statistic of ``permutations`` random within-seed relabellings of
-    ``centred`` (K × S × x), in chunks to bound memory."""
-    k, seeds, x = centred.shape
-    out = []
-    for start in range(0, permutations, 256):
-        p = min(256, permutations - start)
-        order = np.argsort(rng.random((p, k, seeds)), axis=1)  # a permutation of configs per seed
-        shuffled = np.take_along_axis(centred[None], order[..., None], axis=1)  # (p, K, S, x)
-        spreads = np.std(shuffled, axis=2, ddof=1).mean(axis=-1)  # (p, K)
-        out.append(_log_ratio(spreads, outer, inner))
-    return np.concatenate(out)
+    z = deviations(groups)
+    contrast = z[list(outer)].mean(axis=0) - z[list(inner)].mean(axis=0)
+    test = mean_difference(contrast, np.zeros(seeds), rng, n)
+    return PairedTest(test.estimate, test.interval, test.p, seeds,
+                      "sign-flip of per-seed Levene contrasts")
 
 
 def holm(p_values: Sequence[float]) -> list[float]:

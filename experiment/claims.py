@@ -3,9 +3,10 @@
 Rules (written in REPORT.md before any number; their error rates are simulated by
 ``experiment/simulate.py`` at the seed counts used)
     * **Direction.** Every claim is a signed statistic whose sign the paper predicts. It is tested
-      against "no difference" by an exact paired test: a sign-flip test on per-seed differences
-      (all 2^n sign patterns) or, for the variance claim, a permutation test of centred curves
-      within seeds. The claims of one task form a family, and their p-values are Holm-adjusted:
+      against "no difference" by a paired test: a sign-flip test of per-seed differences (exact,
+      all 2^n sign patterns) where one configuration meets another, a permutation of the labels
+      within each seed where the mean of several meets one (claims 1, 2, 6), and a sign-flip
+      test of per-seed Levene contrasts for the variance claim (4). The claims of one task form a family, and their p-values are Holm-adjusted:
       "direction reproduced" if the adjusted p is below 0.05 and the sign is the paper's,
       "direction reversed" if it is below 0.05 and the sign is the other, else "inconclusive".
       Rows marked *secondary* (each transfer period on its own) are shown with unadjusted p and
@@ -19,15 +20,15 @@ Rules (written in REPORT.md before any number; their error rates are simulated b
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from experiment import paper
 from experiment.analysis import (
-    BLOCKS, NAN_TEST, VARIANCE_BLOCKS, TaskAnalysis, PairedTest, auc, holm, mean_difference,
-    paired_bootstrap, speedup_test, variance_test,
+    BLOCKS, NAN_TEST, VARIANCE_BLOCKS, PairedTest, TaskAnalysis, auc, group_difference, holm,
+    mean_difference, paired_bootstrap, speedup_test, variance_test,
 )
 from experiment.stats import Interval
 
@@ -111,7 +112,7 @@ def _named(ta: TaskAnalysis, exp_configurations, kind: str) -> str | None:  # ty
 
 
 def _speed_claims(ta: TaskAnalysis, configurations, rng: np.random.Generator,  # type: ignore[no-untyped-def]
-                  resamples: int) -> list[Claim]:
+                  resamples: int, expert_of: Callable[[int], int]) -> list[Claim]:
     claims = []
     boot = _named(ta, configurations, "bootstrap")
     transfer = _transfer(ta, configurations)
@@ -139,22 +140,31 @@ def _speed_claims(ta: TaskAnalysis, configurations, rng: np.random.Generator,  #
             return getattr(times, field)[ta.curves[name].rows(seeds)]
 
         t_boot = rows(boot, "frames")
-        t_tr = np.mean([rows(n, "frames") for n in names], axis=0)
+        t_tr = np.array([rows(n, "frames") for n in names])  # (periods × seeds)
         censored_boot = int(rows(boot, "censored").sum())
+        floor_boot = int(rows(boot, "floor").sum())
         floor_tr = int(sum(rows(n, "floor").sum() for n in names))
         censored_tr = int(sum(rows(n, "censored").sum() for n in names))
-        bound = _bound(censored_boot + floor_tr, censored_tr)
+        bound = _bound(censored_boot + floor_tr, censored_tr + floor_boot)
         ceiling = 1.0 - block / float(t_boot.mean())
         test = speedup_test(t_tr, t_boot, rng, resamples)
-        note = (f"{len(seeds)} seeds; bootstrap censored {censored_boot}/{len(seeds)}; transfer "
-                f"runs at the one-block floor {floor_tr}/{len(seeds) * len(names)}, censored "
-                f"{censored_tr}/{len(seeds) * len(names)}; threshold {ta.times[boot][threshold].level:.0f}")
-        claims.append(Claim(key, text, wording, measure, test, +1, True, bound,
-                            size_against(test, figure, bound, ceiling), note, unit="pct"))
+        per_expert = _per_expert(seeds, expert_of, lambda g: 1.0 - t_tr[:, g].mean()
+                                 / t_boot[g].mean(), "pct")
+        note = (f"{len(seeds)} seeds; bootstrap censored {censored_boot}/{len(seeds)}, at the "
+                f"floor {floor_boot}/{len(seeds)}; transfer runs at the floor "
+                f"{floor_tr}/{len(seeds) * len(names)}, censored "
+                f"{censored_tr}/{len(seeds) * len(names)}; threshold "
+                f"{ta.times[boot][threshold].level:.0f}; {_speed_reading(test)}{per_expert}")
+        alt = figure / (1 + figure)
+        size = (f"{size_against(test, figure, bound, ceiling)}; reading the paper's ~{figure:.0%} "
+                f"as a speed increase instead (a {alt:.0%} time cut): "
+                f"{size_against(test, alt, bound)}")
+        claims.append(Claim(key, text, wording, measure, test, +1, True, bound, size, note,
+                            unit="pct"))
         for c in transfer:
             t_c = rows(c.name, "frames")
             b = _bound(censored_boot + int(rows(c.name, "floor").sum()),
-                       int(rows(c.name, "censored").sum()))
+                       int(rows(c.name, "censored").sum()) + floor_boot)
             t = speedup_test(t_c, t_boot, rng, resamples)
             claims.append(Claim(f"{key}·{c.label.split()[-1]}", f"{c.label} against bootstrap",
                                 wording, "speed-up", t, +1, False, b,
@@ -165,6 +175,29 @@ def _speed_claims(ta: TaskAnalysis, configurations, rng: np.random.Generator,  #
     return claims
 
 
+def _speed_reading(test: PairedTest) -> str:
+    """The same speed-up read as a speed increase, t_bootstrap / t_transfer − 1."""
+    s = test.estimate
+    if not np.isfinite(s) or s >= 1:
+        return "as a speed increase: n/a"
+    return f"as a speed increase (t_boot / t_transfer − 1): {s / (1 - s):+.0%}"
+
+
+def _per_expert(seeds: Sequence[int], expert_of: Callable[[int], int],
+                statistic: Callable[[np.ndarray], float], unit: str) -> str:
+    """The statistic on the seeds of each expert (index arrays into ``seeds``)."""
+    groups: dict[int, list[int]] = {}
+    for i, seed in enumerate(seeds):
+        groups.setdefault(expert_of(seed), []).append(i)
+    if len(groups) < 2:
+        return ""
+    parts = []
+    for k, idx in sorted(groups.items()):
+        value = statistic(np.array(idx))
+        parts.append(f"expert {k} ({len(idx)} seeds) {_fmt(value, unit)}")
+    return "; by expert: " + ", ".join(parts)
+
+
 def _wins(x: np.ndarray, y: np.ndarray) -> str:
     """How many paired seeds favour x (ties half): the paired probability of improvement."""
     wins = float(np.sum(x > y) + 0.5 * np.sum(x == y))
@@ -173,7 +206,7 @@ def _wins(x: np.ndarray, y: np.ndarray) -> str:
 
 def _bound(toward_larger: int, toward_smaller: int) -> str:
     """Censored bootstrap runs and transfer runs at the floor make the true speed-up larger than
-    measured; censored transfer runs make it smaller."""
+    measured; censored transfer runs and bootstrap runs at the floor make it smaller."""
     if toward_larger and toward_smaller:
         return "undetermined"
     return "at least" if toward_larger else "at most" if toward_smaller else ""
@@ -213,19 +246,21 @@ def _variance_claim(ta: TaskAnalysis, configurations, rng: np.random.Generator, 
     names = [by_period[p] for p in periods]
     seeds = ta.common_seeds(names)
     groups = [ta.curves[n].returns[ta.curves[n].rows(seeds), :VARIANCE_BLOCKS] for n in names]
-    test = variance_test(groups, outer=(0, 3), inner=(1, 2), rng=rng, permutations=resamples) \
+    test = variance_test(groups, outer=(0, 3), inner=(1, 2), rng=rng, n=resamples) \
         if len(seeds) >= 2 else NAN_TEST
     spreads = ", ".join(f"{configurations[n].label.split()[-1]} {np.std(g, axis=0, ddof=1).mean():.0f}"
                         for n, g in zip(names, groups)) if len(seeds) >= 2 else "n/a"
     return [Claim("4", "spread across seeds is larger for 150k and 1M than for 300k and 700k",
                   "std(300k), std(700k) < std(150k), std(1M) before convergence",
-                  f"log(mean std of 150k, 1M / mean std of 300k, 700k) over the first "
-                  f"{VARIANCE_BLOCKS} blocks (40%, the paper's 0–200 of 500)", test, +1, True,
-                  note=f"{len(seeds)} seeds; std across seeds: {spreads}", unit="log")]
+                  f"Levene contrast: per seed, the mean absolute deviation of the 150k and 1M "
+                  f"runs from their configuration's mean curve minus that of the 300k and 700k "
+                  f"runs, over the first {VARIANCE_BLOCKS} blocks (40%, the paper's 0–200 of "
+                  f"500); mean over seeds", test, +1, True,
+                  note=f"{len(seeds)} seeds; std across seeds: {spreads}")]
 
 
 def _baseline_claims(ta: TaskAnalysis, configurations, rng: np.random.Generator,  # type: ignore[no-untyped-def]
-                     resamples: int) -> list[Claim]:
+                     resamples: int, expert_of: Callable[[int], int]) -> list[Claim]:
     boot = _named(ta, configurations, "bootstrap")
     copy = _named(ta, configurations, "copy_expert")
     transfer = _transfer(ta, configurations)
@@ -248,37 +283,48 @@ def _baseline_claims(ta: TaskAnalysis, configurations, rng: np.random.Generator,
         names = [c.name for c in transfer]
         for key, what, label in (("6a", "returns", "training return"),
                                  ("6b", "greedy", "greedy success")):
-            seeds = ta.common_seeds([copy, *names])
-            rows = _auc_rows(ta, [copy, *names], seeds, what)
-            if not seeds or not all(np.all(np.isfinite(r)) for r in rows):
-                claims.append(Claim(key, f"ε_T-greedy beats copy expert ({label})",
-                                    "\"still faster than the baselines\"", "n/a", NAN_TEST, +1,
-                                    True, note="no evaluation points" if seeds else "no seeds"))
+            unit = "points" if what == "greedy" else "return"
+            text = f"ε_T-greedy, averaged over periods, beats copy expert ({label})"
+            wording = "\"still faster than the baselines\""
+            every = ta.common_seeds([copy, *names])
+            rows = _auc_rows(ta, [copy, *names], every, what)
+            finite = np.all([np.isfinite(r) for r in rows], axis=0) if every else np.zeros(0)
+            seeds = tuple(s for s, ok in zip(every, finite) if ok)
+            if not seeds:
+                claims.append(Claim(key, text, wording, "n/a", NAN_TEST, +1, True, unit=unit,
+                                    note="no evaluation points" if every else "no seeds"))
                 continue
+            rows = [r[finite.astype(bool)] for r in rows]
+            dropped = (f"; {len(every) - len(seeds)} seed(s) without evaluation points left out"
+                       if len(seeds) < len(every) else "")
             mean_transfer = np.mean(rows[1:], axis=0)
-            test = mean_difference(mean_transfer, rows[0], rng, resamples)
+            test = group_difference(np.array(rows[1:]), rows[0], rng, resamples)
             measure = (f"paired difference of the area under the {label} curve, transfer "
                        f"averaged over its periods, minus copy expert")
-            unit = "points" if what == "greedy" else "return"
-            claims.append(Claim(key, f"ε_T-greedy, averaged over periods, beats copy expert "
-                                f"({label})", "\"still faster than the baselines\"", measure,
-                                test, +1, True, unit=unit,
-                                note=f"{len(seeds)} seeds; {_wins(mean_transfer, rows[0])}"))
+            per_expert = _per_expert(seeds, expert_of,
+                                     lambda g: float((mean_transfer[g] - rows[0][g]).mean()), unit)
+            claims.append(Claim(key, text, wording, measure, test, +1, True, unit=unit,
+                                note=f"{len(seeds)} seeds; {_wins(mean_transfer, rows[0])}"
+                                     f"{dropped}{per_expert}"))
             for c, row in zip(transfer, rows[1:]):
                 t = mean_difference(row, rows[0], rng, resamples)
+                literal = (" (the paper's sentence is about the longest period)"
+                           if c.paper_transfer_period == max(paper.TRANSFER_PERIODS.values())
+                           else "")
                 claims.append(Claim(f"{key}·{c.label.split()[-1]}", f"{c.label} against copy "
-                                    f"expert ({label})", "", "paired AUC difference", t, +1,
-                                    False, unit=unit, note=_wins(row, rows[0])))
+                                    f"expert ({label}){literal}", "", "paired AUC difference", t,
+                                    +1, False, unit=unit, note=_wins(row, rows[0])))
     return claims
 
 
 def task_claims(ta: TaskAnalysis, configurations, rng: np.random.Generator,  # type: ignore[no-untyped-def]
-                resamples: int = 2000) -> list[Claim]:
+                resamples: int = 2000,
+                expert_of: Callable[[int], int] = lambda seed: 0) -> list[Claim]:
     """Every claim that ``ta``'s configurations allow, with Holm-adjusted verdicts."""
-    claims = (_speed_claims(ta, configurations, rng, resamples)
+    claims = (_speed_claims(ta, configurations, rng, resamples, expert_of)
               + _ordering_claims(ta, configurations, rng, resamples)
               + _variance_claim(ta, configurations, rng, resamples)
-              + _baseline_claims(ta, configurations, rng, resamples))
+              + _baseline_claims(ta, configurations, rng, resamples, expert_of))
     primary = [c for c in claims if c.primary]
     adjusted = holm([c.test.p for c in primary])
     p_of = {id(c): p for c, p in zip(primary, adjusted)}

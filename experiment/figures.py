@@ -3,7 +3,8 @@
 fig6  (a) training return per configuration: the raw mean over seeds at the paper's 500 points
       (faint) and its 0.9 smoothing (solid) with a 95% band over seeds; (b) greedy success at
       the evaluation points, mean over seeds with its 95% band
-fig7  one panel per transfer period: its per-seed smoothed curves and the baselines' means
+fig7  one panel per transfer period: its per-seed curves, raw (faint) and smoothed, and the
+      baselines' means
 fig8  standard deviation across seeds of the measured (2% block) training-return curves, the
       range of the variance claim shaded
 
@@ -64,6 +65,9 @@ def band(runs: np.ndarray, rng: np.random.Generator, n: int = 1000) -> tuple[np.
     if len(runs) < 2:
         return mean, mean, mean
     draws = rng.integers(0, len(runs), size=(n, len(runs)))
+    if np.isfinite(runs).all():  # the common case, and much faster than the nan* functions
+        low, high = np.percentile(runs[draws].mean(axis=1), [2.5, 97.5], axis=0)
+        return mean, low, high
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # points with no evaluation yet
         means = np.nanmean(runs[draws], axis=1)
@@ -93,7 +97,8 @@ def fig6(series: Sequence[Series], budget: int, task: str, path: Path,
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(13.0, 5.0))
     for s in series:
         x = _x(s.raw.shape[1], budget)
-        ax.plot(x, np.mean(s.raw, axis=0), color=s.colour, linewidth=0.6, alpha=0.35)
+        ax.plot(x, np.mean(s.raw, axis=0), color=s.colour, linewidth=0.6, alpha=0.35,
+                antialiased=False)
         mean, low, high = band(s.smoothed, rng)
         ax.fill_between(x, low, high, color=s.colour, alpha=0.15, linewidth=0)
         ax.plot(x, mean, color=s.colour, linewidth=2.0, label=f"{s.label} (n={len(s.seeds)})")
@@ -144,7 +149,8 @@ def fig7(transfer: Sequence[Series], baselines: Sequence[Series], budget: int, t
         s = transfer[i]
         x = _x(s.smoothed.shape[1], budget)
         colours = plt.cm.viridis(np.linspace(0.0, 0.9, max(1, len(s.seeds))))
-        for run, seed, colour in zip(s.smoothed, s.seeds, colours):
+        for raw, run, seed, colour in zip(s.raw, s.smoothed, s.seeds, colours):
+            ax.plot(x, raw, color=colour, linewidth=0.4, alpha=0.15, antialiased=False)
             ax.plot(x, run, color=colour, linewidth=0.9, alpha=0.85, label=f"seed {seed}")
         for b in baselines:
             ax.plot(x, np.mean(b.smoothed, axis=0), color=b.colour, linewidth=2.2,
@@ -155,7 +161,7 @@ def fig7(transfer: Sequence[Series], baselines: Sequence[Series], budget: int, t
     for ax in axes[-1]:
         ax.set_xlabel("frames (×1000)")
     for ax in axes[:, 0]:
-        ax.set_ylabel("total reward (smoothed 0.9)")
+        ax.set_ylabel("total reward (faint: raw; solid: smoothed 0.9)")
     fig.suptitle(f"Fig. 7 — learning curves of every seed, per transfer period ({task} task)",
                  fontsize=12)
     return _save(fig, path)

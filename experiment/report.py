@@ -131,7 +131,8 @@ def claims_table(claims: Sequence[Claim], primary: bool) -> str:
                    "size", "notes"], rows) if rows else "_(none)_"
 
 
-def rules_text(rates: Mapping[int, Mapping], families: Mapping[str, int]) -> str:  # type: ignore[type-arg]
+def rules_text(rates: Mapping[tuple[int, int], Mapping],  # type: ignore[type-arg]
+               families: Mapping[str, int]) -> str:
     lines = [
         "## How the verdicts are decided (fixed before the numbers below)",
         "",
@@ -148,13 +149,23 @@ def rules_text(rates: Mapping[int, Mapping], families: Mapping[str, int]) -> str
         f"task and *plateau* the best configuration's mean final training return on the task, "
         f"so thresholds depend on no single expert. Time to c: the end frame of the first "
         f"block at or above it; a run that never gets there is *censored* (its time is a lower "
-        f"bound), one that gets there in the first block is at the *floor* (an upper bound).",
-        "- **Pairing.** Runs of one seed share layouts, action draws, replay sampling and their "
-        "expert in every configuration, so every comparison uses the seeds both sides have and "
-        "resamples or permutes them jointly.",
-        "- **Direction.** Each claim is a signed statistic. No-difference is tested exactly: a "
-        "sign-flip test of the per-seed differences (all 2^n sign patterns), or for claim 4 a "
-        "permutation test of centred curves within seeds. The primary claims of one task form a "
+        f"bound), one that gets there at the first full window is at the *floor* (an upper "
+        f"bound). Time to c is read at the resolution of the episodes: the first episode end "
+        f"at which the mean return of the episodes ending in the trailing 2% of the budget "
+        f"reaches c. The paper says ~30% competence in its abstract and ~25% in its "
+        f"conclusions; claim 1 uses 25%.",
+        "- **Pairing.** Runs of one seed share their expert and their layouts (episode by "
+        "episode, from a stream of their own) in every configuration, and start their action "
+        "and replay streams from the same seed (these drift apart once the policies differ), so "
+        "every comparison uses the seeds both sides have and resamples or permutes them "
+        "jointly. Tests are conditional on the experts used; intervals resample seeds freely.",
+        "- **Direction.** Each claim is a signed statistic. No-difference is tested on paired "
+        "seeds: a sign-flip test of per-seed differences (exact: all 2^n sign patterns) where "
+        "one configuration meets another; a permutation of the configurations' labels within "
+        "each seed (4,096 draws) where the mean of several meets one (claims 1, 2, 6); a "
+        "sign-flip test of per-seed Levene contrasts (mean absolute deviation from the "
+        "configuration's mean curve, outer periods minus inner) for claim 4. Sampled p-values "
+        "count the observed statistic, so none is 0. The primary claims of one task form a "
         f"family with Holm-adjusted p-values: *direction reproduced* if adjusted p < {ALPHA} "
         f"with the paper's sign, *direction reversed* if < {ALPHA} with the other sign, else "
         "*inconclusive*. Secondary rows (one transfer period at a time) are shown unadjusted "
@@ -165,18 +176,20 @@ def rules_text(rates: Mapping[int, Mapping], families: Mapping[str, int]) -> str
         "A bound cannot call a size smaller (or larger) than it can see.",
         "- **Claims 1-2 are averaged over the four transfer periods** (the paper: \"the "
         "transfer learnings on average\"); each period is a secondary row.",
-        "- **Comparisons.** " + "; ".join(f"{task}: {m} primary tests" for task, m in
-                                          families.items())
-        + ". Without adjustment, m independent tests at 5% would give at least one false "
-        "positive with probability 1 − 0.95^m (9 tests: 37%); Holm keeps it at or below 5%.",
+        "- **Comparisons.** " + "; ".join(
+            f"{task}: {m} primary tests (unadjusted, at least one false positive with "
+            f"probability up to {1 - 0.95 ** m:.0%} if all were null)" for task, m in
+            families.items())
+        + ". Holm keeps the family-wise error at or below 5% within each task; the tasks are "
+        "separate families.",
         "",
         "### Error rates of these rules, simulated at the seed counts used",
         "",
     ]
-    for seeds, r in sorted(rates.items()):
+    for (seeds, _), r in sorted(rates.items()):
         sf, m = r["sign_flip"], r["family"]
-        lines += [f"**{seeds} seeds** ({r['sims']} simulated experiments a rate; variance: "
-                  f"{r['variance_sims']}):", ""]
+        lines += [f"**{seeds} seeds, a family of {m} tests** ({r['sims']} simulated experiments "
+                  f"a rate; variance and permutation rules: {r['variance_sims']}):", ""]
         lines.append(_table(["rule", "truth", "rate"], [
             ["sign-flip, α 0.05", "no difference, normal differences",
              f"false positive {sf['false positive (normal)']:.1%}"],
@@ -200,13 +213,18 @@ def rules_text(rates: Mapping[int, Mapping], families: Mapping[str, int]) -> str
              f"{sf[f'power at 1 sd, alpha/{m} (normal)']:.0%}"],
             [f"{r['family']} tests, any rejection", "all null",
              f"unadjusted {r['holm']['unadjusted']:.0%}, Holm {r['holm']['Holm']:.1%}"],
+            ["label permutation within seeds (claims 1, 2, 6)",
+             "no difference, skewed (lognormal) times, four configurations' mean against one",
+             f"false positive {r['permutation']['false positive, skewed times (permutation)']:.1%}"
+             f" (a sign-flip test of the same difference: "
+             f"{r['permutation']['false positive, skewed times (sign-flip)']:.1%})"],
             ["95% paired percentile bootstrap of a mean", "normal differences",
-             f"covers {r['bootstrap_coverage']:.0%} (below 95% at this n: the intervals are "
-             f"a little too narrow; decisions do not use them)"],
-            *[[f"variance permutation test (claim 4)", f"outer/inner spread {v['ratio']:g}",
+             f"covers {r['bootstrap_coverage']:.0%}, not 95%: the intervals, and the size "
+             f"verdicts that rest on them, are optimistic at this n"],
+            *[["Levene contrast, sign-flip (claim 4)", f"outer/inner spread {v['ratio']:g}",
                (f"false positive {v['reproduced'] + v['reversed']:.1%}" if v["ratio"] == 1 else
-                f"power {v['reproduced']:.0%} (misses {1 - v['reproduced']:.0%})")]
-              for v in r["variance"]],
+                f"power {v['reproduced']:.0%} at 0.05, {v['reproduced_strict']:.0%} at "
+                f"0.05/{m}")] for v in r["variance"]],
             *[[f"first edition's variance rule", f"outer/inner spread {v['ratio']:g}",
                f"\"reproduced\" {v['old_reproduced']:.0%}, \"not reproduced\" "
                f"{v['old_not_reproduced']:.0%}"] for v in r["variance"]],
@@ -279,7 +297,8 @@ def summary_table(rows: Sequence[Mapping]) -> str:  # type: ignore[type-arg]
                  _interval(r.get("final_greedy_success"), 0, True)]
         for th in THRESHOLDS:
             t = times.get(f"{th:g}")
-            cells.append("n/a" if not t else f"{t['median_frames'] / 1000:.1f}k "
+            at_least = "≥ " if t and 2 * t["censored"] >= len(r["seeds"]) else ""
+            cells.append("n/a" if not t else f"{at_least}{t['median_frames'] / 1000:.1f}k "
                          f"(floor {t['floor']}, cens. {t['censored']})")
         out.append(cells)
     return _table(["configuration", "seeds", "AUC training return", "final training return",
@@ -324,11 +343,11 @@ def report_markdown(exp: Experiment, analyses: Sequence[TaskAnalysis],
         f"{exp.budget:,} frames), {exp.n_experts} expert(s). "
         + (f"Made by `{exp.command}` then `python launch.py report`." if exp.command else ""),
         "",
+        rules_text(rates, families), "",
         "## In one paragraph", "",
         *[headline(ta, claims[ta.task.task]) + "\n" for ta in analyses],
         "Verdicts on the direction are Holm-adjusted within each task; sizes are 95% intervals "
         "and, where censoring or the resolution floor bounds them, lower or upper bounds.", "",
-        rules_text(rates, families), "",
         experts_text(exp, analyses),
     ]
     for ta, names in ((ta, figure_files[ta.task.task]) for ta in analyses):
@@ -354,7 +373,8 @@ def report_markdown(exp: Experiment, analyses: Sequence[TaskAnalysis],
         lines += ["Secondary rows (each transfer period alone; unadjusted, decide nothing):", "",
                   claims_table(claims[task], False), "",
                   "### Every configuration", "",
-                  "Means over seeds with 95% bootstrap intervals; times are medians over seeds.",
+                  "Means over seeds with 95% bootstrap intervals; times are medians over seeds "
+                  "(≥: half or more of the runs censored, so the median is a lower bound).",
                   "", summary_table(summaries[task]), ""]
         by_expert = [(r["label"], r["final_greedy_success_by_expert"]) for r in summaries[task]
                      if "final_greedy_success_by_expert" in r]
@@ -373,26 +393,29 @@ def report_markdown(exp: Experiment, analyses: Sequence[TaskAnalysis],
 
 
 def write_report(exp_dir: Path, *, resamples: int = 2000, seed: int = 0, sims: int = 2000,
-                 variance_sims: int = 300) -> Path:
-    """Analyse ``exp_dir`` and write its figures, metrics.json and REPORT.md; returns REPORT.md."""
+                 variance_sims: int = 300, draw_figures: bool = True) -> Path:
+    """Analyse ``exp_dir`` and write its figures (unless not ``draw_figures``: most of the
+    time a report takes), metrics.json and REPORT.md; returns REPORT.md."""
     exp = load_experiment(Path(exp_dir))
     rng = np.random.default_rng(seed)
     analyses = [analyse_task(exp, t) for t in exp.tasks]
-    claims = {ta.task.task: task_claims(ta, exp.configurations, rng, resamples)
+    claims = {ta.task.task: task_claims(ta, exp.configurations, rng, resamples, exp.expert_of)
               for ta in analyses}
     summaries = {ta.task.task: summary(exp, ta, rng, resamples) for ta in analyses}
-    figure_files = {ta.task.task: draw(exp, ta, rng) for ta in analyses}
-    rates = {}
+    figure_files = {ta.task.task: draw(exp, ta, rng) if draw_figures
+                    else figure_names(ta.task.task, ta.task.role) for ta in analyses}
+    rates: dict[tuple[int, int], dict] = {}  # type: ignore[type-arg]
     for ta in analyses:
         n = max((c.test.seeds for c in claims[ta.task.task] if c.primary), default=0)
-        if n >= 2 and n not in rates:
-            rates[n] = error_rates(n, VARIANCE_BLOCKS, family_size(claims[ta.task.task]) or 1,
-                                   rng, sims, variance_sims, min(resamples, 500))
+        key = (n, family_size(claims[ta.task.task]) or 1)
+        if n >= 2 and key not in rates:
+            rates[key] = error_rates(n, VARIANCE_BLOCKS, key[1], rng, sims, variance_sims,
+                                     min(resamples, 500))
     metrics = {
         "edition": 2, "profile": exp.profile, "frame_scale": exp.frame_scale,
         "budget_frames": exp.budget, "blocks": BLOCKS, "points": paper.CURVE_POINTS,
         "smoothing": paper.SMOOTHING, "resamples": resamples, "seed": seed,
-        "error_rates": {str(k): v for k, v in rates.items()},
+        "error_rates": [v for _, v in sorted(rates.items())],
         "tasks": {ta.task.task: {
             "role": ta.task.role, "levels": dict(ta.task.levels), "plateau": ta.plateau,
             "plateau_of": ta.plateau_of, "notes": list(ta.notes),

@@ -10,10 +10,13 @@ as ``experiment/claims.py`` does; REPORT.md prints the rates before any verdict.
     * :func:`holm_fwer`: the family-wise error of m such tests, Holm-adjusted, under the null;
     * :func:`bootstrap_coverage`: how often the 95% paired percentile-bootstrap interval of a
       mean holds the true mean;
-    * :func:`variance_rates`: the variance claim's permutation test (claim 4) with equal spreads,
-      and with the outer periods' spread 1.5 and 2 times the inner ones'; and the first edition's
-      rule (D = min(std 150k, std 1M) − max(std 300k, std 700k), unpaired percentile bootstrap)
-      on the same data.
+    * :func:`permutation_rates`: the within-seed label permutation test of claims 1, 2 and 6
+      (four configurations' mean against one) with skewed times, beside a sign-flip test of the
+      same difference;
+    * :func:`variance_rates`: the variance claim's test (claim 4, a sign-flip test of per-seed
+      Levene contrasts) with equal spreads, and with the outer periods' spread 1.5 and 2 times
+      the inner ones', at α and at α / family; and the first edition's rule (D = min(std 150k,
+      std 1M) − max(std 300k, std 700k), unpaired percentile bootstrap) on the same data.
 
 Synthetic curves for the variance rule: per configuration k and seed s, over x points,
 ``mean_k(t) + σ_k · (ρ·u_s(t) + sqrt(1 − ρ²)·e_ks(t))``, with u and e AR(1) in t (φ = 0.8) and
@@ -27,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from experiment.analysis import (
-    ALPHA_SIM, permuted_statistics, sign_patterns,
+    ALPHA_SIM, deviations, group_difference, sign_patterns,
 )
 
 
@@ -118,41 +121,60 @@ def _old_rule(groups: np.ndarray, rng: np.random.Generator, resamples: int) -> s
 @dataclass(frozen=True)
 class VarianceRates:
     ratio: float  # true spread of 150k and 1M / that of 300k and 700k
-    reproduced: float  # share of simulated experiments the new rule calls "reproduced"
-    reversed: float  # ... "reversed"
+    reproduced: float  # share of simulated experiments the new rule calls "reproduced" at α
+    reversed: float  # ... "reversed" at α
+    reproduced_strict: float  # ... "reproduced" at Holm's strictest threshold α / family
     old_reproduced: float  # the first edition's rule: "reproduced"
     old_not_reproduced: float  # ... "not reproduced"
 
 
-def variance_rates(seeds: int, points: int, sims: int, permutations: int,
-                   rng: np.random.Generator,
+def variance_rates(seeds: int, points: int, sims: int, resamples: int,
+                   rng: np.random.Generator, family: int = 1,
                    ratios: tuple[float, ...] = (1.0, 1.5, 2.0)) -> list[VarianceRates]:
+    """Claim 4's rule (a sign-flip test of per-seed Levene contrasts) and the first edition's."""
+    patterns = sign_patterns(seeds, rng)
     out = []
     for ratio in ratios:
         sigmas = np.array([ratio, 1.0, 1.0, ratio])
-        new = {"reproduced": 0, "reversed": 0}
-        old = {"reproduced": 0, "not reproduced": 0, "inconclusive": 0}
+        contrasts, old = [], {"reproduced": 0, "not reproduced": 0, "inconclusive": 0}
         for _ in range(sims):
             g = _curves(rng, seeds, points, sigmas)
-            centred = g - g.mean(axis=1, keepdims=True)
-            spreads = np.std(centred, axis=1, ddof=1).mean(axis=-1)
-            observed = float(np.log(spreads[[0, 3]].mean() / spreads[[1, 2]].mean()))
-            null = permuted_statistics(centred, (0, 3), (1, 2), rng, permutations)
-            if np.mean(np.abs(null) >= abs(observed) - 1e-12) < ALPHA_SIM:
-                new["reproduced" if observed > 0 else "reversed"] += 1
-            old[_old_rule(g, rng, permutations)] += 1
-        out.append(VarianceRates(ratio, new["reproduced"] / sims, new["reversed"] / sims,
+            z = deviations(list(g))
+            contrasts.append(z[[0, 3]].mean(axis=0) - z[[1, 2]].mean(axis=0))
+            old[_old_rule(g, rng, resamples)] += 1
+        d = np.array(contrasts)
+        p = _p_values(d, patterns)
+        up = d.mean(axis=1) > 0
+        out.append(VarianceRates(ratio, float(np.mean((p < ALPHA_SIM) & up)),
+                                 float(np.mean((p < ALPHA_SIM) & ~up)),
+                                 float(np.mean((p < ALPHA_SIM / family) & up)),
                                  old["reproduced"] / sims, old["not reproduced"] / sims))
     return out
+
+
+def permutation_rates(seeds: int, sims: int, rng: np.random.Generator) -> dict[str, float]:
+    """False positives of claims 1-2's test (the mean of four configurations' times against
+    bootstrap's, labels permuted within seeds) with all five exchangeable, for skewed times;
+    and of a sign-flip test of the same difference, which assumes it symmetric."""
+    patterns = sign_patterns(seeds, rng)
+    found = {"permutation": 0, "sign-flip": 0}
+    for _ in range(sims):
+        times = rng.lognormal(0.0, 1.0, (5, seeds))
+        found["permutation"] += group_difference(times[1:], times[0], rng, 10).p < ALPHA_SIM
+        d = times[1:].mean(axis=0) - times[0]
+        found["sign-flip"] += _p_values(d[None], patterns)[0] < ALPHA_SIM
+    return {f"false positive, skewed times ({k})": v / sims for k, v in found.items()}
 
 
 def error_rates(seeds: int, points: int, family: int, rng: np.random.Generator,
                 sims: int = 2000, variance_sims: int = 300,
                 permutations: int = 500) -> dict[str, object]:
     """Every rate REPORT.md states, for ``seeds`` paired seeds and a family of ``family`` tests."""
-    return {"seeds": seeds, "sims": sims, "variance_sims": variance_sims,
-            "sign_flip": sign_flip_rates(seeds, sims, rng, max(1, family)),
-            "holm": holm_fwer(max(1, family), seeds, sims, rng), "family": family,
+    family = max(1, family)
+    return {"seeds": seeds, "sims": sims, "variance_sims": variance_sims, "family": family,
+            "sign_flip": sign_flip_rates(seeds, sims, rng, family),
+            "permutation": permutation_rates(seeds, max(50, variance_sims), rng),
+            "holm": holm_fwer(family, seeds, sims, rng),
             "bootstrap_coverage": bootstrap_coverage(seeds, sims, 1000, rng),
             "variance": [r.__dict__ for r in variance_rates(seeds, points, variance_sims,
-                                                            permutations, rng)]}
+                                                            permutations, rng, family)]}

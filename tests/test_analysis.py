@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from experiment.analysis import (
-    auc, fill, grid_means, holm, mean_difference, on_grid, sign_flip_p, speedup_test,
-    threshold_times, variance_test,
+    auc, episode_time, fill, grid_means, group_difference, holm, mean_difference, on_grid,
+    sign_flip_p, speedup_test, variance_test,
 )
 from experiment.claims import PairedTest, size_against
 from experiment.simulate import error_rates, holm_fwer, sign_flip_rates, variance_rates
@@ -30,14 +30,15 @@ def test_evaluation_points_are_read_at_each_blocks_end() -> None:
     assert np.isnan(on_grid(np.array([]), np.array([]), 100, 4)).all()
 
 
-def test_threshold_times_flag_censoring_and_the_floor() -> None:
-    returns = np.array([[5.0, 0, 0, 0],  # at the floor: the first block
-                        [0, 0, 6.0, 0],  # block 2 -> 3 blocks of 25 frames
-                        [0, 0, 0, 0]])  # never: censored at the budget
-    times = threshold_times(returns, 5.0, 0.5, 100)
-    np.testing.assert_allclose(times.frames, [25, 75, 100])
-    assert times.floor.tolist() == [True, False, False]
-    assert times.censored.tolist() == [False, False, True]
+def test_times_to_threshold_at_the_resolution_of_episodes() -> None:
+    # window 20 frames: trailing means at episode ends 20, 30, 40, 50 of a 100-frame budget
+    frames = np.array([10.0, 20.0, 30.0, 40.0, 50.0])
+    returns = np.array([0.0, 0.0, 10.0, 10.0, 10.0])
+    assert episode_time(frames, returns, 9.9, 20.0, 100) == (40.0, False, False)
+    assert episode_time(frames, returns, 4.0, 20.0, 100) == (30.0, False, False)
+    assert episode_time(frames, returns, -1.0, 20.0, 100) == (20.0, False, True)  # the floor
+    assert episode_time(frames, returns, 11.0, 20.0, 100) == (100.0, True, False)  # censored
+    assert episode_time(frames[:1], returns[:1], 0.0, 20.0, 100) == (100.0, True, False)
 
 
 def test_auc_ignores_points_with_no_value() -> None:
@@ -111,3 +112,15 @@ def test_simulated_error_rates_of_the_rules() -> None:
     assert equal.old_not_reproduced > 0.1
     summary = error_rates(10, 20, 9, rng, sims=200, variance_sims=10, permutations=100)
     assert set(summary) >= {"sign_flip", "holm", "bootstrap_coverage", "variance"}
+
+
+def test_the_mean_of_several_against_one_permutes_labels_within_seeds() -> None:
+    rng = np.random.default_rng(4)
+    seeds = rng.normal(0, 50.0, 10)
+    group = np.array([seeds + 10.0 + rng.normal(0, 1, 10) for _ in range(4)])
+    test = group_difference(group, seeds + rng.normal(0, 1, 10), rng)
+    assert test.estimate == pytest.approx(10.0, abs=1.5) and "permutation" in test.method
+    # a sampled p counts the observed statistic: never 0, at least 1 / (draws + 1)
+    assert 0 < test.p <= 2 / 4097
+    same = group_difference(group[:, :], group[0], rng)
+    assert same.p > 0.05

@@ -99,6 +99,7 @@ def claim(metrics: dict, key: str) -> dict:  # type: ignore[type-arg]
 
 
 FAST_ARGS = {"resamples": 300, "sims": 300, "variance_sims": 20}
+NUMBERS_ONLY = {**FAST_ARGS, "draw_figures": False}  # where no figure is looked at
 
 
 @pytest.fixture(scope="module")
@@ -122,10 +123,12 @@ def test_figures_are_valid_pngs(fast_report: tuple[Path, str]) -> None:
 def test_the_rules_come_before_the_numbers_and_state_their_error_rates(fast_report) -> None:
     _, report = fast_report
     rules = report.index("## How the verdicts are decided")
-    assert rules < report.index("### Claims") < report.index("### Every configuration")
-    assert "**10 seeds**" in report and "false positive" in report and "power" in report
+    assert rules < report.index("## In one paragraph") < report.index("### Claims")
+    assert report.index("### Claims") < report.index("### Every configuration")
+    assert "**10 seeds, a family of 9 tests**" in report
+    assert "false positive" in report and "power" in report
     assert "first edition's variance rule" in report
-    assert "target: 9 primary tests" in report
+    assert "target: 9 primary tests" in report and "up to 37%" in report
     assert "Made by `python launch.py test`" in report
 
 
@@ -163,7 +166,7 @@ def test_a_run_is_read_over_its_whole_budget_at_the_papers_resolution(fast_repor
 
 def test_identical_configurations_decide_nothing(tmp_path: Path) -> None:
     exp = make_experiment(tmp_path, {name: 5_000.0 for name in FAST}, same_data=True)
-    write_report(exp, **FAST_ARGS)
+    write_report(exp, **NUMBERS_ONLY)
     metrics = json.loads((exp / "metrics.json").read_text())
     for c in metrics["tasks"]["target"]["claims"]:
         assert c["verdict"] == "inconclusive", c["key"]
@@ -172,7 +175,7 @@ def test_identical_configurations_decide_nothing(tmp_path: Path) -> None:
 def test_censored_bootstrap_makes_the_speed_up_a_lower_bound(tmp_path: Path) -> None:
     slow = {**FAST, "bootstrap": 60_000.0}  # bootstrap never reaches 75% within the budget
     exp = make_experiment(tmp_path, slow)
-    report = write_report(exp, **FAST_ARGS).read_text()
+    report = write_report(exp, **NUMBERS_ONLY).read_text()
     metrics = json.loads((exp / "metrics.json").read_text())
     speed = claim(metrics, "2")
     assert speed["bound"] == "at least"
@@ -192,7 +195,7 @@ def test_missing_runs_are_listed_not_fatal(tmp_path: Path) -> None:
     target = loaded.main()
     assert target is not None
     assert len(target.runs["transfer_300k"]) == 2 and len(target.runs["copy_expert"]) == 2
-    report = write_report(exp, **FAST_ARGS).read_text()
+    report = write_report(exp, **NUMBERS_ONLY).read_text()
     missing = report.split("## Missing runs")[1]
     assert "target/transfer_300k seed 1: DONE marker absent" in missing
     assert "target/copy_expert seed 0: episodes.jsonl missing" in missing
@@ -205,7 +208,7 @@ def test_missing_runs_are_listed_not_fatal(tmp_path: Path) -> None:
 
 def test_no_levels_and_no_complete_run_still_write_a_report(tmp_path: Path) -> None:
     exp = make_experiment(tmp_path / "a", FAST, seeds=(0, 1), levels=False)
-    report = write_report(exp, **FAST_ARGS).read_text()
+    report = write_report(exp, **NUMBERS_ONLY).read_text()
     assert "no random-policy level" in report
     metrics = json.loads((exp / "metrics.json").read_text())
     assert "not computable" in claim(metrics, "1")["note"]
@@ -233,7 +236,7 @@ def test_a_first_edition_directory_is_read_as_one_task(tmp_path: Path) -> None:
     loaded = load_experiment(exp)
     assert [t.task for t in loaded.tasks] == ["target"]
     assert all(len(loaded.tasks[0].runs[n]) == 2 for n, *_ in CONFIGS)
-    report = write_report(exp, **FAST_ARGS).read_text()
+    report = write_report(exp, **NUMBERS_ONLY).read_text()
     assert "### Claims" in report
     metrics = json.loads((exp / "metrics.json").read_text())
     assert claim(metrics, "6b")["note"] == "no evaluation points"
