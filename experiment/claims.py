@@ -246,17 +246,20 @@ def _variance_claim(ta: TaskAnalysis, configurations, rng: np.random.Generator, 
     names = [by_period[p] for p in periods]
     seeds = ta.common_seeds(names)
     groups = [ta.curves[n].returns[ta.curves[n].rows(seeds), :VARIANCE_BLOCKS] for n in names]
-    test = variance_test(groups, outer=(0, 3), inner=(1, 2), rng=rng, n=resamples) \
-        if len(seeds) >= 2 else NAN_TEST
     spreads = ", ".join(f"{configurations[n].label.split()[-1]} {np.std(g, axis=0, ddof=1).mean():.0f}"
                         for n, g in zip(names, groups)) if len(seeds) >= 2 else "n/a"
-    return [Claim("4", "spread across seeds is larger for 150k and 1M than for 300k and 700k",
-                  "std(300k), std(700k) < std(150k), std(1M) before convergence",
-                  f"Levene contrast: per seed, the mean absolute deviation of the 150k and 1M "
-                  f"runs from their configuration's mean curve minus that of the 300k and 700k "
-                  f"runs, over the first {VARIANCE_BLOCKS} blocks (40%, the paper's 0–200 of "
-                  f"500); mean over seeds", test, +1, True,
-                  note=f"{len(seeds)} seeds; std across seeds: {spreads}")]
+    claims = []
+    for key, outer, label in (("4a", 0, "150k"), ("4b", 3, "1M")):
+        test = variance_test(groups, outer=(outer,), inner=(1, 2), rng=rng, n=resamples) \
+            if len(seeds) >= 2 else NAN_TEST
+        claims.append(Claim(
+            key, f"spread across seeds is larger for {label} than for 300k and 700k",
+            "std(300k), std(700k) < std(150k), std(1M) before convergence",
+            f"Levene contrast: per seed, the mean absolute deviation of the {label} run from its "
+            f"configuration's mean curve minus the mean of the 300k and 700k runs', over the "
+            f"first {VARIANCE_BLOCKS} blocks (40%, the paper's 0–200 of 500); mean over seeds",
+            test, +1, True, note=f"{len(seeds)} seeds; std across seeds: {spreads}"))
+    return claims
 
 
 def _baseline_claims(ta: TaskAnalysis, configurations, rng: np.random.Generator,  # type: ignore[no-untyped-def]
@@ -340,9 +343,10 @@ def family_size(claims: Sequence[Claim]) -> int:
     return sum(1 for c in claims if c.primary and np.isfinite(c.test.p))
 
 
-def ordering_verdict(claims: Sequence[Claim]) -> str:
-    """Claim 3 as a whole: reproduced if 3a-3c all are, reversed if any is, else inconclusive."""
-    parts = [c.verdict for c in claims if c.key in ("3a", "3b", "3c")]
+def ordering_verdict(claims: Sequence[Claim], keys: Sequence[str] = ("3a", "3b", "3c")) -> str:
+    """A compound claim as a whole (claim 3: 3a-3c; claim 4: 4a, 4b): reproduced if all its
+    parts are, reversed if any is, else inconclusive."""
+    parts = [c.verdict for c in claims if c.key in keys]
     if not parts:
         return "not computable"
     if all(v == "direction reproduced" for v in parts):

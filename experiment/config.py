@@ -19,6 +19,7 @@ from dataclasses import dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from experiment import paper
 from game.config import ActingConfig, EnvConfig
 from game.policy import EpsilonSchedule
 from learner.config import DQNConfig, LearnerConfig
@@ -76,7 +77,8 @@ def quick_profile() -> RunConfig:
     every 1,000 updates, and the games act with that averaged network. Adam 0.001, batch 32,
     replay 50,000, γ 0.99 and ε → 0.1 are the paper's, as in the paper profile."""
     dqn = DQNConfig(al_alpha=0.9, target_update_period=1, target_tau=0.005, policy_net="target")
-    return RunConfig(acting=ActingConfig(epsilon=EpsilonSchedule(1.0, 0.1, 30_000)),
+    return RunConfig(acting=ActingConfig(epsilon=EpsilonSchedule(paper.EPSILON_START,
+                                                                 paper.EPSILON_FINAL, 30_000)),
                      learner=LearnerConfig(dqn=dqn, train_period=2), total_frames=60_000,
                      eval=EvalConfig(period=2_500, episodes=50))
 
@@ -85,14 +87,16 @@ def paper_profile() -> RunConfig:
     """The paper's table: pixels, replay 50,000, batch 32, γ 0.99, Adam 0.001, ε 1 → 0.1 over 1M
     frames. Its budget is for a GPU: the paper trains 50,000 episodes (about 4.3M frames)."""
     return RunConfig(env=EnvConfig(obs="pixels"),
-                     acting=ActingConfig(epsilon=EpsilonSchedule(1.0, 0.1, 1_000_000),
+                     acting=ActingConfig(epsilon=EpsilonSchedule(paper.EPSILON_START,
+                                                                 paper.EPSILON_FINAL,
+                                                                 paper.ANNEAL),
                                          weight_period=1_000, weight_lag=1_000, send_batch=50),
                      # A pixel state holds the 354 MB replay (1.6 s to write here): one every
                      # 25,000 frames; the game holds up to two periods of transitions that the
                      # oldest kept state lacks (50,000 x 7.2 kB, about 360 MB).
                      learner=LearnerConfig(learning_starts=10_000, train_period=4,
                                            credit_window=4_000, state_period=25_000),
-                     total_frames=4_300_000, eval=EvalConfig(period=50_000, episodes=50))
+                     total_frames=paper.BUDGET, eval=EvalConfig(period=50_000, episodes=50))
 
 
 PROFILES = {"quick": quick_profile, "paper": paper_profile}

@@ -164,7 +164,8 @@ def rules_text(rates: Mapping[tuple[int, int], Mapping],  # type: ignore[type-ar
         "one configuration meets another; a permutation of the configurations' labels within "
         "each seed (4,096 draws) where the mean of several meets one (claims 1, 2, 6); a "
         "sign-flip test of per-seed Levene contrasts (mean absolute deviation from the "
-        "configuration's mean curve, outer periods minus inner) for claim 4. Sampled p-values "
+        "configuration's mean curve, 150k or 1M minus the mean of 300k and 700k) for claims 4a "
+        "and 4b. Sampled p-values "
         "count the observed statistic, so none is 0. The primary claims of one task form a "
         f"family with Holm-adjusted p-values: *direction reproduced* if adjusted p < {ALPHA} "
         f"with the paper's sign, *direction reversed* if < {ALPHA} with the other sign, else "
@@ -221,7 +222,7 @@ def rules_text(rates: Mapping[tuple[int, int], Mapping],  # type: ignore[type-ar
             ["95% paired percentile bootstrap of a mean", "normal differences",
              f"covers {r['bootstrap_coverage']:.0%}, not 95%: the intervals, and the size "
              f"verdicts that rest on them, are optimistic at this n"],
-            *[["Levene contrast, sign-flip (claim 4)", f"outer/inner spread {v['ratio']:g}",
+            *[["Levene contrast, sign-flip (claims 4a, 4b)", f"outer/inner spread {v['ratio']:g}",
                (f"false positive {v['reproduced'] + v['reversed']:.1%}" if v["ratio"] == 1 else
                 f"power {v['reproduced']:.0%} at 0.05, {v['reproduced_strict']:.0%} at "
                 f"0.05/{m}")] for v in r["variance"]],
@@ -327,8 +328,9 @@ def headline(ta: TaskAnalysis, claims: Sequence[Claim]) -> str:
             parts.append(f"{text}: {c.verdict} ({_claim_value(c)})")
     if "3a" in primary:
         parts.append(f"ordering of periods: {ordering_verdict(claims)}")
-    if "4" in primary:
-        parts.append(f"variance ordering: {primary['4'].verdict}")
+    if "4a" in primary:
+        parts.append(f"variance ordering (150k and 1M above 300k-700k): "
+                     f"{ordering_verdict(claims, ('4a', '4b'))}")
     return f"**{ta.task.task} task** — " + "; ".join(parts) + "." if parts else \
         f"**{ta.task.task} task** — nothing could be compared."
 
@@ -369,7 +371,8 @@ def report_markdown(exp: Experiment, analyses: Sequence[TaskAnalysis],
                   claims_table(claims[task], True), ""]
         if any(c.key.startswith("3") for c in claims[task]):
             lines += [f"Claim 3 as a whole (3a, 3b and 3c all in the paper's direction): "
-                      f"**{ordering_verdict(claims[task])}**.", ""]
+                      f"**{ordering_verdict(claims[task])}**. Claim 4 as a whole (4a and 4b): "
+                      f"**{ordering_verdict(claims[task], ('4a', '4b'))}**.", ""]
         lines += ["Secondary rows (each transfer period alone; unadjusted, decide nothing):", "",
                   claims_table(claims[task], False), "",
                   "### Every configuration", "",

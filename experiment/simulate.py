@@ -13,7 +13,7 @@ as ``experiment/claims.py`` does; REPORT.md prints the rates before any verdict.
     * :func:`permutation_rates`: the within-seed label permutation test of claims 1, 2 and 6
       (four configurations' mean against one) with skewed times, beside a sign-flip test of the
       same difference;
-    * :func:`variance_rates`: the variance claim's test (claim 4, a sign-flip test of per-seed
+    * :func:`variance_rates`: the variance claims' test (4a and 4b, a sign-flip test of per-seed
       Levene contrasts) with equal spreads, and with the outer periods' spread 1.5 and 2 times
       the inner ones', at α and at α / family; and the first edition's rule (D = min(std 150k,
       std 1M) − max(std 300k, std 700k), unpaired percentile bootstrap) on the same data.
@@ -131,7 +131,8 @@ class VarianceRates:
 def variance_rates(seeds: int, points: int, sims: int, resamples: int,
                    rng: np.random.Generator, family: int = 1,
                    ratios: tuple[float, ...] = (1.0, 1.5, 2.0)) -> list[VarianceRates]:
-    """Claim 4's rule (a sign-flip test of per-seed Levene contrasts) and the first edition's."""
+    """Claim 4a's rule (a sign-flip test of per-seed Levene contrasts of 150k against 300k and
+    700k; 4b is the same with 1M) and the first edition's rule on the same curves."""
     patterns = sign_patterns(seeds, rng)
     out = []
     for ratio in ratios:
@@ -140,7 +141,7 @@ def variance_rates(seeds: int, points: int, sims: int, resamples: int,
         for _ in range(sims):
             g = _curves(rng, seeds, points, sigmas)
             z = deviations(list(g))
-            contrasts.append(z[[0, 3]].mean(axis=0) - z[[1, 2]].mean(axis=0))
+            contrasts.append(z[0] - z[[1, 2]].mean(axis=0))  # claim 4a; 4b is its mirror
             old[_old_rule(g, rng, resamples)] += 1
         d = np.array(contrasts)
         p = _p_values(d, patterns)

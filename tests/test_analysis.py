@@ -97,11 +97,11 @@ def test_a_bound_is_never_sized_as_precise() -> None:
 
 def test_simulated_error_rates_of_the_rules() -> None:
     rng = np.random.default_rng(3)
-    rates = sign_flip_rates(10, 2000, rng, family=9)
+    rates = sign_flip_rates(10, 2000, rng, family=10)
     assert 0.03 < rates["false positive (normal)"] < 0.07
     assert 0.03 < rates["false positive (t3)"] < 0.07
     assert rates["power at 1 sd (normal)"] > 0.6
-    assert rates["power at 1 sd, alpha/9 (normal)"] < rates["power at 1 sd (normal)"]
+    assert rates["power at 1 sd, alpha/10 (normal)"] < rates["power at 1 sd (normal)"]
     assert sign_flip_rates(5, 500, rng)["false positive (normal)"] == 0.0  # p >= 1/16 always
     fwer = holm_fwer(9, 10, 2000, rng)
     assert fwer["unadjusted"] > 0.25 and fwer["Holm"] < 0.07
