@@ -13,6 +13,8 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
+import tempfile
 import types
 import typing
 from dataclasses import dataclass, field, fields, is_dataclass, replace
@@ -148,9 +150,23 @@ def config_hash(config: RunConfig) -> str:
 
 
 def save_config(config: RunConfig, path: Path) -> None:
+    """Write ``config`` to ``path`` atomically (a temporary file beside it, renamed over it): the
+    learner rewrites its run's config.json while the evaluator and the games may be reading it,
+    and a reader must see the old file or the new one, never a half-written one."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     body = {"config_hash": config_hash(config), "config": to_dict(config)}
-    path.write_text(json.dumps(body, indent=2) + "\n", encoding="utf-8")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        os.fchmod(fd, 0o644)  # mkstemp's 0600 would hide the config from a group's readers
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(json.dumps(body, indent=2) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 def load_config(path: Path) -> RunConfig:

@@ -240,3 +240,18 @@ def test_a_first_edition_directory_is_read_as_one_task(tmp_path: Path) -> None:
     assert "### Claims" in report
     metrics = json.loads((exp / "metrics.json").read_text())
     assert claim(metrics, "6b")["note"] == "no evaluation points"
+
+
+def test_the_report_command(tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from launch import cli
+
+    exp = make_experiment(tmp_path / "exp", FAST, seeds=(0, 1, 2))
+    result = CliRunner().invoke(cli, ["report", str(exp), "--resamples", "100"])
+    assert result.exit_code == 0, result.output
+    assert f"report: {exp / 'REPORT.md'}" in result.output
+    assert (exp / "REPORT.md").is_file() and (exp / "fig6_mean_reward.png").is_file()
+    (tmp_path / "empty").mkdir()
+    result = CliRunner().invoke(cli, ["report", str(tmp_path / "empty")])
+    assert result.exit_code != 0 and "is" in result.output and "experiment.json" in result.output
