@@ -407,7 +407,7 @@ def demo(task: str, obs: str, episodes: int, seed: int) -> None:
 @click.option("--profile", type=click.Choice(["quick", "smoke", "paper"]), default="quick",
               show_default=True,
               help="quick: rays, frame counts scaled by 0.015, 3 experts, 10 seeds on the target "
-                   "task and 5 on the clutter task (numpy-dqn), about 1.5 h on 2 cores; smoke: "
+                   "task and 10 on the clutter task (numpy-dqn), about 66 min on 2 cores; smoke: "
                    "the same schedules, 1 expert, 2 seeds, target task only, minutes; paper: the "
                    "paper's table, for a GPU and days.")
 @click.option("--out", "exp_dir", type=click.Path(file_okay=False, path_type=Path),

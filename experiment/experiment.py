@@ -118,7 +118,8 @@ def configurations(profile: ExperimentProfile,
     found = [Configuration("bootstrap", "bootstrap", "bootstrap"),
              Configuration("copy_expert", "copy expert", "copy_expert")]
     for tag, frames in paper.TRANSFER_PERIODS.items():
-        found.append(Configuration(f"transfer_{tag}", f"T_tran {tag}", "transfer",
+        label = f"T_tran {tag.replace('m', 'M')}"  # the paper's spelling: 150k ... 1M
+        found.append(Configuration(f"transfer_{tag}", label, "transfer",
                                    max(1, round(frames * profile.frame_scale)), frames,
                                    paper.TRANSFER_BELIEF))
     return [c for c in found if c.name in names]

@@ -189,8 +189,10 @@ def rules_text(rates: Mapping[tuple[int, int], Mapping],  # type: ignore[type-ar
     ]
     for (seeds, _), r in sorted(rates.items()):
         sf, m = r["sign_flip"], r["family"]
-        lines += [f"**{seeds} seeds, a family of {m} tests** ({r['sims']} simulated experiments "
-                  f"a rate; variance and permutation rules: {r['variance_sims']}):", ""]
+        which = ", ".join(task for task, size in families.items() if size == m)
+        lines += [f"**{seeds} seeds, a family of {m} tests** (the {which} task; {r['sims']} "
+                  f"simulated experiments a rate; variance and permutation rules: "
+                  f"{r['variance_sims']}):", ""]
         lines.append(_table(["rule", "truth", "rate"], [
             ["sign-flip, α 0.05", "no difference, normal differences",
              f"false positive {sf['false positive (normal)']:.1%}"],

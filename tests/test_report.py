@@ -125,7 +125,7 @@ def test_the_rules_come_before_the_numbers_and_state_their_error_rates(fast_repo
     rules = report.index("## How the verdicts are decided")
     assert rules < report.index("## In one paragraph") < report.index("### Claims")
     assert report.index("### Claims") < report.index("### Every configuration")
-    assert "**10 seeds, a family of 10 tests**" in report
+    assert "**10 seeds, a family of 10 tests** (the target task;" in report
     assert "false positive" in report and "power" in report
     assert "first edition's variance rule" in report
     assert "target: 10 primary tests" in report and "up to 40%" in report
