@@ -408,7 +408,7 @@ def demo(task: str, obs: str, episodes: int, seed: int) -> None:
               show_default=True,
               help="quick: rays, frame counts scaled by 0.015, 3 experts, 10 seeds on the target "
                    "task and 10 on the clutter task (numpy-dqn), about 66 min on 2 cores; smoke: "
-                   "the same schedules, 1 expert, 2 seeds, target task only, minutes; paper: the "
+                   "the same schedules, 1 expert, 2 seeds, target task only, 7 min; paper: the "
                    "paper's table, for a GPU and days.")
 @click.option("--out", "exp_dir", type=click.Path(file_okay=False, path_type=Path),
               help="Experiment directory (default: runs/experiment-PROFILE).")
