@@ -454,14 +454,15 @@ def experiment(profile, exp_dir, seeds, parallel, expert, student_init, print_co
     _write_report(exp_dir)
 
 
-def _write_report(exp_dir: Path, resamples: int = 2000) -> None:
-    from experiment.report import write_report
+def _write_report(exp_dir: Path, resamples: int = 2000, out: Path | None = None,
+                  force: bool = False) -> None:
+    from experiment.report import ReportRefused, write_report
 
     click.echo("report: analysing the runs and simulating the decision rules' error rates "
                "(about a minute) ...")
     try:
-        path = write_report(exp_dir, resamples=resamples)
-    except FileNotFoundError as exc:
+        path = write_report(exp_dir, resamples=resamples, out_dir=out, force=force)
+    except (FileNotFoundError, ReportRefused) as exc:
         fail(str(exc))
     click.echo(f"report: {path}")
 
@@ -470,11 +471,17 @@ def _write_report(exp_dir: Path, resamples: int = 2000) -> None:
 @click.argument("exp_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--resamples", type=click.IntRange(min=100), default=2000, show_default=True,
               help="Bootstrap resamples (and permutations of the variance test) per interval.")
-def report(exp_dir, resamples) -> None:  # type: ignore[no-untyped-def]
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path),
+              help="Write REPORT.md, metrics.json and the figures here (default: EXP_DIR).")
+@click.option("--force", is_flag=True,
+              help="Replace a report even if it was made from more complete runs than EXP_DIR "
+                   "has now.")
+def report(exp_dir, resamples, out, force) -> None:  # type: ignore[no-untyped-def]
     """Figs. 6 to 8 per task, the claims table with paired tests, Holm-adjusted verdicts and
     sizes, and the decision rules' simulated error rates, from whatever run directories EXP_DIR
-    holds (REPORT.md, metrics.json)."""
-    _write_report(exp_dir, resamples)
+    holds (REPORT.md, metrics.json). A report is never replaced by one of fewer runs (a kept
+    result directory holds no runs) unless --force."""
+    _write_report(exp_dir, resamples, out, force)
 
 
 @cli.group()

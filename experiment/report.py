@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Mapping, Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -397,11 +398,46 @@ def report_markdown(exp: Experiment, analyses: Sequence[TaskAnalysis],
     return "\n".join(lines) + "\n"
 
 
+class ReportRefused(Exception):
+    """Writing the report would replace a report of more runs with one of fewer."""
+
+
+def complete_runs(metrics: Mapping) -> int:  # type: ignore[type-arg]
+    """How many complete runs a metrics.json (second edition) was computed from; 0 if unknown."""
+    try:
+        return sum(len(c["seeds"]) for t in metrics["tasks"].values()
+                   for c in t["configurations"])
+    except (KeyError, TypeError, AttributeError):
+        return 0
+
+
 def write_report(exp_dir: Path, *, resamples: int = 2000, seed: int = 0, sims: int = 2000,
-                 variance_sims: int = 300, draw_figures: bool = True) -> Path:
+                 variance_sims: int = 300, draw_figures: bool = True,
+                 out_dir: Path | None = None, force: bool = False) -> Path:
     """Analyse ``exp_dir`` and write its figures (unless not ``draw_figures``: most of the
-    time a report takes), metrics.json and REPORT.md; returns REPORT.md."""
+    time a report takes), metrics.json and REPORT.md into ``out_dir`` (default: ``exp_dir``);
+    returns REPORT.md.
+
+    A report is never silently replaced by one of fewer complete runs (say, ``report`` pointed
+    at a kept result directory, which holds experiment.json but not the runs): that raises
+    :class:`ReportRefused` before anything is written, unless ``force``."""
     exp = load_experiment(Path(exp_dir))
+    out = Path(out_dir) if out_dir is not None else exp.exp_dir
+    found = sum(len(runs) for t in exp.tasks for runs in t.runs.values())
+    existing = out / "metrics.json"
+    if existing.is_file() and not force:
+        try:
+            before = complete_runs(json.loads(existing.read_text()))
+        except ValueError:
+            before = 0
+        if before > found:
+            raise ReportRefused(
+                f"{existing} is a report of {before} complete runs and {exp.exp_dir} gives "
+                f"{found}: not replacing it (is this a kept result rather than an experiment "
+                f"directory with its runs?). Write elsewhere with --out DIR, or --force.")
+    out.mkdir(parents=True, exist_ok=True)
+    if out != exp.exp_dir:
+        exp = replace(exp, exp_dir=out)  # figures and files go there; the runs were read above
     rng = np.random.default_rng(seed)
     analyses = [analyse_task(exp, t) for t in exp.tasks]
     claims = {ta.task.task: task_claims(ta, exp.configurations, rng, resamples, exp.expert_of)

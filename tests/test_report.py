@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from experiment.load import load_experiment
-from experiment.report import write_report
+from experiment.report import ReportRefused, complete_runs, write_report
 
 RANDOM, PLATEAU = -905.3, 120.4
 BUDGET = 20_000  # [frames]
@@ -255,3 +255,34 @@ def test_the_report_command(tmp_path: Path) -> None:
     (tmp_path / "empty").mkdir()
     result = CliRunner().invoke(cli, ["report", str(tmp_path / "empty")])
     assert result.exit_code != 0 and "is" in result.output and "experiment.json" in result.output
+
+
+def test_a_report_is_never_replaced_by_one_of_fewer_runs(tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from launch import cli
+
+    exp = make_experiment(tmp_path / "exp", FAST, seeds=(0, 1, 2))
+    write_report(exp, **NUMBERS_ONLY)
+    # a kept result directory: the experiment's files without its runs
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    for name in ("experiment.json", "metrics.json", "REPORT.md"):
+        (kept / name).write_bytes((exp / name).read_bytes())
+    before = (kept / "REPORT.md").read_text()
+    result = CliRunner().invoke(cli, ["report", str(kept), "--resamples", "100"])
+    assert result.exit_code == 1
+    assert "is a report of 18 complete runs" in result.output and "gives 0" in result.output
+    assert (kept / "REPORT.md").read_text() == before and not (kept / "fig6_mean_reward.png").exists()
+    # --out writes elsewhere, and leaves the experiment directory as it was
+    other = tmp_path / "elsewhere"
+    metrics_before = (exp / "metrics.json").read_text()
+    write_report(exp, **NUMBERS_ONLY, out_dir=other)
+    assert (other / "REPORT.md").is_file() and (exp / "metrics.json").read_text() == metrics_before
+    # fewer runs than before is refused in the experiment directory too, unless forced
+    for done in (exp / "runs" / "target" / "bootstrap").glob("seed_*/DONE"):
+        done.unlink()
+    with pytest.raises(ReportRefused, match="18 complete runs"):
+        write_report(exp, **NUMBERS_ONLY)
+    write_report(exp, **NUMBERS_ONLY, force=True)
+    assert complete_runs(json.loads((exp / "metrics.json").read_text())) == 15
