@@ -29,7 +29,8 @@ gray (timeout).
 Files (:func:`write_video`)
     ``.mp4``: H.264 in yuv420p (plays everywhere), CRF 18 with x264's ``veryfast`` preset and
     ``animation`` tuning, through imageio's ffmpeg plugin (the binary ships with imageio-ffmpeg),
-    ffmpeg logging only errors. ``.gif``: every second frame at half the rate, looping, for slides.
+    ffmpeg logging only errors. ``.gif``: every second frame at half the rate, looping, for slides (delays kept on the exact clock
+    in the GIF's centiseconds).
 
 This and :mod:`game.render` are the only modules that use pygame; only its font module is
 initialised here (``pygame.font.init()``), and ``game.render`` hides pygame's import banner.
@@ -220,12 +221,24 @@ def write_video(frames: Iterable[np.ndarray], path: Path, fps: float = 30) -> in
                 writer.append_data(_even_sized(frame))
                 written += 1
         return written
-    with iio.imopen(path, "w", plugin="pillow") as gif:
-        for i, frame in enumerate(frames):
-            if i % 2 == 0:  # half the frames at half the rate: a smaller file, the same timing
-                gif.write(frame, is_batch=False, duration=round(2000 / fps), loop=0)
-                written += 1
-    return written
+    # Half the frames at half the rate: a smaller file, the same timing. Written in one call,
+    # since the writer keeps the first call's options (one duration for every frame).
+    kept = [frame for i, frame in enumerate(frames) if i % 2 == 0]
+    if kept:
+        iio.imwrite(path, np.stack(kept), plugin="pillow", is_batch=True, loop=0,
+                    duration=[gif_duration(i, fps) for i in range(len(kept))])
+    return len(kept)
+
+
+def gif_duration(index: int, fps: float) -> int:
+    """The display time [ms] of GIF frame ``index`` (every second video frame, so 2 / fps s
+    each). A GIF stores delays in centiseconds, so a constant 66.7 ms (30 fps) would be stored
+    as 60 ms and play 11% fast; instead each frame gets the centiseconds that keep the running
+    total on the exact clock (30 fps: 70, 60, 70, 70, 60, ... ms)."""
+    def centiseconds(frame: int) -> int:
+        return round(frame * 200 / fps)
+
+    return 10 * (centiseconds(index + 1) - centiseconds(index))
 
 
 def _even_sized(frame: np.ndarray) -> np.ndarray:

@@ -16,7 +16,8 @@ from experiment.replay import replay as replay_command
 from game.policy import EXPLOIT, EXPLORE, TRANSFER
 from game.recording import EpisodeRecorder, Recording, resimulate
 from game.render import AGENT, GOAL, OBSTACLE
-from game.video import BRANCH_COLOURS, PANEL_HEIGHT, PATH_SHADE, render_frames, write_video
+from game.video import (BRANCH_COLOURS, PANEL_HEIGHT, PATH_SHADE, gif_duration, render_frames,
+                        write_video)
 from game.world import TASKS, Layout
 from protocol.checkpoint import save_weights
 from protocol.models import ArchSpec, init_params
@@ -93,6 +94,17 @@ def test_gif_has_every_second_frame(recording, tmp_path):
     frames = iio.imread(path, index=None)
     assert np.abs(frames[0][200, 80, :3].astype(int) - OBSTACLE).max() <= 40
     assert np.abs(frames[0][400 - 362, 200, :3].astype(int) - GOAL).max() <= 40
+
+
+def test_gif_timing_is_exact_at_30_fps(recording, tmp_path):
+    # 66.7 ms a GIF frame cannot be stored (centiseconds): the delays alternate so that the
+    # running total stays on the clock, instead of 60 ms each (11% fast).
+    assert [gif_duration(i, 30) for i in range(6)] == [70, 60, 70, 70, 60, 70]
+    path = tmp_path / "episode.gif"
+    written = write_video(render_frames(resimulate(recording), hold_seconds=1.0, fps=30), path, 30)
+    with Image.open(path) as gif:
+        durations = [frame.info["duration"] for frame in ImageSequence.Iterator(gif)]
+    assert abs(sum(durations) - written * 2000 / 30) < 10  # within one centisecond overall
 
 
 def test_an_unknown_extension_is_a_clear_error(recording, tmp_path):
