@@ -14,6 +14,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import click  # noqa: E402
 
+from game.world import TASKS  # noqa: E402  (numpy only: every command needs it anyway)
+
+TASK_NAMES = sorted(TASKS)
+
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 def cli() -> None:
@@ -32,7 +36,7 @@ def config_options(f):  # type: ignore[no-untyped-def]
         click.option("--profile", type=click.Choice(["quick", "paper"]), default="quick",
                      show_default=True, help="Named preset: quick (rays, CPU minutes) or paper "
                                              "(the paper's table; pixels, for a GPU)."),
-        click.option("--task", type=click.Choice(["source", "target"]), help="Task to train on."),
+        click.option("--task", type=click.Choice(TASK_NAMES), help="Task to train on."),
         click.option("--obs", type=click.Choice(["pixels", "rays"]), help="Observation mode."),
         click.option("--seed", type=click.IntRange(min=0), help="Seed of the whole run."),
         click.option("--frames", type=click.IntRange(min=1), help="Training budget [frames]."),
@@ -289,7 +293,7 @@ def game(config_path, profile, task, obs, seed, frames, games, async_mode, conne
 
 @cli.command()
 @click.argument("checkpoint", type=click.Path(dir_okay=False, path_type=Path))
-@click.option("--task", type=click.Choice(["source", "target"]), default="source",
+@click.option("--task", type=click.Choice(TASK_NAMES), default="source",
               show_default=True, help="Task to evaluate on.")
 @click.option("--episodes", type=click.IntRange(min=1), default=100, show_default=True,
               help="Greedy episodes.")
@@ -375,7 +379,7 @@ def plot(run_dirs: tuple[Path, ...], out: Path, labels: tuple[str, ...], smooth:
 
 
 @cli.command()
-@click.option("--task", type=click.Choice(["source", "target"]), default="source", show_default=True,
+@click.option("--task", type=click.Choice(TASK_NAMES), default="source", show_default=True,
               help="Which task to play.")
 @click.option("--obs", type=click.Choice(["pixels", "rays"]), default="rays", show_default=True,
               help="Observation mode.")

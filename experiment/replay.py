@@ -25,7 +25,7 @@ from game.rays import DEFAULT_N_RAYS
 from game.recording import (
     Recording, RecordingError, find_recording, load_recordings, resimulate,
 )
-from game.world import N_ACTIONS, Task
+from game.world import N_ACTIONS, TASKS, Task
 from protocol.checkpoint import CheckpointError, load_weights
 from protocol.models import q_values
 
@@ -85,13 +85,14 @@ def _table(recordings: list[Recording]) -> str:
 @click.argument("run_dir", required=False, type=click.Path(path_type=Path))
 @click.option("--episode", type=click.IntRange(min=0),
               help="Recorded episode to watch (its index in the run; see --list).")
-@click.option("--kind", type=click.Choice(["train", "eval"]), default="train", show_default=True,
-              help="Training or evaluation episodes of the run.")
+@click.option("--kind", type=click.Choice(["train", "eval"]),
+              help="Training or evaluation episodes of the run (default: train; with --list, "
+                   "both unless given).")
 @click.option("--list", "list_only", is_flag=True,
               help="Print the run's recorded episodes instead of rendering one.")
 @click.option("--checkpoint", type=click.Path(dir_okay=False, path_type=Path),
               help="Play a fresh greedy episode with this network instead of a recorded one.")
-@click.option("--task", type=click.Choice(["source", "target"]), default="target",
+@click.option("--task", type=click.Choice(sorted(TASKS)), default="target",
               show_default=True, help="Task of the fresh episode (with --checkpoint).")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Seed of the fresh episode's layout (with --checkpoint).")
@@ -100,14 +101,14 @@ def _table(recordings: list[Recording]) -> str:
 @click.option("--n-rays", type=click.IntRange(min=4), default=DEFAULT_N_RAYS, show_default=True,
               help="Rays, for a rays network (with --checkpoint).")
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path),
-              help="Video file to write: .mp4 (H.264) or .gif.")
+              help="Video file to write: .mp4 (H.264), .webm (VP9) or .gif.")
 @click.option("--scale", type=click.FloatRange(min=1.0), default=1.0, show_default=True,
               help="Size of the video relative to the 400x400 window.")
 @click.option("--fps", type=click.IntRange(min=1, max=120), default=30, show_default=True,
               help="Frames (steps) per second.")
 @click.option("--hold", type=click.FloatRange(min=0.0), default=1.0, show_default=True,
               help="Seconds the last frame, with the outcome, is held.")
-def replay(run_dir: Path | None, episode: int | None, kind: str, list_only: bool,
+def replay(run_dir: Path | None, episode: int | None, kind: str | None, list_only: bool,
            checkpoint: Path | None, task: str, seed: int, obs: str | None, n_rays: int,
            out: Path | None, scale: float, fps: int, hold: float) -> None:
     """Render an episode to a video: a recorded one of RUN_DIR (re-simulated exactly), or a fresh
@@ -119,19 +120,22 @@ def replay(run_dir: Path | None, episode: int | None, kind: str, list_only: bool
         if list_only:
             if run_dir is None:
                 raise click.UsageError("--list needs RUN_DIR")
-            recordings = load_recordings(run_dir)
+            recordings = [r for r in load_recordings(run_dir) if kind in (None, r.kind)]
             if not recordings:
-                raise click.ClickException(f"no episodes were recorded in {run_dir}")
+                raise click.ClickException(f"no {kind + ' ' if kind else ''}episodes were "
+                                           f"recorded in {run_dir}")
             click.echo(_table(recordings))
             return
+        from game.video import VIDEO_SUFFIXES
+
         if out is None:
-            raise click.UsageError("--out FILE (.mp4 or .gif) is needed")
-        if out.suffix.lower() not in (".mp4", ".gif"):
-            raise click.UsageError(f"--out {out}: use a .mp4 or .gif file")
+            raise click.UsageError("--out FILE (.mp4, .webm or .gif) is needed")
+        if out.suffix.lower() not in VIDEO_SUFFIXES:
+            raise click.UsageError(f"--out {out}: use a .mp4, .webm or .gif file")
         if run_dir is not None:
             if episode is None:
                 raise click.UsageError("--episode N is needed with RUN_DIR (see --list)")
-            recording = find_recording(run_dir, episode, kind)
+            recording = find_recording(run_dir, episode, kind or "train")
         else:
             if episode is not None:
                 raise click.UsageError("--episode is for a recorded episode of RUN_DIR")

@@ -201,21 +201,30 @@ def _pixels(canvas: pygame.Surface, width: int, height: int) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------- files
+VIDEO_SUFFIXES = (".mp4", ".webm", ".gif")
+
+
 def write_video(frames: Iterable[np.ndarray], path: Path, fps: float = 30) -> int:
-    """Write ``frames`` to ``path`` (``.mp4`` or ``.gif``); returns the frames written."""
+    """Write ``frames`` to ``path`` (``.mp4``, ``.webm`` or ``.gif``); returns the frames
+    written."""
     path = Path(path)
     suffix = path.suffix.lower()
-    if suffix not in (".mp4", ".gif"):
+    if suffix not in VIDEO_SUFFIXES:
         raise ValueError(f"cannot write a video to {path}: unknown extension {path.suffix!r}; "
-                         "use .mp4 or .gif")
+                         "use .mp4, .webm or .gif")
     path.parent.mkdir(parents=True, exist_ok=True)
     written = 0
-    if suffix == ".mp4":
+    if suffix in (".mp4", ".webm"):
+        # .mp4: H.264, what every browser and player takes; .webm: VP9 (the bundled ffmpeg has
+        # libvpx-vp9), royalty-free, for pages that want it. Both yuv420p at constant quality.
+        codec, params = (("libx264", ["-crf", "18", "-preset", "veryfast", "-tune", "animation",
+                                      "-movflags", "+faststart"]) if suffix == ".mp4" else
+                         ("libvpx-vp9", ["-crf", "30", "-b:v", "0", "-deadline", "realtime",
+                                         "-cpu-used", "8", "-row-mt", "1"]))
         writer = imageio.get_writer(
-            str(path), format="FFMPEG", mode="I", fps=fps, codec="libx264",
+            str(path), format="FFMPEG", mode="I", fps=fps, codec=codec,
             pixelformat="yuv420p", quality=None, macro_block_size=1, ffmpeg_log_level="error",
-            output_params=["-crf", "18", "-preset", "veryfast", "-tune", "animation",
-                           "-movflags", "+faststart"])
+            output_params=params)
         with writer:
             for frame in frames:
                 writer.append_data(_even_sized(frame))

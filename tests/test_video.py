@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import imageio.v2 as imageio
 import imageio.v3 as iio
 import imageio_ffmpeg
 import numpy as np
@@ -108,7 +109,7 @@ def test_gif_timing_is_exact_at_30_fps(recording, tmp_path):
 
 
 def test_an_unknown_extension_is_a_clear_error(recording, tmp_path):
-    with pytest.raises(ValueError, match=r"unknown extension '\.avi'; use \.mp4 or \.gif"):
+    with pytest.raises(ValueError, match=r"unknown extension '\.avi'; use \.mp4, \.webm or \.gif"):
         write_video(render_frames(resimulate(recording)), tmp_path / "episode.avi")
 
 
@@ -122,6 +123,10 @@ def test_replay_command_lists_renders_and_explains_errors(tmp_path):
     assert listed.exit_code == 0, listed.output
     assert [line.split()[:2] for line in listed.output.splitlines()[1:]] == [
         ["train", "0"], ["train", "2"], ["train", "4"]]
+    only = runner.invoke(replay_command, [str(tmp_path), "--list", "--kind", "train"])
+    assert only.exit_code == 0 and len(only.output.splitlines()) == 4
+    none = runner.invoke(replay_command, [str(tmp_path), "--list", "--kind", "eval"])
+    assert none.exit_code == 1 and "no eval episodes were recorded" in none.output
     out = tmp_path / "e2.gif"
     made = runner.invoke(replay_command, [str(tmp_path), "--episode", "2", "--out", str(out),
                                           "--hold", "0"])
@@ -144,6 +149,18 @@ def test_replay_command_lists_renders_and_explains_errors(tmp_path):
     assert runner.invoke(replay_command, ["--help"]).exit_code == 0
 
 
+def test_webm_is_vp9_and_reads_back(recording, tmp_path):
+    path = tmp_path / "episode.webm"
+    written = write_video(render_frames(resimulate(recording), hold_seconds=0.0, fps=30), path)
+    assert path.read_bytes()[:4] == b"\x1a\x45\xdf\xa3"  # EBML: a Matroska/WebM file
+    reader = imageio.get_reader(str(path), format="FFMPEG")
+    try:
+        assert reader.get_meta_data()["codec"] == "vp9"
+        assert sum(1 for _ in reader) == written
+    finally:
+        reader.close()
+
+
 def test_replay_command_plays_a_fresh_greedy_episode(tmp_path):
     mlp = tmp_path / "mlp.safetensors"
     arch = ArchSpec("dueling_mlp", (27,), 7, (16,))
@@ -153,6 +170,9 @@ def test_replay_command_plays_a_fresh_greedy_episode(tmp_path):
                                                "--seed", "4", "--out", str(out)])
     assert made.exit_code == 0, made.output
     assert made.output.startswith(f"{out}: eval episode 0,") and out.stat().st_size > 0
+    clutter = CliRunner().invoke(replay_command, ["--checkpoint", str(mlp), "--task", "clutter",
+                                                  "--out", str(tmp_path / "c.gif"), "--hold", "0"])
+    assert clutter.exit_code == 0, clutter.output
 
 
 def test_rendering_loads_pygame_quietly():
