@@ -81,7 +81,17 @@ resume_option = click.option(
     "--resume", "resume_dir", type=click.Path(exists=True, file_okay=False, path_type=Path),
     help="Go on from the newest learner state in this run directory (its config.json is the "
          "config; no config options then).")
-backend_option = click.option("--backend", default=None,
+def check_backend(ctx, param, value):  # type: ignore[no-untyped-def]
+    """A backend name typo is a one-line usage error before anything is written."""
+    from learner.backends import BACKENDS  # names only: imports no framework
+
+    if value is not None and value not in BACKENDS:
+        raise click.BadParameter(f"unknown backend {value!r}; known backends: "
+                                 f"{', '.join(sorted(BACKENDS))}")
+    return value
+
+
+backend_option = click.option("--backend", default=None, callback=check_backend,
                               help="Learner backend (launch.py learner --list-backends; default "
                                    "torch-dqn, or the resumed state's).")
 
@@ -104,6 +114,9 @@ def resumed(resume_dir, config_path, profile, task, obs, seed, frames, games, as
 
 
 def fail(message: str) -> None:
+    from protocol.progress import end_lines
+
+    end_lines()  # a live progress line first ends, so the message gets a line of its own
     click.echo(f"error: {message}", err=True)
     sys.exit(1)
 
@@ -428,7 +441,7 @@ def demo(task: str, obs: str, episodes: int, seed: int) -> None:
 @click.option("--print-commands", is_flag=True,
               help="Write every run's config and print one command per run not yet complete, "
                    "for a scheduler; train nothing.")
-@click.option("--backend", default=None,
+@click.option("--backend", default=None, callback=check_backend,
               help="Learner backend of every run (default: the profile's: numpy-dqn for quick, "
                    "torch-dqn for paper).")
 @progress_option

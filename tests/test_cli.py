@@ -68,3 +68,12 @@ def test_unknown_backend_lists_the_known_ones():
     assert "numpy-dqn" in result.output and "torch-dqn" in result.output
     listed = CliRunner().invoke(cli, ["learner", "--list-backends"])
     assert listed.exit_code == 0 and "numpy-dqn" in listed.output
+
+
+@pytest.mark.parametrize("command", [["train"], ["experiment", "--print-commands"]])
+def test_a_backend_typo_is_refused_before_anything_is_written(command, tmp_path):
+    out = ["--out", str(tmp_path / "exp")] if command[0] == "experiment" else [
+        "--run-dir", str(tmp_path / "run")]
+    result = CliRunner().invoke(cli, [*command, *out, "--backend", "nupmy-dqn"])
+    assert result.exit_code == 2 and "unknown backend 'nupmy-dqn'" in result.output
+    assert list(tmp_path.iterdir()) == []  # no run or experiment directory was made
