@@ -129,6 +129,7 @@ class LearnerServer:
         self.rng = np.random.default_rng(np.random.SeedSequence([seed, 1]))
         self.channel = LearnerChannel(endpoint, config.max_message_bytes, security=security)
         self.endpoint = self.channel.endpoint
+        self.security = security
         run_dir.mkdir(parents=True, exist_ok=True)
         restored = latest_state(run_dir) if resume else None
         if restored:  # before the logs are opened: they are cut back to the state's point
@@ -209,7 +210,7 @@ class LearnerServer:
                 raise LearnerStopped(
                     f"stopped by signal {signal.Signals(self._stop_signal).name} after "
                     f"{self.frames:,} frames; state written to {path}; go on with "
-                    f"launch.py learner --resume {self.run_dir}")
+                    f"{self.resume_command()}")
             self._finish()
         finally:
             restore_signals()
@@ -550,6 +551,14 @@ class LearnerServer:
         self.errors_sent += 1
         self._say(f"rejected a message: {exc.code}: {exc.message}")
         self.channel.send(identity, Error.about(exc))
+
+    def resume_command(self) -> str:
+        """The command that goes on from this learner's state, with every option the games need
+        to find it again (its endpoint; the key options, if it had any)."""
+        keys = (" and the same --keys/--allow-keys options" if self.security and self.security.keys
+                else " --insecure" if self.security and self.security.insecure else "")
+        return (f"launch.py learner --resume {self.run_dir} --endpoint {self.endpoint}"
+                f"{keys}")
 
     def _show_progress(self, force: bool = False) -> None:
         now = time.monotonic()

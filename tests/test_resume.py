@@ -140,7 +140,10 @@ def test_a_killed_learner_resumes_and_the_run_equals_an_uninterrupted_one(refere
         (lambda p: p.send_signal(signal.SIGTERM))
     run_dir, first_out, resumed_out, game_out = interrupted_run(tmp_path, stop)
     if how == "sigterm":  # a clean stop writes a state at once and says how to go on
-        assert "state written to" in first_out and "--resume" in first_out
+        assert "state written to" in first_out
+        # every option the game needs to find the resumed learner: its endpoint too
+        assert re.search(rf"go on with launch.py learner --resume {re.escape(str(run_dir))} "
+                         r"--endpoint tcp://127\.0\.0\.1:\d+", first_out), first_out
     assert "resumed from" in resumed_out
     # Counts on both sides: the game played 6,000 frames, the learner holds exactly 6,000,
     # and every transition the dead learner had not made durable was sent again.
