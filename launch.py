@@ -250,11 +250,19 @@ def learner(config_path, profile, task, obs, seed, frames, games, async_mode, ru
         check(endpoint, security, "bind")  # before the slow start-up
     except ValueError as exc:
         fail(f"learner: {exc}")
-    click.echo(f"learner: run directory {run_dir}, listening on {endpoint}"
-               f"{' (CURVE)' if security.keys else ''}", err=True)
+    import zmq
+
+    def listening(bound: str) -> None:
+        click.echo(f"learner: run directory {run_dir}, listening on {bound}"
+                   f"{' (CURVE)' if security.keys else ''}", err=True)
+
     try:
         run_learner(config, run_dir, endpoint, device=device, backend=backend, threads=threads,
-                    progress=progress, security=security, resume=resume_dir is not None)
+                    progress=progress, security=security, resume=resume_dir is not None,
+                    listening=listening)
+    except zmq.ZMQError as exc:
+        fail(f"learner: cannot listen on {endpoint}: {exc.strerror} (another learner there? "
+             "choose another --endpoint)")
     except LearnerStopped as exc:
         fail(f"learner: {exc}")
     except KeyboardInterrupt:

@@ -18,6 +18,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -74,9 +75,12 @@ def build_backend(config: RunConfig, arch, backend: str = "torch-dqn", device: s
 
 def run_learner(config: RunConfig, run_dir: Path, endpoint: str, device: str = "auto",
                 backend: str = "torch-dqn", threads: int = 1, progress: bool = True,
-                resume: bool = False, security=None) -> dict:
+                resume: bool = False, security=None,
+                listening: Callable[[str], None] | None = None) -> dict:
     """The learner process: serve the games until they say Bye; returns the learner's summary.
-    ``resume``: go on from the newest state in ``run_dir`` (``learner/state.py``)."""
+    ``resume``: go on from the newest state in ``run_dir`` (``learner/state.py``).
+    ``listening`` is called with the endpoint once it is bound; the run's config.json is written
+    only then, so a busy port or a refused run directory leaves nothing behind."""
     from game.client import env_spec  # pure: builds the EnvSpec, imports no pygame
     from learner.backends import BACKENDS
     from learner.server import LearnerServer
@@ -88,8 +92,6 @@ def run_learner(config: RunConfig, run_dir: Path, endpoint: str, device: str = "
         torch.set_num_threads(threads)
     spec = env_spec(config.env)
     arch = arch_for(spec, hidden=config.learner.dqn.hidden)
-    if not resume:
-        save_config(config, run_dir / "config.json")
     model = build_backend(config, arch, backend, device)
     server = LearnerServer(config.learner, spec, arch, model, seed=config.seed,
                            config_hash=config_hash(config), run_dir=run_dir, endpoint=endpoint,
@@ -98,6 +100,10 @@ def run_learner(config: RunConfig, run_dir: Path, endpoint: str, device: str = "
                            total_frames=config.total_frames * config.learner.games,
                            progress=progress, backend_name=backend, resume=resume,
                            security=security, eval_period=config.eval.period)
+    if not resume:
+        save_config(config, run_dir / "config.json")
+    if listening:
+        listening(server.endpoint)
     server.serve()
     return json.loads((run_dir / "learner_summary.json").read_text())
 

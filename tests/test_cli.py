@@ -77,3 +77,25 @@ def test_a_backend_typo_is_refused_before_anything_is_written(command, tmp_path)
     result = CliRunner().invoke(cli, [*command, *out, "--backend", "nupmy-dqn"])
     assert result.exit_code == 2 and "unknown backend 'nupmy-dqn'" in result.output
     assert list(tmp_path.iterdir()) == []  # no run or experiment directory was made
+
+
+def test_a_busy_port_is_a_one_line_error_and_leaves_nothing_behind(tmp_path):
+    import zmq
+
+    ctx = zmq.Context()
+    squatter = ctx.socket(zmq.ROUTER)
+    try:
+        port = squatter.bind_to_random_port("tcp://127.0.0.1")
+        run_dir = tmp_path / "run"
+        out = subprocess.run(
+            [sys.executable, "launch.py", "learner", "--run-dir", str(run_dir), "--endpoint",
+             f"tcp://127.0.0.1:{port}", "--backend", "numpy-dqn", "--no-progress"],
+            cwd=ROOT, capture_output=True, text=True, timeout=120)
+    finally:
+        squatter.close(0)
+        ctx.term()
+    assert out.returncode == 1
+    assert out.stderr.strip().splitlines() == [
+        f"error: learner: cannot listen on tcp://127.0.0.1:{port}: Address already in use "
+        f"(addr='tcp://127.0.0.1:{port}') (another learner there? choose another --endpoint)"]
+    assert "listening on" not in out.stderr and not run_dir.exists()
