@@ -28,6 +28,7 @@ transitions of its id goes on from there with a new episode.
 
 from __future__ import annotations
 
+import sys
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -46,7 +47,7 @@ from protocol.messages import (
 from protocol.checkpoint import CheckpointError, load_weights
 from protocol.models import ArchSpec, q_values
 from protocol.progress import ProgressLine, rate
-from protocol.transport import GameChannel, PeerLost
+from protocol.transport import GameChannel, PeerLost, PeerTimeout
 
 
 def env_spec(env_config: EnvConfig) -> EnvSpec:
@@ -57,6 +58,9 @@ def env_spec(env_config: EnvConfig) -> EnvSpec:
                    frame_shape=shape[1:] if pixels else shape,
                    obs_dtype="uint8" if pixels else "float32", n_actions=7,
                    stack=shape[0] if pixels else 1)
+
+
+WAIT_NOTICE = 15.0  # [s] a game waiting for its learner says so this often
 
 
 @dataclass
@@ -233,8 +237,20 @@ class GameClient:
                                 mode=self.acting.mode, env=self.spec, next_seq=self.sent,
                                 held_from=held_from))
         deadline = time.monotonic() + timeout
+        waited = 0.0
         while True:
-            welcome = self._recv(max(deadline - time.monotonic(), 0.0), "the learner's welcome")
+            left = max(deadline - time.monotonic(), 0.0)
+            if left > WAIT_NOTICE:  # say so every WAIT_NOTICE s, rather than wait in silence
+                try:
+                    welcome = self._recv(WAIT_NOTICE, "the learner's welcome")
+                except PeerTimeout:
+                    waited += WAIT_NOTICE
+                    self.progress.close()
+                    print(f"game {self.game_id}: waiting for the learner at {self.endpoint} "
+                          f"({waited:.0f} of {timeout:g} s)", file=sys.stderr, flush=True)
+                    continue
+            else:
+                welcome = self._recv(left, "the learner's welcome")
             if isinstance(welcome, Welcome):
                 break
             if not isinstance(welcome, (Ack, WeightsMsg)):

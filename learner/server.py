@@ -57,6 +57,7 @@ from __future__ import annotations
 
 import json
 import signal
+import sys
 import threading
 import time
 import uuid
@@ -87,6 +88,7 @@ from protocol.transport import LearnerChannel
 
 
 PROBE_AFTER = 1.0  # [s] of silence before the learner checks that a game's connection exists
+WAIT_NOTICE = 15.0  # [s] a learner waiting for its games says so this often
 
 
 class LearnerStopped(RuntimeError):
@@ -171,12 +173,20 @@ class LearnerServer:
     def serve(self) -> None:
         """Run until every game has ended; LearnerStopped on a dead or incompatible run, or on
         SIGTERM/SIGINT (after writing a state to resume from)."""
-        last_message = time.monotonic()
+        last_message, said_waiting = time.monotonic(), 0.0
         restore_signals = self._catch_signals()
         try:
             while not self.done and self._stop_signal is None:
                 if not self.channel.poll(0.2):
                     self._drop_silent()
+                    waited = time.monotonic() - last_message
+                    if not self.sessions and waited >= said_waiting + WAIT_NOTICE and \
+                            waited < self.config.join_timeout:
+                        said_waiting += WAIT_NOTICE  # rather than wait in silence
+                        self.progress.close()
+                        print(f"learner: waiting for {'a game' if not self.streams else 'the games'}"
+                              f" on {self.endpoint} ({said_waiting:.0f} of "
+                              f"{self.config.join_timeout:g} s)", file=sys.stderr, flush=True)
                     if not self.sessions and time.monotonic() - last_message > \
                             self.config.join_timeout:
                         if not self.streams:
@@ -192,7 +202,7 @@ class LearnerServer:
                         continue
                     self._show_progress()
                     continue
-                last_message = time.monotonic()
+                last_message, said_waiting = time.monotonic(), 0.0
                 identity, msg = self.channel.recv()
                 try:
                     if isinstance(msg, ProtocolError):

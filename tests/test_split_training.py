@@ -130,6 +130,36 @@ def test_a_game_without_a_learner_times_out_clearly():
     assert time.monotonic() - started < 5
 
 
+def test_a_game_waiting_for_its_learner_says_so(monkeypatch, capsys):
+    import game.client
+    from game.client import GameClient
+    from protocol.transport import PeerTimeout
+
+    monkeypatch.setattr(game.client, "WAIT_NOTICE", 0.3)
+    config = short_config()
+    endpoint = free_endpoint()
+    client = GameClient(config.env, config.acting, seed=0, config_hash="x", endpoint=endpoint,
+                        handshake_timeout=1.6, progress=False)
+    with pytest.raises(PeerTimeout, match="welcome"):
+        client.run(100)
+    waiting = [line for line in capsys.readouterr().err.splitlines() if "waiting" in line]
+    assert len(waiting) >= 2
+    assert waiting[0].startswith(f"game game-0: waiting for the learner at {endpoint} (0 of 1.6 s)")
+
+
+def test_a_learner_waiting_for_its_games_says_so(tmp_path):
+    config = with_overrides(short_config(), **{"learner.join_timeout": 17.0})
+    save_config(config, tmp_path / "c.json")
+    endpoint = free_endpoint()
+    out = subprocess.run([sys.executable, "launch.py", "learner", "--config",
+                          str(tmp_path / "c.json"), "--run-dir", str(tmp_path / "run"),
+                          "--endpoint", endpoint, "--backend", "numpy-dqn", "--no-progress"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 1
+    assert f"learner: waiting for a game on {endpoint} (15 of 17 s)" in out.stderr
+    assert f"no game connected for 17 s on {endpoint}" in out.stderr
+
+
 def test_train_reports_a_dead_child_and_leaves_no_orphan(tmp_path):
     # The game is killed from outside in mid-run: train must say so and stop the learner.
     config = short_config(total_frames=200_000)
