@@ -257,9 +257,11 @@ def learner(config_path, profile, task, obs, seed, frames, games, async_mode, ru
                    f"{' (CURVE)' if security.keys else ''}", err=True)
 
     try:
-        run_learner(config, run_dir, endpoint, device=device, backend=backend, threads=threads,
-                    progress=progress, security=security, resume=resume_dir is not None,
-                    listening=listening)
+        summary = run_learner(config, run_dir, endpoint, device=device, backend=backend,
+                              threads=threads, progress=progress, security=security,
+                              resume=resume_dir is not None, listening=listening)
+        click.echo(f"learner: {summary['frames']:,} frames, {summary['updates']:,} updates; "
+                   f"network: {run_dir / summary['final_checkpoint']}", err=True)
     except zmq.ZMQError as exc:
         fail(f"learner: cannot listen on {endpoint}: {exc.strerror} (another learner there? "
              "choose another --endpoint)")

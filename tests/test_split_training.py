@@ -77,10 +77,14 @@ def test_same_seed_gives_bit_identical_runs_also_when_started_by_hand(first_run,
     launch = [sys.executable, str(ROOT / "launch.py")]
     learner = subprocess.Popen([*launch, "learner", "--config", str(config_path), "--run-dir",
                                 str(by_hand), "--endpoint", endpoint, "--device", "cpu",
-                                "--no-progress"], cwd=ROOT)
+                                "--no-progress"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
     game = subprocess.run([*launch, "game", "--config", str(config_path), "--connect", endpoint,
                            "--no-progress"], cwd=ROOT, timeout=300)
-    assert game.returncode == 0 and learner.wait(timeout=60) == 0
+    _, said = learner.communicate(timeout=60)
+    assert game.returncode == 0 and learner.returncode == 0
+    # the learner ends by naming its network
+    assert said.strip().splitlines()[-1].endswith(
+        f"network: {by_hand / 'checkpoints' / 'final.safetensors'}"), said
 
     def episode_returns(d):
         return [(e["return"], e["length"], e["outcome"]) for e in read_episodes(d / "episodes.jsonl")]
