@@ -181,7 +181,10 @@ def load_config(path: Path) -> RunConfig:
     config = from_dict(RunConfig, body.get("config"), "RunConfig")
     if body.get("config_hash") not in (None, config_hash(config)):
         raise ValueError(f"config file {path}: its config_hash {body['config_hash']} does not match "
-                         f"its contents ({config_hash(config)}); was it edited by hand?")
+                         f"its contents ({config_hash(config)}); was it edited by hand? To use "
+                         f"the edited config, delete its \"config_hash\" line (the hash is then "
+                         f"computed from the contents); a run that already has states must go on "
+                         f"with the config it started with")
     return config
 
 

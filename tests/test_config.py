@@ -54,3 +54,18 @@ def test_a_failed_write_leaves_the_old_config(tmp_path: Path, monkeypatch) -> No
         save_config(with_overrides(quick_profile(), seed=7), path)
     assert path.read_text() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["config.json"]
+
+
+def test_an_edited_config_is_refused_with_the_way_through(tmp_path: Path) -> None:
+    import json
+
+    path = tmp_path / "config.json"
+    save_config(quick_profile(), path)
+    body = json.loads(path.read_text())
+    body["config"]["seed"] = 7  # edited by hand; the hash still says seed 0
+    path.write_text(json.dumps(body))
+    with pytest.raises(ValueError, match='was it edited by hand.*delete its "config_hash" line'):
+        load_config(path)
+    del body["config_hash"]  # the documented way through
+    path.write_text(json.dumps(body))
+    assert load_config(path) == with_overrides(quick_profile(), seed=7)
