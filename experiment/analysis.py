@@ -31,6 +31,7 @@ Pairing
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from itertools import product
@@ -281,10 +282,30 @@ def permutation_p(values: np.ndarray, statistic: Callable[[np.ndarray], np.ndarr
     return monte_carlo_p(null, observed)
 
 
+# Student's t, 97.5% quantile, by degrees of freedom (1 .. 30); the normal's 1.96 beyond.
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
+         2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064,
+         2.060, 2.056, 2.052, 2.048, 2.045, 2.042)
+
+
+def interval_percentiles(seeds: int) -> tuple[float, float]:
+    """The percentiles [%] of the bootstrap distribution that make a 95% interval at ``seeds``
+    seeds: Hesterberg's *expanded* percentile interval, z = sqrt(n / (n − 1)) · t(0.975, n − 1)
+    in place of 1.96. The plain 2.5/97.5 percentiles are too narrow at small n (at 10 seeds
+    they cover about 89% of the time; simulate.bootstrap_coverage measures both)."""
+    if seeds < 2:
+        return 2.5, 97.5
+    t = _T975[seeds - 2] if seeds - 2 < len(_T975) else 1.96
+    z = math.sqrt(seeds / (seeds - 1)) * t
+    tail = 0.5 * math.erfc(z / math.sqrt(2.0))
+    return 100.0 * tail, 100.0 * (1.0 - tail)
+
+
 def paired_bootstrap(arrays: Sequence[np.ndarray], statistic: Callable[..., float],
                      rng: np.random.Generator, n: int = 2000) -> Interval:
-    """Percentile interval of ``statistic(*arrays)``, the seeds (first axis, shared by every
-    array) resampled jointly; seeds where any array is not finite are left out."""
+    """95% expanded-percentile interval of ``statistic(*arrays)`` (:func:`interval_percentiles`),
+    the seeds (first axis, shared by every array) resampled jointly; seeds where any array is
+    not finite are left out."""
     arrays = [np.asarray(a, dtype=float) for a in arrays]
     keep = np.all([np.isfinite(a).reshape(len(a), -1).all(axis=1) for a in arrays], axis=0) \
         if len(arrays[0]) else np.zeros(0, dtype=bool)
@@ -298,7 +319,7 @@ def paired_bootstrap(arrays: Sequence[np.ndarray], statistic: Callable[..., floa
     values = values[np.isfinite(values)]
     if values.size < n / 2:
         return Interval(float(point), float("nan"), float("nan"))
-    low, high = np.percentile(values, [2.5, 97.5])
+    low, high = np.percentile(values, interval_percentiles(seeds))
     return Interval(float(point), float(low), float(high))
 
 

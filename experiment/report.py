@@ -172,7 +172,8 @@ def rules_text(rates: Mapping[tuple[int, int], Mapping],  # type: ignore[type-ar
         f"with the paper's sign, *direction reversed* if < {ALPHA} with the other sign, else "
         "*inconclusive*. Secondary rows (one transfer period at a time) are shown unadjusted "
         "and decide nothing.",
-        "- **Size.** Apart from the direction: the 95% paired-bootstrap interval against the "
+        "- **Size.** Apart from the direction: the 95% paired-bootstrap interval (Hesterberg's "
+        "expanded percentile interval, which keeps its coverage at small n) against the "
         "paper's figure. A speed-up with censored bootstrap runs or transfer runs at the floor "
         "is an *at least*; with censored transfer runs an *at most*; with both, undetermined. "
         "A bound cannot call a size smaller (or larger) than it can see.",
@@ -222,9 +223,10 @@ def rules_text(rates: Mapping[tuple[int, int], Mapping],  # type: ignore[type-ar
              f"false positive {r['permutation']['false positive, skewed times (permutation)']:.1%}"
              f" (a sign-flip test of the same difference: "
              f"{r['permutation']['false positive, skewed times (sign-flip)']:.1%})"],
-            ["95% paired percentile bootstrap of a mean", "normal differences",
-             f"covers {r['bootstrap_coverage']:.0%}, not 95%: the intervals, and the size "
-             f"verdicts that rest on them, are optimistic at this n"],
+            ["95% paired bootstrap interval of a mean (expanded percentile)",
+             "normal differences",
+             f"covers {r['bootstrap_coverage']:.1%} (the plain 2.5/97.5 percentile interval: "
+             f"{r['plain_percentile_coverage']:.1%}); the size verdicts rest on these intervals"],
             *[["Levene contrast, sign-flip (claims 4a, 4b)", f"outer/inner spread {v['ratio']:g}",
                (f"false positive {v['reproduced'] + v['reversed']:.1%}" if v["ratio"] == 1 else
                 f"power {v['reproduced']:.0%} at 0.05, {v['reproduced_strict']:.0%} at "

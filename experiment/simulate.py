@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from experiment.analysis import (
-    ALPHA_SIM, deviations, group_difference, sign_patterns,
+    ALPHA_SIM, deviations, group_difference, interval_percentiles, sign_patterns,
 )
 
 
@@ -80,11 +80,15 @@ def holm_fwer(m: int, n: int, sims: int, rng: np.random.Generator) -> dict[str, 
             "Holm": float(np.mean(ordered[:, 0] < ALPHA_SIM / m))}
 
 
-def bootstrap_coverage(n: int, sims: int, resamples: int, rng: np.random.Generator) -> float:
+def bootstrap_coverage(n: int, sims: int, resamples: int, rng: np.random.Generator,
+                       expanded: bool = True) -> float:
+    """How often the 95% paired bootstrap interval of a mean (normal differences) holds the
+    true mean: the expanded percentile interval the report uses, or the plain one."""
     d = _draw("normal", rng, (sims, n))
     draws = rng.integers(0, n, size=(resamples, n))
     means = d[:, draws].mean(axis=2)  # (sims, resamples)
-    low, high = np.percentile(means, [2.5, 97.5], axis=1)
+    low, high = np.percentile(means, interval_percentiles(n) if expanded else (2.5, 97.5),
+                              axis=1)
     return float(np.mean((low <= 0) & (0 <= high)))
 
 
@@ -177,5 +181,6 @@ def error_rates(seeds: int, points: int, family: int, rng: np.random.Generator,
             "permutation": permutation_rates(seeds, max(50, variance_sims), rng),
             "holm": holm_fwer(family, seeds, sims, rng),
             "bootstrap_coverage": bootstrap_coverage(seeds, sims, 1000, rng),
+            "plain_percentile_coverage": bootstrap_coverage(seeds, sims, 1000, rng, False),
             "variance": [r.__dict__ for r in variance_rates(seeds, points, variance_sims,
                                                             permutations, rng, family)]}

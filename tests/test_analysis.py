@@ -124,3 +124,16 @@ def test_the_mean_of_several_against_one_permutes_labels_within_seeds() -> None:
     assert 0 < test.p <= 2 / 4097
     same = group_difference(group[:, :], group[0], rng)
     assert same.p > 0.05
+
+
+def test_the_expanded_percentile_interval_keeps_its_coverage_at_ten_seeds() -> None:
+    from experiment.analysis import interval_percentiles
+    from experiment.simulate import bootstrap_coverage
+
+    low, high = interval_percentiles(10)  # z = sqrt(10/9) * t(0.975, 9) = 2.384
+    assert low == pytest.approx(0.856, abs=0.01) and high == pytest.approx(100 - low)
+    assert interval_percentiles(1000) == pytest.approx((2.5, 97.5), abs=0.01)
+    rng = np.random.default_rng(5)
+    expanded = bootstrap_coverage(10, 2000, 500, rng)
+    plain = bootstrap_coverage(10, 2000, 500, rng, expanded=False)
+    assert expanded > 0.92 and plain < 0.92
