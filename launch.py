@@ -460,7 +460,7 @@ def experiment(profile, exp_dir, seeds, parallel, expert, student_init, print_co
     """The paper's experiment: the source-task experts, then bootstrap, copy expert and ε_T-greedy
     with four transfer periods on the target task (and the profile's sensitivity tasks), then
     the report. Rerun to resume."""
-    from experiment.experiment import run_experiment
+    from experiment.experiment import ExperimentRefused, run_experiment
 
     exp_dir = exp_dir or Path("runs") / f"experiment-{profile}"
     started = time.monotonic()
@@ -470,7 +470,7 @@ def experiment(profile, exp_dir, seeds, parallel, expert, student_init, print_co
                                 command=" ".join(["python", "launch.py", *sys.argv[1:]]))
     except KeyboardInterrupt:
         fail(f"interrupted; rerun the same command to resume ({exp_dir})")
-    except FileNotFoundError as exc:
+    except (FileNotFoundError, ExperimentRefused) as exc:
         fail(str(exc))
     if print_commands:
         return

@@ -273,13 +273,72 @@ def _digest(checkpoint: Path) -> str:
     return weights_digest(load_weights(checkpoint)[1])
 
 
+# What a run writes into its directory (``experiment/run.py``, the learner, the game's
+# recordings, the evaluator): only these are cleared when an incomplete run restarts.
+RUN_ENTRIES = frozenset({DONE, "config.json", "train.log", "episodes.jsonl", "eval.jsonl",
+                         "eval.json", "learner_metrics.jsonl", "learner_summary.json",
+                         "checkpoints", "recordings", "state", "eval"})
+
+
+class ExperimentRefused(RuntimeError):
+    """Going on would destroy something that is not this experiment's to destroy."""
+
+
+def _foreign(run_dir: Path) -> list[str]:
+    """Entries of ``run_dir`` that no run writes (temporary files of an interrupted write,
+    ``.NAME.tmp...``, are a run's)."""
+    if not run_dir.is_dir():
+        return []
+    return sorted(e.name for e in run_dir.iterdir() if e.name not in RUN_ENTRIES
+                  and not (e.name.startswith(".") and ".tmp" in e.name))
+
+
 def _clear(run_dir: Path) -> None:
-    """An incomplete run restarts from its beginning: its old files would mix with the new."""
+    """An incomplete run restarts from its beginning: its old files would mix with the new.
+    Only a run's own files go; anything else in the directory stops the experiment first
+    (:func:`check_safe`)."""
     if run_dir.exists():
-        keep = run_dir / "config.json"
         for entry in run_dir.iterdir():
-            if entry != keep:
-                shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+            if entry.name == "config.json" or entry.name in _foreign(run_dir):
+                continue
+            shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+
+
+def complete_elsewise(run: Run) -> str | None:
+    """Why ``run``'s directory holds a *complete* run of another config or backend (which a
+    rerun would wipe), or None."""
+    marker = run.run_dir / DONE
+    if not marker.is_file() or run.done:
+        return None
+    try:
+        done = json.loads(marker.read_text())
+        backend = done.get("backend", run.backend)
+        if backend != run.backend:
+            return f"is complete with backend {backend}, not {run.backend}"
+        return "is complete with another config" if done["config_hash"] != \
+            config_hash(run.config) else None
+    except (ValueError, KeyError, TypeError):
+        return None  # an unreadable marker: an incomplete run
+
+
+def check_safe(runs: list[Run]) -> None:
+    """ExperimentRefused, before anything is started, if running ``runs`` would delete a file
+    that no run wrote, or a run complete under another config or backend."""
+    problems = []
+    for run in runs:
+        if run.done:
+            continue
+        foreign = _foreign(run.run_dir)
+        if foreign:
+            problems.append(f"{run.run_dir} holds {', '.join(foreign)}, which no run writes")
+        why = complete_elsewise(run)
+        if why:
+            problems.append(f"{run.run_dir} {why}")
+    if problems:
+        shown = "; ".join(problems[:3]) + (f"; and {len(problems) - 3} more"
+                                            if len(problems) > 3 else "")
+        raise ExperimentRefused(f"not going on, to destroy nothing: {shown}. Use another --out, "
+                                "or move those away yourself")
 
 
 def _start(run: Run) -> subprocess.Popen:
@@ -291,7 +350,9 @@ def _start(run: Run) -> subprocess.Popen:
 
 
 def execute(runs: list[Run], parallel: int, progress: ProgressLine) -> list[str]:
-    """Run every run not yet complete, ``parallel`` at a time; returns the names that failed."""
+    """Run every run not yet complete, ``parallel`` at a time; returns the names that failed.
+    ExperimentRefused first if that would destroy anything that is not an incomplete run's."""
+    check_safe(runs)
     todo = [run for run in runs if not run.done]
     total, skipped = len(runs), len(runs) - len(todo)
     running: dict[str, tuple[Run, subprocess.Popen, float]] = {}

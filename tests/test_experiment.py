@@ -185,3 +185,41 @@ def test_the_quick_profile_plans_three_experts_ten_seeds_and_the_clutter_task(tm
     smoke = PROFILES["smoke"]
     assert smoke.experts == 1 and [t.task for t in smoke.tasks()] == ["target"]
     assert smoke.tasks()[0].seeds == 2
+
+
+def test_nothing_that_is_not_an_incomplete_runs_is_destroyed(tmp_path):
+    from click.testing import CliRunner
+
+    from experiment.experiment import ExperimentRefused, check_safe, expert_runs, plan
+    from launch import cli
+
+    exp = tmp_path / "exp"
+    runs = expert_runs(exp, TINY)
+    runs += plan(exp, TINY, TINY.tasks(), [r.run_dir / "checkpoints" / "best.safetensors"
+                                           for r in runs], "expert")
+    check_safe(runs)  # nothing there yet: nothing to refuse
+    # a user's file in a run directory
+    notes = runs[0].run_dir / "notes.txt"
+    notes.parent.mkdir(parents=True)
+    notes.write_text("mine")
+    (runs[0].run_dir / ".config.json.abc.tmp").write_text("")  # a run's own interrupted write
+    with pytest.raises(ExperimentRefused, match="holds notes.txt, which no run writes"):
+        check_safe(runs)
+    notes.unlink()
+    check_safe(runs)
+    # a run complete under another backend: a rerun with this one would wipe it
+    other = runs[3].run_dir
+    other.mkdir(parents=True)
+    (other / "DONE").write_text(json.dumps({"config_hash": "x", "backend": "torch-dqn"}))
+    (other / "checkpoints").mkdir()
+    (other / "checkpoints" / "final.safetensors").write_text("weights")
+    with pytest.raises(ExperimentRefused, match="is complete with backend torch-dqn, not numpy-dqn"):
+        check_safe(runs)
+    # the command says so in one line and trains nothing
+    (exp / "experts" / "expert_0" / "notes.txt").write_text("mine")
+    result = CliRunner().invoke(cli, ["experiment", "--out", str(exp), "--no-progress",
+                                      "--profile", "smoke"])
+    assert result.exit_code == 1 and "not going on, to destroy nothing" in result.output
+    assert (exp / "experts" / "expert_0" / "notes.txt").read_text() == "mine"
+    assert (other / "checkpoints" / "final.safetensors").read_text() == "weights"
+    assert not (exp / "experts" / "expert_0" / "episodes.jsonl").exists()
