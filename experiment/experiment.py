@@ -59,6 +59,7 @@ from experiment.config import (
 from experiment.load import Configuration
 from experiment.run import DONE, ROOT
 from game.policy import EpsilonSchedule, TransferSchedule
+from protocol.checkpoint import foreign_entries
 from protocol.progress import ProgressLine
 
 CONFIGURATION_NAMES = ("bootstrap", "copy_expert",
@@ -273,24 +274,8 @@ def _digest(checkpoint: Path) -> str:
     return weights_digest(load_weights(checkpoint)[1])
 
 
-# What a run writes into its directory (``experiment/run.py``, the learner, the game's
-# recordings, the evaluator): only these are cleared when an incomplete run restarts.
-RUN_ENTRIES = frozenset({DONE, "config.json", "train.log", "episodes.jsonl", "eval.jsonl",
-                         "eval.json", "learner_metrics.jsonl", "learner_summary.json",
-                         "checkpoints", "recordings", "state", "eval"})
-
-
 class ExperimentRefused(RuntimeError):
     """Going on would destroy something that is not this experiment's to destroy."""
-
-
-def _foreign(run_dir: Path) -> list[str]:
-    """Entries of ``run_dir`` that no run writes (temporary files of an interrupted write,
-    ``.NAME.tmp...``, are a run's)."""
-    if not run_dir.is_dir():
-        return []
-    return sorted(e.name for e in run_dir.iterdir() if e.name not in RUN_ENTRIES
-                  and not (e.name.startswith(".") and ".tmp" in e.name))
 
 
 def _clear(run_dir: Path) -> None:
@@ -299,7 +284,7 @@ def _clear(run_dir: Path) -> None:
     (:func:`check_safe`)."""
     if run_dir.exists():
         for entry in run_dir.iterdir():
-            if entry.name == "config.json" or entry.name in _foreign(run_dir):
+            if entry.name == "config.json" or entry.name in foreign_entries(run_dir):
                 continue
             shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
 
@@ -328,7 +313,7 @@ def check_safe(runs: list[Run]) -> None:
     for run in runs:
         if run.done:
             continue
-        foreign = _foreign(run.run_dir)
+        foreign = foreign_entries(run.run_dir)
         if foreign:
             problems.append(f"{run.run_dir} holds {', '.join(foreign)}, which no run writes")
         why = complete_elsewise(run)

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from experiment.config import RunConfig, config_hash, save_config
-from protocol.checkpoint import clear_evaluation
+from protocol.checkpoint import clear_evaluation, foreign_entries
 
 ROOT = Path(__file__).resolve().parents[1]
 PARENT_ENV = "TRL_PARENT_PID"
@@ -108,6 +108,24 @@ def run_learner(config: RunConfig, run_dir: Path, endpoint: str, device: str = "
     return json.loads((run_dir / "learner_summary.json").read_text())
 
 
+def refuse_to_overwrite(run_dir: Path) -> None:
+    """RunFailed, before anything is written, if ``run_dir`` holds a finished run, an earlier
+    learner's states or files that no run writes: a new run there would destroy them."""
+    from learner.state import list_states
+
+    run_dir = Path(run_dir)
+    foreign = foreign_entries(run_dir)
+    if foreign:
+        raise RunFailed(f"{run_dir} is not a run directory (it holds {', '.join(foreign[:5])}): "
+                        "choose another --run-dir; nothing was written")
+    if list_states(run_dir):
+        raise RunFailed(f"{run_dir} holds an earlier learner's states: go on with "
+                        f"launch.py train --resume {run_dir}, or choose another --run-dir")
+    if (run_dir / "learner_summary.json").is_file():
+        raise RunFailed(f"{run_dir} holds a finished run: choose another --run-dir (or delete "
+                        "this one yourself); nothing was written")
+
+
 def game_seed(seed: int, index: int) -> int:
     """Game ``index``'s seed: the run's seed for game 0, an independent stream for the others."""
     if index == 0:
@@ -172,6 +190,8 @@ def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str 
     as new processes that go on from the learner's count (``learner/server.py``, "Faults"):
     nothing is lost or counted twice, but the rest of the run differs from an uninterrupted one.
     """
+    if not resume:
+        refuse_to_overwrite(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     config_path = run_dir / "config.json"
     if not resume:

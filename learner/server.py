@@ -75,8 +75,8 @@ from learner.replay import FrameReplay, ShardedReplay
 from learner.resume import LOGS, Stream, capture, check_resumable, restore
 from learner.state import latest_state, list_states, save_state, state_dir
 from protocol.checkpoint import (
-    EVAL_DIR, EVAL_END, EVAL_LOG, CheckpointError, clear_evaluation, save_weights, snapshot_path,
-    snapshots,
+    EVAL_DIR, EVAL_END, EVAL_LOG, CheckpointError, clear_evaluation, foreign_entries, save_weights,
+    snapshot_path, snapshots,
 )
 from protocol.messages import (
     Ack, Bye, EnvSpec, Error, GetWeights, Hello, Message, ProtocolError, Transitions, Weights,
@@ -140,6 +140,13 @@ class LearnerServer:
             raise CheckpointError(f"{state_dir(run_dir)} holds the states of an earlier learner: "
                                   f"go on from them with --resume {run_dir}, or choose another "
                                   "run directory")
+        elif foreign_entries(run_dir):
+            raise CheckpointError(f"{run_dir} is not a run directory (it holds "
+                                  f"{', '.join(foreign_entries(run_dir)[:5])}): choose another "
+                                  "run directory; nothing was written")
+        elif (run_dir / "learner_summary.json").is_file():
+            raise CheckpointError(f"{run_dir} holds a finished run: choose another run "
+                                  "directory (or delete this one yourself); nothing was written")
         else:  # a new learner: logs of one that died before its first state go
             for name in LOGS:
                 (run_dir / name).unlink(missing_ok=True)

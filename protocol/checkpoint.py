@@ -103,6 +103,24 @@ def load_weights(path: Path) -> tuple[ArchSpec, dict[str, np.ndarray], dict[str,
     return arch, {name: tensors[name] for name in order}, meta
 
 
+# ------------------------------------------------------------------------------- run directory
+# Everything a run writes into its directory (launch.py train, the learner, game 0's
+# recordings, the evaluator, the experiment's DONE marker and train.log).
+RUN_ENTRIES = frozenset({"DONE", "config.json", "train.log", "episodes.jsonl", "eval.jsonl",
+                         "eval.json", "learner_metrics.jsonl", "learner_summary.json",
+                         "checkpoints", "recordings", "state", "eval"})
+
+
+def foreign_entries(run_dir: Path) -> list[str]:
+    """Entries of ``run_dir`` that no run writes (a temporary file of an interrupted write,
+    ``.NAME.tmp...``, is a run's): a directory holding any is not a run's to overwrite."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        return []
+    return sorted(e.name for e in run_dir.iterdir() if e.name not in RUN_ENTRIES
+                  and not (e.name.startswith(".") and ".tmp" in e.name))
+
+
 # ------------------------------------------------------------------------------- evaluation files
 # The run directory's evaluation files (PROTOCOL.md, section 12): the learner writes snapshots and
 # END, the evaluator (experiment/evaluator.py) plays the snapshots into EVAL_LOG and BEST.

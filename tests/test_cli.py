@@ -99,3 +99,25 @@ def test_a_busy_port_is_a_one_line_error_and_leaves_nothing_behind(tmp_path):
         f"error: learner: cannot listen on tcp://127.0.0.1:{port}: Address already in use "
         f"(addr='tcp://127.0.0.1:{port}') (another learner there? choose another --endpoint)"]
     assert "listening on" not in out.stderr and not run_dir.exists()
+
+
+def test_train_and_learner_refuse_a_directory_that_is_not_theirs_to_overwrite(tmp_path):
+    mine = tmp_path / "documents"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("months of work")
+    for command in (["train"], ["learner", "--endpoint", "tcp://127.0.0.1:0"]):
+        result = subprocess.run([sys.executable, "launch.py", *command, "--run-dir", str(mine),
+                                 "--backend", "numpy-dqn", "--no-progress"], cwd=ROOT,
+                                capture_output=True, text=True, timeout=120)
+        assert result.returncode == 1, result.stderr
+        assert f"{mine} is not a run directory (it holds thesis.tex)" in result.stderr
+        assert sorted(p.name for p in mine.iterdir()) == ["thesis.tex"]  # nothing written
+    finished = tmp_path / "finished"
+    finished.mkdir()
+    (finished / "learner_summary.json").write_text("{}")
+    (finished / "eval.jsonl").write_text("{}\n")
+    result = subprocess.run([sys.executable, "launch.py", "train", "--run-dir", str(finished),
+                             "--backend", "numpy-dqn", "--no-progress"], cwd=ROOT,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 1 and "holds a finished run" in result.stderr
+    assert (finished / "eval.jsonl").read_text() == "{}\n"  # its evaluation was not cleared
