@@ -199,4 +199,7 @@ class GameChannel:
         if self._handshake is not None:
             self._handshake.close()
             self._handshake = None
-        self.sock.close(linger=0)
+        # A game's last words (the Error that says why it refuses a Welcome, its Bye) get up to
+        # CLOSE_LINGER_MS to leave: with no linger, zmq may drop them still queued, and the
+        # learner would never learn why the game left. A dead learner holds this up no longer.
+        self.sock.close(linger=CLOSE_LINGER_MS)

@@ -844,6 +844,7 @@ GAME_CONFIG = with_overrides(quick_profile(), **{
 GAME_ARCH = arch_for(SPEC, hidden=(16,))
 GAME_ALLOWED = (ProtocolError, RemoteError, PeerTimeout, RuntimeError)
 HANG_S = 8.0  # [s] a game neither going on nor stopping for this long hangs (its timeout is 3)
+GRACE_S = 0.5  # [s] a game that has ended: what it sent last may still be on its way this long
 STOP = Error(code="internal", message="fuzz: stop now", in_reply_to="")
 
 
@@ -985,8 +986,10 @@ class FuzzedGame:
             except BaseException as exc:  # reported to the test thread
                 self.result["error"] = exc
             finally:
+                self.ended_at = time.monotonic()
                 ready.set()
 
+        self.ended_at: float | None = None
         self.thread = threading.Thread(target=play, daemon=True, name=game_id)
         self.thread.start()
         ready.wait(10)
@@ -996,6 +999,16 @@ class FuzzedGame:
     @property
     def alive(self) -> bool:
         return self.thread.is_alive()
+
+    def _ended_since(self) -> float:
+        """Seconds since the game's thread ended (0 while it runs)."""
+        return 0.0 if self.ended_at is None else time.monotonic() - self.ended_at
+
+    def drain(self) -> None:
+        """Serve what an ended game sent last, for up to GRACE_S after its end: a game that
+        stops right after its last message may end before that message has arrived."""
+        while (msg := self._next(0.0, after_end=GRACE_S)) is not None:
+            self.serve(msg, acks=False)
 
     @property
     def taken_in(self) -> int:
@@ -1013,10 +1026,11 @@ class FuzzedGame:
         self.send((encode(Welcome(run_id="fuzz", arch=arch, weights=weights_of(arch, 0),
                                   weight_period=GAME_K, weight_lag=GAME_K, credit=credit)),))
 
-    def _next(self, timeout: float) -> Message | None:
+    def _next(self, timeout: float, after_end: float = 0.0) -> Message | None:
         """The next message from this game (others' leftovers are dropped), or None once the
-        game has stopped or ``timeout`` has passed."""
-        deadline = time.monotonic() + timeout
+        game has stopped (``after_end`` seconds ago: what it sent last may still be on its
+        way) or ``timeout`` has passed."""
+        deadline = time.monotonic() + max(timeout, after_end)
         sock = self.learner.channel.sock
         while True:
             if sock.poll(0):
@@ -1027,7 +1041,8 @@ class FuzzedGame:
                     raise AssertionError(f"game {self.game_id} sent a bad message: {msg}")
                 self.messages += 1
                 return msg
-            if not self.alive or time.monotonic() >= deadline:
+            if time.monotonic() >= deadline or (not self.alive and
+                                                 self._ended_since() >= after_end):
                 return None
             sock.poll(1)  # [ms]
 
@@ -1312,6 +1327,7 @@ def test_game_refuses_a_welcome_whose_network_does_not_fit_its_observations(arch
         game = learner.game(frames=200, epsilon=EpsilonSchedule(0.0, 0.0, 1))  # always greedy
         game.welcome(arch=arch, credit=1_000)
         game.pump(lambda: False, "a welcome for another network")
+        game.drain()  # the Error the game sent just before it stopped
         exc = game.result.get("error")
         assert isinstance(exc, (RuntimeError, ProtocolError)), \
             f"the game ended with {type(exc).__name__}: {exc}"
