@@ -28,7 +28,7 @@ import numpy as np
 from experiment import paper
 from experiment.analysis import (
     BLOCKS, NAN_TEST, VARIANCE_BLOCKS, PairedTest, TaskAnalysis, auc, group_difference, holm,
-    mean_difference, paired_bootstrap, speedup_test, variance_test,
+    mean_difference, paired_bootstrap, speedup_test, spread, variance_test,
 )
 from experiment.stats import Interval
 
@@ -217,14 +217,21 @@ def _auc_rows(ta: TaskAnalysis, names: Sequence[str], seeds: Sequence[int],
     return [auc(getattr(ta.curves[n], what)[ta.curves[n].rows(seeds)]) for n in names]
 
 
-def _ordering_claims(ta: TaskAnalysis, configurations, rng: np.random.Generator,  # type: ignore[no-untyped-def]
-                     resamples: int) -> list[Claim]:
+def _the_four_periods(ta: TaskAnalysis, configurations) -> list[str]:  # type: ignore[no-untyped-def]
+    """The names of the paper's four transfer periods' configurations in period order, or []
+    unless all four have runs on the task."""
     by_period = {c.paper_transfer_period: c.name for c in _transfer(ta, configurations)}
     periods = list(paper.TRANSFER_PERIODS.values())
-    if any(p not in by_period for p in periods):
+    return [by_period[p] for p in periods] if all(p in by_period for p in periods) else []
+
+
+def _ordering_claims(ta: TaskAnalysis, configurations, rng: np.random.Generator,  # type: ignore[no-untyped-def]
+                     resamples: int) -> list[Claim]:
+    names = _the_four_periods(ta, configurations)
+    if not names:
         return []
-    seeds = ta.common_seeds([by_period[p] for p in periods])
-    a150, a300, a700, a1m = _auc_rows(ta, [by_period[p] for p in periods], seeds)
+    seeds = ta.common_seeds(names)
+    a150, a300, a700, a1m = _auc_rows(ta, names, seeds)
     claims = []
     for key, text, hi, lo in (("3a", "T_tran 300k learns faster than 150k", a300, a150),
                               ("3b", "T_tran 700k learns faster than 300k", a700, a300),
@@ -239,14 +246,12 @@ def _ordering_claims(ta: TaskAnalysis, configurations, rng: np.random.Generator,
 
 def _variance_claim(ta: TaskAnalysis, configurations, rng: np.random.Generator,  # type: ignore[no-untyped-def]
                     resamples: int) -> list[Claim]:
-    by_period = {c.paper_transfer_period: c.name for c in _transfer(ta, configurations)}
-    periods = list(paper.TRANSFER_PERIODS.values())
-    if any(p not in by_period for p in periods):
+    names = _the_four_periods(ta, configurations)
+    if not names:
         return []
-    names = [by_period[p] for p in periods]
     seeds = ta.common_seeds(names)
     groups = [ta.curves[n].returns[ta.curves[n].rows(seeds), :VARIANCE_BLOCKS] for n in names]
-    spreads = ", ".join(f"{configurations[n].label.split()[-1]} {np.std(g, axis=0, ddof=1).mean():.0f}"
+    spreads = ", ".join(f"{configurations[n].label.split()[-1]} {spread(g):.0f}"
                         for n, g in zip(names, groups)) if len(seeds) >= 2 else "n/a"
     claims = []
     for key, outer, label in (("4a", 0, "150k"), ("4b", 3, "1M")):

@@ -283,10 +283,10 @@ def _clear(run_dir: Path) -> None:
     Only a run's own files go; anything else in the directory stops the experiment first
     (:func:`check_safe`)."""
     if run_dir.exists():
+        keep = {"config.json", *foreign_entries(run_dir)}
         for entry in run_dir.iterdir():
-            if entry.name == "config.json" or entry.name in foreign_entries(run_dir):
-                continue
-            shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+            if entry.name not in keep:
+                shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
 
 
 def complete_elsewise(run: Run) -> str | None:

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from experiment.config import RunConfig, config_hash, save_config
-from protocol.checkpoint import clear_evaluation, foreign_entries
+from protocol.checkpoint import CheckpointError, clear_evaluation
 
 ROOT = Path(__file__).resolve().parents[1]
 PARENT_ENV = "TRL_PARENT_PID"
@@ -63,7 +63,7 @@ def build_backend(config: RunConfig, arch, backend: str = "torch-dqn", device: s
 
     model = make_backend(backend, arch, config.learner.dqn, seed=config.seed, device=device)
     if config.learner.init_from:  # copy expert / ε_T-greedy: the student starts as the expert
-        from protocol.checkpoint import CheckpointError, load_weights
+        from protocol.checkpoint import load_weights
 
         init_arch, params, _ = load_weights(Path(config.learner.init_from))
         if init_arch != arch:
@@ -109,21 +109,14 @@ def run_learner(config: RunConfig, run_dir: Path, endpoint: str, device: str = "
 
 
 def refuse_to_overwrite(run_dir: Path) -> None:
-    """RunFailed, before anything is written, if ``run_dir`` holds a finished run, an earlier
-    learner's states or files that no run writes: a new run there would destroy them."""
-    from learner.state import list_states
+    """RunFailed, before anything is written, where a new run must not start
+    (:func:`learner.state.refuse_new_run`)."""
+    from learner.state import refuse_new_run
 
-    run_dir = Path(run_dir)
-    foreign = foreign_entries(run_dir)
-    if foreign:
-        raise RunFailed(f"{run_dir} is not a run directory (it holds {', '.join(foreign[:5])}): "
-                        "choose another --run-dir; nothing was written")
-    if list_states(run_dir):
-        raise RunFailed(f"{run_dir} holds an earlier learner's states: go on with "
-                        f"launch.py train --resume {run_dir}, or choose another --run-dir")
-    if (run_dir / "learner_summary.json").is_file():
-        raise RunFailed(f"{run_dir} holds a finished run: choose another --run-dir (or delete "
-                        "this one yourself); nothing was written")
+    try:
+        refuse_new_run(run_dir, "launch.py train --resume")
+    except CheckpointError as exc:
+        raise RunFailed(str(exc)) from None
 
 
 def game_seed(seed: int, index: int) -> int:

@@ -73,10 +73,10 @@ from learner.config import LearnerConfig
 from learner.metrics import EpisodeLog
 from learner.replay import FrameReplay, ShardedReplay
 from learner.resume import LOGS, Stream, capture, check_resumable, restore
-from learner.state import latest_state, list_states, save_state, state_dir
+from learner.state import latest_state, refuse_new_run, save_state
 from protocol.checkpoint import (
-    EVAL_DIR, EVAL_END, EVAL_LOG, CheckpointError, clear_evaluation, foreign_entries, save_weights,
-    snapshot_path, snapshots,
+    EVAL_DIR, EVAL_END, EVAL_LOG, CheckpointError, clear_evaluation, save_weights, snapshot_path,
+    snapshots,
 )
 from protocol.messages import (
     Ack, Bye, EnvSpec, Error, GetWeights, Hello, Message, ProtocolError, Transitions, Weights,
@@ -136,18 +136,8 @@ class LearnerServer:
         restored = latest_state(run_dir) if resume else None
         if restored:  # before the logs are opened: they are cut back to the state's point
             check_resumable(self, restored[0], restored[2])
-        elif list_states(run_dir):
-            raise CheckpointError(f"{state_dir(run_dir)} holds the states of an earlier learner: "
-                                  f"go on from them with --resume {run_dir}, or choose another "
-                                  "run directory")
-        elif foreign_entries(run_dir):
-            raise CheckpointError(f"{run_dir} is not a run directory (it holds "
-                                  f"{', '.join(foreign_entries(run_dir)[:5])}): choose another "
-                                  "run directory; nothing was written")
-        elif (run_dir / "learner_summary.json").is_file():
-            raise CheckpointError(f"{run_dir} holds a finished run: choose another run "
-                                  "directory (or delete this one yourself); nothing was written")
         else:  # a new learner: logs of one that died before its first state go
+            refuse_new_run(run_dir, "launch.py learner --resume")
             for name in LOGS:
                 (run_dir / name).unlink(missing_ok=True)
         # This learner has not finished; a new one's weights were never evaluated.

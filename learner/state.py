@@ -32,7 +32,9 @@ from typing import Any
 
 import numpy as np
 from safetensors import SafetensorError, safe_open
-from protocol.checkpoint import CheckpointError, read_safetensors, write_safetensors
+from protocol.checkpoint import (
+    CheckpointError, foreign_entries, read_safetensors, write_safetensors,
+)
 
 FORMAT = "trl-learner-state-1"
 STATE_DIR = "state"
@@ -90,6 +92,25 @@ def load_state(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     except (KeyError, ValueError) as exc:
         raise CheckpointError(f"learner state {path} has bad metadata: {exc}") from None
     return arrays, state
+
+
+def refuse_new_run(run_dir: Path, resume: str) -> None:
+    """CheckpointError if a new run must not start in ``run_dir``: it holds files that no run
+    writes, an earlier learner's states (``resume`` is the command that goes on from them), or a
+    finished run. Checked before anything is written there."""
+    run_dir = Path(run_dir)
+    foreign = foreign_entries(run_dir)
+    if foreign:
+        raise CheckpointError(f"{run_dir} is not a run directory (it holds "
+                              f"{', '.join(foreign[:5])}): choose another run directory; "
+                              "nothing was written")
+    if list_states(run_dir):
+        raise CheckpointError(f"{state_dir(run_dir)} holds the states of an earlier learner: go "
+                              f"on from them with {resume} {run_dir}, or choose another run "
+                              "directory")
+    if (run_dir / "learner_summary.json").is_file():
+        raise CheckpointError(f"{run_dir} holds a finished run: choose another run directory "
+                              "(or delete this one yourself); nothing was written")
 
 
 def latest_state(run_dir: Path) -> tuple[Path, dict[str, np.ndarray], dict[str, Any]]:
