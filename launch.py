@@ -33,9 +33,11 @@ def config_options(f):  # type: ignore[no-untyped-def]
         click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path),
                      help="A resolved config.json (as written into a run directory); other "
                           "config options then must not be given."),
-        click.option("--profile", type=click.Choice(["quick", "paper"]), default="quick",
-                     show_default=True, help="Named preset: quick (rays, CPU minutes) or paper "
-                                             "(the paper's table; pixels, for a GPU)."),
+        click.option("--profile", type=click.Choice(["quick", "pixels", "paper"]), default="quick",
+                     show_default=True, help="Named preset: quick (rays, CPU minutes), pixels "
+                                             "(quick's DQN on pixels with the paper's network, "
+                                             "CPU hours) or paper (the paper's table; pixels, "
+                                             "for a GPU)."),
         click.option("--task", type=click.Choice(TASK_NAMES), help="Task to train on."),
         click.option("--obs", type=click.Choice(["pixels", "rays"]), help="Observation mode."),
         click.option("--seed", type=click.IntRange(min=0), help="Seed of the whole run."),
@@ -431,12 +433,14 @@ def demo(task: str, obs: str, episodes: int, seed: int) -> None:
 
 
 @cli.command()
-@click.option("--profile", type=click.Choice(["quick", "smoke", "paper"]), default="quick",
-              show_default=True,
+@click.option("--profile", type=click.Choice(["quick", "smoke", "pixels", "paper"]),
+              default="quick", show_default=True,
               help="quick: rays, frame counts scaled by 0.015, 3 experts, 10 seeds on the target "
                    "task and 10 on the clutter task (numpy-dqn), about 66 min on 2 cores; smoke: "
-                   "the same schedules, 1 expert, 2 seeds, target task only, 7 min; paper: the "
-                   "paper's table, for a GPU and days.")
+                   "the same schedules, 1 expert, 2 seeds, target task only, 7 min; pixels: the "
+                   "quick schedules on pixels with the paper's network, 1 expert, 3 seeds "
+                   "(torch-dqn), about 3 h on 2 cores; paper: the paper's table, for a GPU and "
+                   "days.")
 @click.option("--out", "exp_dir", type=click.Path(file_okay=False, path_type=Path),
               help="Experiment directory (default: runs/experiment-PROFILE).")
 @click.option("--seeds", type=click.IntRange(min=1), help="Seeds per configuration "
@@ -452,8 +456,8 @@ def demo(task: str, obs: str, episodes: int, seed: int) -> None:
               help="Write every run's config and print one command per run not yet complete, "
                    "for a scheduler; train nothing.")
 @click.option("--backend", default=None, callback=check_backend,
-              help="Learner backend of every run (default: the profile's: numpy-dqn for quick, "
-                   "torch-dqn for paper).")
+              help="Learner backend of every run (default: the profile's: numpy-dqn for quick "
+                   "and smoke, torch-dqn for pixels and paper).")
 @progress_option
 def experiment(profile, exp_dir, seeds, parallel, expert, student_init, print_commands, backend,
                progress) -> None:  # type: ignore[no-untyped-def]
@@ -593,6 +597,18 @@ def bench_learner(repeats: int, device: str) -> None:
     main(repeats, "cpu" if device == "auto" else device)
 
 
+@bench.command("pixels")
+@click.option("--updates", type=click.IntRange(min=5), default=30, show_default=True,
+              help="Updates per run.")
+@click.option("--repeats", type=click.IntRange(min=1), default=3, show_default=True)
+def bench_pixels(updates: int, repeats: int) -> None:
+    """What a pixel update costs on the CPU and what each lever buys: network, memory format,
+    bf16, threads against runs, replay sampling."""
+    from benchmarks.pixel_speed import main
+
+    main(updates, repeats)
+
+
 @bench.command("protocol")
 @click.option("--frames", type=click.IntRange(min=1000), default=100_000, show_default=True)
 @click.option("--repeats", type=click.IntRange(min=1), default=5, show_default=True)
@@ -606,11 +622,17 @@ def bench_protocol(frames: int, repeats: int) -> None:
 @bench.command("pipeline")
 @click.option("--frames", type=click.IntRange(min=10_000), default=30_000, show_default=True)
 @click.option("--repeats", type=click.IntRange(min=1), default=3, show_default=True)
-def bench_pipeline(frames: int, repeats: int) -> None:
-    """End-to-end frames/s of train over the slower stage's standalone rate."""
+@click.option("--profile", type=click.Choice(["quick", "pixels"]), default="quick",
+              show_default=True, help="quick (rays) or pixels (the paper's network).")
+def bench_pipeline(frames: int, repeats: int, profile: str) -> None:
+    """End-to-end frames/s of train over the slower stage's standalone rate, and the game's
+    frames/s over the learner's."""
     from benchmarks.pipeline import main
 
-    main(frames, repeats)
+    try:
+        main(frames, repeats, profile)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--frames") from None
 
 
 @bench.command("eval")

@@ -4,7 +4,8 @@
 (rebuilding pixel stacks) and run ``TorchDQN.update``. "minimal" is the loop a user would write
 by hand (CleanRL style): the same network, a batch already in tensors, plain Adam, one forward
 pass per network call. Runs alternate between the two so that machine noise hits both alike;
-the figure is the ratio of the medians (target >= 1.0).
+the figure is the ratio of the medians (target >= 1.0 for rays, issue 13's >= 0.9 for pixels,
+where both sides pay for the same convolutions and the sampling is what ours adds).
 """
 
 from __future__ import annotations
@@ -70,10 +71,11 @@ def minimal_loop(arch, batch, device: torch.device, gamma: float = 0.99):  # typ
     return step
 
 
-def measure(obs: str, updates: int, repeats: int, device: str = "cpu") -> dict[str, object]:
+def measure(obs: str, updates: int, repeats: int, device: str = "cpu",
+            network: str = "auto") -> dict[str, object]:
     replay = filled_replay(obs, 3000 if obs == "rays" else 1500)
     spec = env_spec(EnvConfig(obs=obs))
-    arch = arch_for(spec, hidden=DQNConfig().hidden)
+    arch = arch_for(spec, DQNConfig().hidden, network)
     dev = torch_device(device)
     ours_backend = TorchDQN(arch, DQNConfig(), seed=0, device=device)
     rng = np.random.default_rng(0)
@@ -98,7 +100,7 @@ def measure(obs: str, updates: int, repeats: int, device: str = "cpu") -> dict[s
             rates[name].append(updates / (time.perf_counter() - start))
     ours_median = statistics.median(rates["ours"])
     minimal_median = statistics.median(rates["minimal"])
-    return {"obs": obs, "ours": ours_median, "minimal": minimal_median,
+    return {"obs": obs, "network": arch.name, "ours": ours_median, "minimal": minimal_median,
             "ratio": ours_median / minimal_median, "runs": rates}
 
 
@@ -107,10 +109,14 @@ def main(repeats: int = 5, device: str = "cpu") -> list[dict[str, object]]:
     print(f"learner updates/s at batch 32 on {device} (1 torch thread), median of {repeats} "
           "alternating runs")
     rows = []
-    for obs, updates in (("rays", 300), ("pixels", 15 if device == "cpu" else 300)):
-        row = measure(obs, updates, repeats, device)
-        verdict = "meets" if row["ratio"] >= 1.0 else "MISSES"
-        print(f"  {obs:6s} ours {row['ours']:8.1f}/s  minimal loop {row['minimal']:8.1f}/s  "
-              f"ratio {row['ratio']:.2f}  {verdict} target 1.0")
+    pixel_updates = 30 if device == "cpu" else 300
+    for obs, network, updates, target in (
+            ("rays", "auto", 300, 1.0),
+            ("pixels", "mnih2013_dueling_cnn", pixel_updates, 0.9),  # issue 13's target
+            ("pixels", "nature_dueling_cnn", pixel_updates, 0.9)):
+        row = measure(obs, updates, repeats, device, network)
+        verdict = "meets" if row["ratio"] >= target else "MISSES"
+        print(f"  {obs:6s} {str(row['network']):22s} ours {row['ours']:8.1f}/s  minimal loop "
+              f"{row['minimal']:8.1f}/s  ratio {row['ratio']:.2f}  {verdict} target {target}")
         rows.append(row)
     return rows

@@ -4,10 +4,12 @@
   against a null learner that acks at once and serves the same weights for every version;
 * learner alone: the real learner ingest (replay inserts, episode metrics, one update every
   ``train_period`` frames, weight snapshots) fed with recorded Transitions messages, no socket;
-* end to end: ``train`` on the quick profile; frames/s over the part of the run after
-  ``warmup`` frames (so that start-up and the update-free first frames do not count).
+* end to end: ``train`` on the profile (quick, or pixels with the paper's network); frames/s
+  over the part of the run after ``warmup`` frames (so that start-up and the update-free first
+  frames do not count).
 
-Target (issue 3): efficiency >= 0.9.
+Targets: efficiency >= 0.9 (issue 3; issue 13 for pixels); the game alone >= 3 x the learner
+alone (issue 13: the game never limits a run).
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiment.config import RunConfig, quick_profile, with_overrides
+from experiment.config import PROFILES, RunConfig, with_overrides
 from experiment.run import free_endpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,7 +39,7 @@ def null_learner(endpoint: str, config_json: str) -> None:
     from protocol.transport import LearnerChannel
 
     config = from_dict(RunConfig, json.loads(config_json))
-    arch = arch_for(env_spec(config.env), hidden=config.learner.dqn.hidden)
+    arch = arch_for(env_spec(config.env), config.learner.dqn.hidden, config.learner.dqn.network)
     params = init_params(arch, np.random.default_rng(0))
     channel = LearnerChannel(endpoint)
     big = 1 << 40
@@ -92,7 +94,7 @@ def learner_alone(config: RunConfig, frames: int, warmup: int) -> float:
     torch.set_num_threads(1)
     batches = record_batches(config, warmup + frames)
     spec = env_spec(config.env)
-    arch = arch_for(spec, hidden=config.learner.dqn.hidden)
+    arch = arch_for(spec, config.learner.dqn.hidden, config.learner.dqn.network)
     with tempfile.TemporaryDirectory() as tmp:
         backend = make_backend("torch-dqn", arch, config.learner.dqn, seed=0, device="cpu")
         server = LearnerServer(config.learner, spec, arch, backend, seed=0, config_hash="x",
@@ -156,13 +158,26 @@ def end_to_end(config: RunConfig, warmup: int) -> float:
     return (last["frames"] - first["frames"]) / (last["seconds"] - first["seconds"])
 
 
-def main(frames: int = 30_000, repeats: int = 3) -> dict[str, float]:
-    config = quick_profile()
-    warmup = 5_000
-    print(f"pipeline efficiency, quick profile (rays), {frames:,} frames, median of {repeats}; "
+def main(frames: int = 30_000, repeats: int = 3, profile: str = "quick") -> dict[str, float]:
+    config = PROFILES[profile]()
+    # Past the first updates: the quick profile starts at 1,000 frames, pixels at 5,000.
+    warmup = config.learner.learning_starts + 4_000
+    if frames <= warmup + 1_000:
+        raise ValueError(f"--frames must exceed {warmup + 1_000:,} for the {profile} profile "
+                         f"(its measured part starts at frame {warmup:,})")
+    print(f"pipeline efficiency, {profile} profile ({config.env.obs}, "
+          f"{config.learner.dqn.network} network), {frames:,} frames, median of {repeats}; "
           "learner-alone and end-to-end runs alternate so that machine noise hits both alike")
-    game = statistics.median(game_alone(config, frames) for _ in range(repeats))
-    print(f"  game alone     {game:10,.0f} frames/s")
+    # The game at its final ε acts with the network on 90% of its steps: its slowest, late in
+    # a run (at ε 1 it would hardly run the network at all).
+    from dataclasses import replace
+
+    from game.policy import EpsilonSchedule
+
+    final = config.acting.epsilon.end
+    late = replace(config, acting=replace(config.acting, epsilon=EpsilonSchedule(final, final, 1)))
+    game = statistics.median(game_alone(late, frames) for _ in range(repeats))
+    print(f"  game alone     {game:10,.0f} frames/s (at ε {final}, acting with the network)")
     learners, e2es, ratios = [], [], []
     for _ in range(repeats):
         learners.append(learner_alone(config, frames - warmup, warmup))
@@ -175,4 +190,9 @@ def main(frames: int = 30_000, repeats: int = 3) -> dict[str, float]:
     verdict = "meets" if efficiency >= 0.9 else "MISSES"
     print(f"  efficiency     {efficiency:10.2f}  (per pair: {', '.join(f'{r:.2f}' for r in ratios)})"
           f"  {verdict} target 0.9")
-    return {"game": game, "learner": learner, "end_to_end": e2e, "efficiency": efficiency}
+    headroom = game / learner
+    verdict = "meets" if headroom >= 3 else "MISSES"
+    print(f"  game / learner {headroom:10.2f}  (the game acting with the network against the "
+          f"learner at its update period)  {verdict} target 3")
+    return {"game": game, "learner": learner, "end_to_end": e2e, "efficiency": efficiency,
+            "game_over_learner": headroom}

@@ -86,8 +86,9 @@ def quick_profile() -> RunConfig:
 
 
 def paper_profile() -> RunConfig:
-    """The paper's table: pixels, replay 50,000, batch 32, γ 0.99, Adam 0.001, ε 1 → 0.1 over 1M
-    frames. Its budget is for a GPU: the paper trains 50,000 episodes (about 4.3M frames)."""
+    """The paper's table: pixels with the paper's network (``mnih2013_dueling_cnn``) and its
+    squared TD error, replay 50,000, batch 32, γ 0.99, Adam 0.001, ε 1 → 0.1 over 1M frames. Its
+    budget is for a GPU: the paper trains 50,000 episodes (about 4.3M frames)."""
     return RunConfig(env=EnvConfig(obs="pixels"),
                      acting=ActingConfig(epsilon=EpsilonSchedule(paper.EPSILON_START,
                                                                  paper.EPSILON_FINAL,
@@ -96,12 +97,32 @@ def paper_profile() -> RunConfig:
                      # A pixel state holds the 354 MB replay (1.6 s to write here): one every
                      # 25,000 frames; the game holds up to two periods of transitions that the
                      # oldest kept state lacks (50,000 x 7.2 kB, about 360 MB).
-                     learner=LearnerConfig(learning_starts=10_000, train_period=4,
+                     learner=LearnerConfig(dqn=DQNConfig(loss="squared",
+                                                         network="mnih2013_dueling_cnn"),
+                                           learning_starts=10_000, train_period=4,
                                            credit_window=4_000, state_period=25_000),
                      total_frames=paper.BUDGET, eval=EvalConfig(period=50_000, episodes=50))
 
 
-PROFILES = {"quick": quick_profile, "paper": paper_profile}
+def pixels_profile() -> RunConfig:
+    """The quick profile's DQN on pixels with the paper's network (``mnih2013_dueling_cnn``):
+    the observation and the network are the only changes, so a pixel result and a rays result
+    differ by what the agent sees. Pixels learn more slowly, so the budget is 250,000 frames with
+    ε annealed over the first 100,000; one update every 4 frames (Nature DQN's period), the
+    paper's replay of 50,000 frames, a state every 50,000 frames (a pixel state holds the ~354 MB
+    replay) and an evaluation point every 10,000."""
+    quick = quick_profile()
+    return replace(
+        quick, env=EnvConfig(obs="pixels"),
+        acting=replace(quick.acting, epsilon=EpsilonSchedule(paper.EPSILON_START,
+                                                             paper.EPSILON_FINAL, 100_000),
+                       weight_period=1_000, weight_lag=1_000),
+        learner=replace(quick.learner, train_period=4, learning_starts=5_000,
+                        credit_window=4_000, state_period=50_000),
+        total_frames=250_000, eval=EvalConfig(period=10_000, episodes=50))
+
+
+PROFILES = {"quick": quick_profile, "pixels": pixels_profile, "paper": paper_profile}
 
 
 # ------------------------------------------------------------------------------- JSON and hash
@@ -143,9 +164,18 @@ def from_dict(cls: type, data: Any, where: str = "") -> Any:
     return cls(**kwargs)
 
 
+def _hashed(config: Any) -> Any:
+    """``to_dict`` without the fields marked ``later`` that hold their default: a field added
+    after runs were kept leaves those runs' hashes as they were."""
+    if is_dataclass(config):
+        return {f.name: _hashed(getattr(config, f.name)) for f in fields(config)
+                if not (f.metadata.get("later") and getattr(config, f.name) == f.default)}
+    return to_dict(config)
+
+
 def config_hash(config: RunConfig) -> str:
     """A short, stable hash of the config (sorted-key JSON, SHA-256, 16 hex digits)."""
-    text = json.dumps(to_dict(config), sort_keys=True, separators=(",", ":"))
+    text = json.dumps(_hashed(config), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 

@@ -18,11 +18,11 @@ import numpy as np
 from game.env import CollisionAvoidanceEnv, observation_shape
 from game.policy import greedy
 from protocol.checkpoint import CheckpointError, load_weights
-from protocol.models import ArchSpec, q_values
+from protocol.models import CNNS, ArchSpec, q_values
 
 
 def obs_mode_of(arch_name: str) -> str:
-    return "pixels" if arch_name == "nature_dueling_cnn" else "rays"
+    return "pixels" if arch_name in CNNS else "rays"
 
 
 def check_fits(arch_in_shape: tuple[int, ...], obs: str, n_rays: int, path: Path) -> None:

@@ -27,6 +27,12 @@ Profiles
       (at 5 seeds a paired sign-flip test cannot reach p < 0.05: its smallest p is 2/32).
     * ``smoke``: the quick profile's schedules with 1 expert and 2 seeds on the target task only:
       the whole pipeline in minutes (the README's test of the main job).
+    * ``pixels``: the quick profile's question on pixels with the paper's network
+      (``mnih2013_dueling_cnn``, torch-dqn): the same factor 0.015 (so every schedule, and the
+      target runs' 64,500 frames, are the rays profile's and the two tables compare like with
+      like), one source-task expert (the pixels run config, 250,000 frames: pixels learn the
+      source task more slowly than rays) and 3 seeds on the target task: what fits in about 3
+      hours on 2 CPU cores.
 
 Layout of the experiment directory
     ``experiment.json`` (profile, scale, the command, experts, tasks with their seeds and
@@ -54,7 +60,8 @@ import numpy as np
 
 from experiment import paper
 from experiment.config import (
-    RunConfig, config_hash, paper_profile, quick_profile, save_config, with_overrides,
+    RunConfig, config_hash, paper_profile, pixels_profile, quick_profile, save_config,
+    with_overrides,
 )
 from experiment.load import Configuration
 from experiment.run import DONE, ROOT
@@ -110,6 +117,7 @@ PROFILES = {
         sensitivity=(TargetTask("clutter", "sensitivity", 10,
                                 ("bootstrap", "copy_expert", "transfer_150k", "transfer_1m")),)),
     "smoke": ExperimentProfile("smoke", 0.015, 2, quick_profile(), "numpy-dqn"),
+    "pixels": ExperimentProfile("pixels", 0.015, 3, pixels_profile(), "torch-dqn"),
     "paper": ExperimentProfile("paper", 1.0, 10, paper_profile(), "torch-dqn", experts=3),
 }
 

@@ -91,7 +91,7 @@ def run_learner(config: RunConfig, run_dir: Path, endpoint: str, device: str = "
 
         torch.set_num_threads(threads)
     spec = env_spec(config.env)
-    arch = arch_for(spec, hidden=config.learner.dqn.hidden)
+    arch = arch_for(spec, config.learner.dqn.hidden, config.learner.dqn.network)
     model = build_backend(config, arch, backend, device)
     server = LearnerServer(config.learner, spec, arch, model, seed=config.seed,
                            config_hash=config_hash(config), run_dir=run_dir, endpoint=endpoint,

@@ -14,9 +14,12 @@ Choices the paper leaves open, and why:
 * ``learning_starts`` 1,000 frames: enough for the first mini-batches to span many episodes.
 * ``reward_scale`` 0.01: the rewards are +200, -900 and -1; scaled, the TD errors stay within a
   few units, where the Huber loss (delta 1) and Adam at 0.001 behave.
-* ``huber_delta`` 1: a deviation, not a choice left open: the paper's loss is the squared TD
-  error, L_i = E[(y_i - Q(s, a))^2]. Huber is quadratic within δ of the target, so on scaled
-  rewards the two differ only for TD errors above one unit (100 reward points).
+* ``loss`` "huber" with ``huber_delta`` 1: a deviation, not a choice left open: the paper's loss
+  is the squared TD error, L_i = E[(y_i - Q(s, a))^2] (``loss`` "squared", which the paper
+  profile uses). Huber is quadratic within δ of the target, so on scaled rewards the two differ
+  only for TD errors above one unit (100 reward points).
+* ``network`` "auto": the dueling MLP for rays and the paper's pixel network
+  (``mnih2013_dueling_cnn``, ``protocol/models.py``) for pixels; ``nature_dueling_cnn`` by name.
 * ``grad_clip_norm`` 10: a guard against the rare -900 surprise, not a tuning knob.
 """
 
@@ -26,8 +29,14 @@ import math
 from dataclasses import dataclass, field
 
 from protocol.messages import DEFAULT_MAX_MESSAGE_BYTES
+from protocol.models import ARCH_NAMES
 
 DEVICES = ("auto", "cpu", "cuda")
+LOSSES = ("huber", "squared")
+NETWORKS = ("auto", *ARCH_NAMES)
+# Fields added after runs were kept: at their default they are left out of the config hash, so a
+# run written before them keeps its hash (``experiment.config.config_hash``).
+LATER = {"later": True}
 
 
 @dataclass(frozen=True)
@@ -56,6 +65,11 @@ class DQNConfig:
     grad_clip_norm: float = 10.0  # max global gradient L2 norm
     reward_scale: float = 0.01  # factor applied to the game's rewards before the TD target
     hidden: tuple[int, ...] = (256, 256)  # [units] hidden layers of the rays MLP
+    # The TD loss: "huber" (delta huber_delta) or "squared", the paper's (y - Q(s, a))^2.
+    loss: str = field(default="huber", metadata=LATER)
+    # The network (protocol.models): "auto" (the MLP for rays, mnih2013_dueling_cnn for pixels)
+    # or an architecture by name.
+    network: str = field(default="auto", metadata=LATER)
 
     def __post_init__(self) -> None:
         for name in ("lr", "huber_delta", "grad_clip_norm", "reward_scale", "adam_eps"):
@@ -75,6 +89,10 @@ class DQNConfig:
             value = getattr(self, name)
             if type(value) is not int or value < 1:
                 raise ValueError(f"DQNConfig.{name} must be an int >= 1, got {value!r}")
+        if self.loss not in LOSSES:
+            raise ValueError(f"DQNConfig.loss must be one of {LOSSES}, got {self.loss!r}")
+        if self.network not in NETWORKS:
+            raise ValueError(f"DQNConfig.network must be one of {NETWORKS}, got {self.network!r}")
         if not self.hidden or any(type(h) is not int or h < 1 for h in self.hidden):
             raise ValueError(f"DQNConfig.hidden must be positive ints, got {self.hidden!r}")
 

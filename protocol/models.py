@@ -12,7 +12,22 @@ weight is ``(out, in)``, a conv weight is ``(out_channels, in_channels, kh, kw)`
     value.weight (1, hL)   value.bias (1,)         V = value(x)
     advantage.weight (A, hL)  advantage.bias (A,)  Adv = advantage(x)
 
-``nature_dueling_cnn`` (pixels; ``in_shape = (C, H, W)`` uint8, (4, 84, 84) in the paper)::
+``mnih2013_dueling_cnn`` (pixels; the paper's network: "the same as the original DQN paper
+(Mnih et al., 2013)", with the paper's dueling heads; ``in_shape = (C, H, W)`` uint8)::
+
+    x = obs / 255                                          (float32, inside the net)
+    conv1.weight (16, C, 8, 8)   conv1.bias (16,)   stride 4, no padding, relu
+    conv2.weight (32, 16, 4, 4)  conv2.bias (32,)   stride 2, no padding, relu
+    flatten (32, h2, w2) in C order -> F features        (84x84: 20 -> 9, F = 2592)
+    value_fc.weight (256, F)      value_fc.bias (256,)      relu
+    value.weight (1, 256)         value.bias (1,)           V
+    advantage_fc.weight (256, F)  advantage_fc.bias (256,)  relu
+    advantage.weight (A, 256)     advantage.bias (A,)       Adv
+
+The 2013 network's one 256-unit layer becomes one 256-unit layer per stream, as Wang et al.
+(2016) split the Nature network's 512-unit layer into a value and an advantage stream.
+
+``nature_dueling_cnn`` (pixels; Mnih et al., 2015, with the same dueling heads)::
 
     x = obs / 255                                          (float32, inside the net)
     conv1.weight (32, C, 8, 8)   conv1.bias (32,)   stride 4, no padding, relu
@@ -41,11 +56,22 @@ from numpy.lib.stride_tricks import sliding_window_view
 if TYPE_CHECKING:  # only for the hint; messages imports this module, not the other way round
     from protocol.messages import EnvSpec
 
-ARCH_NAMES = ("dueling_mlp", "nature_dueling_cnn")
 NATURE_CONVS = (("conv1", 32, 8, 4), ("conv2", 64, 4, 2), ("conv3", 64, 3, 1))
 """(name, out_channels, kernel, stride) of the Nature DQN trunk."""
 NATURE_FC = 512
-"""Width of value_fc and advantage_fc."""
+"""Width of the Nature network's value_fc and advantage_fc."""
+MNIH2013_CONVS = (("conv1", 16, 8, 4), ("conv2", 32, 4, 2))
+"""(name, out_channels, kernel, stride) of the 2013 DQN trunk (the paper's network)."""
+MNIH2013_FC = 256
+"""Width of the paper network's value_fc and advantage_fc."""
+CNNS: dict[str, tuple[tuple[tuple[str, int, int, int], ...], int]] = {
+    "mnih2013_dueling_cnn": (MNIH2013_CONVS, MNIH2013_FC),
+    "nature_dueling_cnn": (NATURE_CONVS, NATURE_FC),
+}
+"""Each pixel network's (trunk, stream width): the table every CNN function here reads."""
+ARCH_NAMES = ("dueling_mlp", *CNNS)
+PAPER_CNN = "mnih2013_dueling_cnn"
+"""The pixel network a config gets unless it names one (``DQNConfig.network``)."""
 
 Shape = tuple[int, ...]
 
@@ -54,7 +80,7 @@ Shape = tuple[int, ...]
 class ArchSpec:
     """Which network the learner trains and the game acts with.
 
-    name: "dueling_mlp" (rays) or "nature_dueling_cnn" (pixels).
+    name: "dueling_mlp" (rays), "mnih2013_dueling_cnn" or "nature_dueling_cnn" (pixels).
     in_shape: one observation as the network sees it, e.g. (27,) or (4, 84, 84).
     n_actions: A, the number of Q-values per observation.
     hidden: MLP hidden sizes h1..hL (ignored by the CNN, still validated).
@@ -74,11 +100,16 @@ class ArchSpec:
             raise ValueError(f"ArchSpec.n_actions: expected an int >= 1, got {self.n_actions!r}")
         if self.name == "dueling_mlp" and len(self.in_shape) != 1:
             raise ValueError(f"ArchSpec.in_shape: dueling_mlp takes (d,), got {self.in_shape}")
-        if self.name == "nature_dueling_cnn":
+        if self.name in CNNS:
             if len(self.in_shape) != 3:
-                raise ValueError(f"ArchSpec.in_shape: nature_dueling_cnn takes (C, H, W), "
+                raise ValueError(f"ArchSpec.in_shape: {self.name} takes (C, H, W), "
                                  f"got {self.in_shape}")
-            conv_output_shape(self.in_shape)  # raises when the image is too small for the trunk
+            conv_output_shape(self.in_shape, self.name)  # raises when the image is too small
+
+    @property
+    def is_cnn(self) -> bool:
+        """Whether the network takes uint8 pixels (a CNN) rather than float32 rays."""
+        return self.name in CNNS
 
 
 def _require_dims(where: str, dims: object) -> None:
@@ -86,15 +117,17 @@ def _require_dims(where: str, dims: object) -> None:
         raise ValueError(f"{where}: expected a non-empty tuple of ints >= 1, got {dims!r}")
 
 
-def conv_output_shape(in_shape: Shape) -> Shape:
-    """(64, h3, w3) that the Nature trunk makes of a (C, H, W) input; (64, 7, 7) for 84x84."""
+def conv_output_shape(in_shape: Shape, name: str = "nature_dueling_cnn") -> Shape:
+    """(channels, h, w) that network ``name``'s trunk makes of a (C, H, W) input: (64, 7, 7) for
+    the Nature network at 84x84, (32, 9, 9) for the paper's."""
+    convs = CNNS[name][0]
     _, h, w = in_shape
-    for name, _, kernel, stride in NATURE_CONVS:
+    for layer, _, kernel, stride in convs:
         h, w = (h - kernel) // stride + 1, (w - kernel) // stride + 1
         if h < 1 or w < 1:
-            raise ValueError(f"ArchSpec.in_shape: {in_shape} is too small for {name} "
+            raise ValueError(f"ArchSpec.in_shape: {in_shape} is too small for {name}'s {layer} "
                              f"(kernel {kernel})")
-    return (NATURE_CONVS[-1][1], h, w)
+    return (convs[-1][1], h, w)
 
 
 def param_shapes(arch: ArchSpec) -> list[tuple[str, Shape]]:
@@ -111,14 +144,15 @@ def param_shapes(arch: ArchSpec) -> list[tuple[str, Shape]]:
         linear("value", 1, sizes[-1])
         linear("advantage", arch.n_actions, sizes[-1])
         return shapes
+    convs, fc = CNNS[arch.name]
     channels = arch.in_shape[0]
-    for name, out, kernel, _ in NATURE_CONVS:
+    for name, out, kernel, _ in convs:
         shapes += [(f"{name}.weight", (out, channels, kernel, kernel)), (f"{name}.bias", (out,))]
         channels = out
-    features = math.prod(conv_output_shape(arch.in_shape))
+    features = math.prod(conv_output_shape(arch.in_shape, arch.name))
     for head, width in (("value", 1), ("advantage", arch.n_actions)):
-        linear(f"{head}_fc", NATURE_FC, features)
-        linear(head, width, NATURE_FC)
+        linear(f"{head}_fc", fc, features)
+        linear(head, width, fc)
     return shapes
 
 
@@ -147,14 +181,14 @@ def q_values(arch: ArchSpec, params: Mapping[str, np.ndarray], obs: np.ndarray) 
         if p is None or p.shape != shape or p.dtype != np.float32:
             got = "missing" if p is None else f"{p.shape} {p.dtype}"
             raise ValueError(f"params[{name!r}]: expected {shape} float32, got {got}")
-    want = np.uint8 if arch.name == "nature_dueling_cnn" else np.float32
+    want = np.uint8 if arch.is_cnn else np.float32
     if obs.dtype != want or obs.shape[1:] != arch.in_shape or obs.ndim != len(arch.in_shape) + 1:
         raise ValueError(f"obs: expected (B, *{arch.in_shape}) {np.dtype(want)}, "
                          f"got {obs.shape} {obs.dtype}")
-    if arch.name == "nature_dueling_cnn":
+    if arch.is_cnn:
         # NHWC inside the trunk: the im2col windows then come out in torch's (C, kh, kw) order.
         x = (obs.astype(np.float32) / np.float32(255.0)).transpose(0, 2, 3, 1)
-        for name, _, _, stride in NATURE_CONVS:
+        for name, _, _, stride in CNNS[arch.name][0]:
             x = _relu(conv2d_nhwc(x, params[f"{name}.weight"], params[f"{name}.bias"], stride))
         flat = x.transpose(0, 3, 1, 2).reshape(len(obs), -1)  # (C, h, w) in C order: the layout
         value_in = _relu(_linear(flat, params, "value_fc"))
@@ -189,10 +223,16 @@ def _relu(x: np.ndarray) -> np.ndarray:
     return np.maximum(x, np.float32(0.0))
 
 
-def arch_for(env: EnvSpec, hidden: Shape = (256, 256)) -> ArchSpec:
-    """The paper's network for an env: the Nature dueling CNN for pixels, the MLP for rays."""
-    if env.obs_mode == "pixels":
-        return ArchSpec("nature_dueling_cnn", env.obs_shape, env.n_actions, hidden)
-    if env.obs_mode == "rays":
-        return ArchSpec("dueling_mlp", env.obs_shape, env.n_actions, hidden)
-    raise ValueError(f"EnvSpec.obs_mode: expected 'pixels' or 'rays', got {env.obs_mode!r}")
+def arch_for(env: EnvSpec, hidden: Shape = (256, 256), network: str = "auto") -> ArchSpec:
+    """The network for an env: ``network`` by name, or with "auto" the paper's dueling CNN
+    (``mnih2013_dueling_cnn``) for pixels and the dueling MLP for rays."""
+    if env.obs_mode not in ("pixels", "rays"):
+        raise ValueError(f"EnvSpec.obs_mode: expected 'pixels' or 'rays', got {env.obs_mode!r}")
+    if network == "auto":
+        network = PAPER_CNN if env.obs_mode == "pixels" else "dueling_mlp"
+    if network not in ARCH_NAMES:
+        raise ValueError(f"network: expected 'auto' or one of {ARCH_NAMES}, got {network!r}")
+    if (network in CNNS) != (env.obs_mode == "pixels"):
+        kind = "a CNN, which takes pixels" if network in CNNS else "an MLP, which takes rays"
+        raise ValueError(f"network {network!r} is {kind}, but the game gives {env.obs_mode}")
+    return ArchSpec(network, env.obs_shape, env.n_actions, hidden)

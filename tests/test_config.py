@@ -1,7 +1,9 @@
-"""A run's config.json is written atomically: its readers never see half a file."""
+"""A run's config.json: written atomically (its readers never see half a file), its hash stable
+across fields added later, and the profiles' networks and losses."""
 
 from __future__ import annotations
 
+import json
 import os
 import stat
 import threading
@@ -9,7 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from experiment.config import load_config, quick_profile, save_config, with_overrides
+from experiment.config import (
+    PROFILES, config_hash, load_config, quick_profile, save_config, to_dict, with_overrides,
+)
+from learner.config import DQNConfig
 
 
 def test_a_reader_never_sees_a_half_written_config(tmp_path: Path) -> None:
@@ -69,3 +74,43 @@ def test_an_edited_config_is_refused_with_the_way_through(tmp_path: Path) -> Non
     del body["config_hash"]  # the documented way through
     path.write_text(json.dumps(body))
     assert load_config(path) == with_overrides(quick_profile(), seed=7)
+
+
+def test_fields_added_later_leave_older_runs_hashes_as_they_were(tmp_path: Path) -> None:
+    # 4bd93609404fdd64: the quick profile's hash as the kept experiment's expert runs recorded it
+    # before DQNConfig.loss and DQNConfig.network existed (results/quick-numpy's experiment).
+    assert config_hash(quick_profile()) == "4bd93609404fdd64"
+    squared = with_overrides(quick_profile(), **{"learner.dqn.loss": "squared"})
+    nature = with_overrides(quick_profile(), **{"learner.dqn.network": "nature_dueling_cnn"})
+    assert len({config_hash(quick_profile()), config_hash(squared), config_hash(nature)}) == 3
+    # A config.json written before the fields existed loads, with their defaults, and its hash.
+    old = {"config_hash": "4bd93609404fdd64", "config": to_dict(quick_profile())}
+    del old["config"]["learner"]["dqn"]["loss"], old["config"]["learner"]["dqn"]["network"]
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    assert load_config(tmp_path / "config.json") == quick_profile()
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("loss", "l1", "DQNConfig.loss must be one of"),
+    ("network", "resnet", "DQNConfig.network must be one of")])
+def test_loss_and_network_are_checked(field: str, value: str, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        DQNConfig(**{field: value})
+
+
+def test_the_profiles_networks_and_losses() -> None:
+    # The paper profile is the paper's network and loss; pixels is quick's DQN on that network.
+    from game.client import env_spec
+    from protocol.models import arch_for
+
+    for profile, network, loss in (("paper", "mnih2013_dueling_cnn", "squared"),
+                                   ("pixels", "mnih2013_dueling_cnn", "huber"),
+                                   ("quick", "dueling_mlp", "huber")):
+        config = PROFILES[profile]()
+        dqn = config.learner.dqn
+        assert arch_for(env_spec(config.env), dqn.hidden, dqn.network).name == network, profile
+        assert dqn.loss == loss, profile
+    quick, pixels = quick_profile(), PROFILES["pixels"]()
+    for name in ("al_alpha", "target_tau", "target_update_period", "policy_net", "lr", "gamma",
+                 "batch_size", "huber_delta", "reward_scale"):
+        assert getattr(pixels.learner.dqn, name) == getattr(quick.learner.dqn, name), name

@@ -187,6 +187,27 @@ def test_the_quick_profile_plans_three_experts_ten_seeds_and_the_clutter_task(tm
     assert smoke.tasks()[0].seeds == 2
 
 
+def test_the_pixels_profile_is_the_quick_question_on_pixels_with_the_papers_network(tmp_path):
+    from experiment.experiment import PROFILES, expert_runs, plan
+
+    pixels, quick = PROFILES["pixels"], PROFILES["quick"]
+    assert pixels.frame_scale == quick.frame_scale and pixels.backend == "torch-dqn"
+    (expert,) = expert_runs(tmp_path, pixels)
+    assert expert.config.env.obs == "pixels" and expert.config.total_frames == 250_000
+    best = expert.run_dir / "checkpoints" / "best.safetensors"
+    runs = plan(tmp_path, pixels, pixels.tasks(), [best], "expert")
+    rays = {r.name: r.config for r in plan(tmp_path, quick, quick.tasks(3), [best] * 3, "expert")
+            if r.config.env.task == "target"}
+    assert len(runs) == 6 * 3 and {r.name for r in runs} == set(rays)
+    for run in runs:  # the rays run's schedules exactly; only what is seen and the net differ
+        config, twin = run.config, rays[run.name]
+        assert config.env.obs == "pixels" and config.learner.dqn.network == "auto"
+        assert config.total_frames == twin.total_frames == 64_500
+        assert config.acting.epsilon == twin.acting.epsilon
+        assert config.acting.transfer == twin.acting.transfer
+        assert config.eval.period == twin.eval.period
+
+
 def test_nothing_that_is_not_an_incomplete_runs_is_destroyed(tmp_path):
     from click.testing import CliRunner
 

@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 from safetensors.numpy import load_file, save_file
 
-from learner.backends.numpy_dqn import (NumpyDQN, protocol_views, backward, dueling, flat_layout, forward, huber,
+from learner.backends.numpy_dqn import (NumpyDQN, protocol_views, backward, dueling, flat_layout, forward, huber, squared,
                                         layer_views)
 from learner.config import DQNConfig
 from learner.replay import Batch
@@ -124,6 +124,13 @@ def test_huber_value_and_gradient_table() -> None:
     np.testing.assert_array_equal(grad, np.array([-1.0, -1.0, -0.5, 0.0, 0.25, 1.0], np.float32) / 6)
 
 
+def test_squared_loss_value_and_gradient_table() -> None:
+    diff = np.array([-3.0, -0.5, 0.0, 2.0], np.float32)
+    loss, grad = squared(diff)
+    assert loss == pytest.approx((9 + 0.25 + 0 + 4) / 4, rel=1e-6)
+    np.testing.assert_array_equal(grad, np.array([-6.0, -1.0, 0.0, 4.0], np.float32) / 4)
+
+
 # --------------------------------------------------------------------------- parity with torch
 def screened_batch(arch: ArchSpec, params: dict[str, np.ndarray], rng: np.random.Generator,
                    margin: float = 1e-5) -> Batch:
@@ -144,8 +151,10 @@ def screened_batch(arch: ArchSpec, params: dict[str, np.ndarray], rng: np.random
     (10.0, 100, {"target_update_period": 1, "target_tau": 0.05, "adam_eps": 1e-4}),
     (10.0, 100, {"al_alpha": 0.9}),
     (10.0, 100, {"al_alpha": 0.9, "target_update_period": 1, "target_tau": 0.05,
-                 "policy_net": "target"})],
-    ids=["clip-idle", "clip-binds", "polyak-eps", "advantage-learning", "policy-is-target"])
+                 "policy_net": "target"}),
+    (10.0, 100, {"loss": "squared"})],
+    ids=["clip-idle", "clip-binds", "polyak-eps", "advantage-learning", "policy-is-target",
+         "squared-loss"])
 def test_matches_torch_dqn_after_1_10_100_updates(one_torch_thread: object, grad_clip_norm: float,
                                                    updates: int, polyak: dict) -> None:
     """Clipping binds at 0.25 on every step (norms 0.5..1); 10 updates check that branch.

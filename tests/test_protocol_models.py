@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from protocol import ArchSpec, EnvSpec, arch_for, conv_output_shape, init_params, param_shapes, q_values
-from protocol.models import NATURE_CONVS, conv2d_nhwc
+from protocol.models import CNNS, conv2d_nhwc
 
 NATURE = ArchSpec("nature_dueling_cnn", (4, 84, 84), 5)
+PAPER = ArchSpec("mnih2013_dueling_cnn", (4, 84, 84), 5)
 
 
 def naive_conv(x: np.ndarray, weight: np.ndarray, bias: np.ndarray, stride: int) -> np.ndarray:
@@ -53,7 +54,22 @@ def test_nature_layout() -> None:
     assert sum(math.prod(s) for _, s in param_shapes(NATURE)) == 3_293_350  # counted by hand
 
 
-@pytest.mark.parametrize("arch", [NATURE, ArchSpec("dueling_mlp", (27,), 5),
+def test_paper_layout() -> None:
+    # Mnih et al. 2013: 16 8x8 stride 4, 32 4x4 stride 2, then 256 units (one layer per stream).
+    assert conv_output_shape((4, 84, 84), "mnih2013_dueling_cnn") == (32, 9, 9)
+    assert param_shapes(PAPER) == [
+        ("conv1.weight", (16, 4, 8, 8)), ("conv1.bias", (16,)),
+        ("conv2.weight", (32, 16, 4, 4)), ("conv2.bias", (32,)),
+        ("value_fc.weight", (256, 2592)), ("value_fc.bias", (256,)),
+        ("value.weight", (1, 256)), ("value.bias", (1,)),
+        ("advantage_fc.weight", (256, 2592)), ("advantage_fc.bias", (256,)),
+        ("advantage.weight", (5, 256)), ("advantage.bias", (5,)),
+    ]
+    # (16*4*64 + 16) + (32*16*16 + 32) + 2 (2592*256 + 256) + (256 + 1) + (5*256 + 5), by hand
+    assert sum(math.prod(s) for _, s in param_shapes(PAPER)) == 4_112 + 8_224 + 1_327_616 + 257 + 1_285
+
+
+@pytest.mark.parametrize("arch", [NATURE, PAPER, ArchSpec("dueling_mlp", (27,), 5),
                                   ArchSpec("dueling_mlp", (4,), 2, (3,))], ids=lambda a: a.name)
 def test_init_params_fit_the_layout(arch: ArchSpec) -> None:
     params = init_params(arch, np.random.default_rng(0))
@@ -67,12 +83,13 @@ def test_init_params_fit_the_layout(arch: ArchSpec) -> None:
 
 def observations(arch: ArchSpec, batch: int, seed: int = 1) -> np.ndarray:
     rng = np.random.default_rng(seed)
-    if arch.name == "nature_dueling_cnn":
+    if arch.is_cnn:
         return rng.integers(0, 256, (batch, *arch.in_shape), dtype=np.uint8)
     return rng.standard_normal((batch, *arch.in_shape)).astype(np.float32)
 
 
-@pytest.mark.parametrize("arch", [NATURE, ArchSpec("dueling_mlp", (27,), 4, (16, 8))], ids=lambda a: a.name)
+@pytest.mark.parametrize("arch", [NATURE, PAPER, ArchSpec("dueling_mlp", (27,), 4, (16, 8))],
+                         ids=lambda a: a.name)
 def test_q_values_shape_dtype_and_dueling_identity(arch: ArchSpec) -> None:
     params = init_params(arch, np.random.default_rng(0))
     obs = observations(arch, 3)
@@ -111,14 +128,16 @@ def test_im2col_conv_matches_naive_loop(k: int, stride: int, size: tuple[int, in
     np.testing.assert_allclose(got, naive_conv(x, weight, bias, stride), rtol=1e-4, atol=1e-4)
 
 
-def test_cnn_forward_matches_a_naive_reference() -> None:
-    # A non-square input leaves a (64, 2, 3) map, so a wrong flatten order would show.
-    arch = ArchSpec("nature_dueling_cnn", (4, 44, 52), 3)
-    assert conv_output_shape(arch.in_shape) == (64, 2, 3)
+@pytest.mark.parametrize("name, grid", [("nature_dueling_cnn", (64, 2, 3)),
+                                        ("mnih2013_dueling_cnn", (32, 4, 5))])
+def test_cnn_forward_matches_a_naive_reference(name: str, grid: tuple[int, int, int]) -> None:
+    # A non-square input leaves a non-square map, so a wrong flatten order would show.
+    arch = ArchSpec(name, (4, 44, 52), 3)
+    assert conv_output_shape(arch.in_shape, name) == grid
     params = init_params(arch, np.random.default_rng(2))
     obs = observations(arch, 2)
     x = obs / 255.0
-    for name, _, _, stride in NATURE_CONVS:
+    for name, _, _, stride in CNNS[arch.name][0]:
         x = np.maximum(naive_conv(x, params[f"{name}.weight"], params[f"{name}.bias"], stride), 0)
     flat = x.reshape(len(obs), -1)
 
@@ -151,14 +170,28 @@ def test_q_values_rejects_what_does_not_fit() -> None:
     (dict(name="dueling_mlp", in_shape=[4], n_actions=2), "ArchSpec.in_shape"),
     (dict(name="nature_dueling_cnn", in_shape=(4, 84), n_actions=2), "ArchSpec.in_shape"),
     (dict(name="nature_dueling_cnn", in_shape=(4, 35, 84), n_actions=2), "too small"),
+    (dict(name="mnih2013_dueling_cnn", in_shape=(4, 84, 19), n_actions=2), "too small"),
 ])
 def test_arch_spec_validation(kwargs: dict, field: str) -> None:
     with pytest.raises(ValueError, match=field):
         ArchSpec(**kwargs)
 
 
+def test_smallest_images_the_document_states() -> None:
+    # PROTOCOL.md, ArchSpec: H, W >= 20 for mnih2013_dueling_cnn, >= 36 for nature_dueling_cnn.
+    assert conv_output_shape((4, 20, 20), "mnih2013_dueling_cnn") == (32, 1, 1)
+    assert conv_output_shape((4, 36, 36), "nature_dueling_cnn") == (64, 1, 1)
+
+
 def test_arch_for() -> None:
     pixels = EnvSpec("lane_keep", "pixels", (4, 84, 84), (84, 84), "uint8", 5, 4)
     rays = EnvSpec("lane_keep", "rays", (27,), (27,), "float32", 3, 1)
-    assert arch_for(pixels) == ArchSpec("nature_dueling_cnn", (4, 84, 84), 5)
+    assert arch_for(pixels) == ArchSpec("mnih2013_dueling_cnn", (4, 84, 84), 5)  # the paper's
+    assert arch_for(pixels, network="nature_dueling_cnn") == NATURE
     assert arch_for(rays, hidden=(64,)) == ArchSpec("dueling_mlp", (27,), 3, (64,))
+    with pytest.raises(ValueError, match="takes pixels, but the game gives rays"):
+        arch_for(rays, network="mnih2013_dueling_cnn")
+    with pytest.raises(ValueError, match="takes rays, but the game gives pixels"):
+        arch_for(pixels, network="dueling_mlp")
+    with pytest.raises(ValueError, match="network: expected"):
+        arch_for(pixels, network="resnet")

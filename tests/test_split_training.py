@@ -220,15 +220,18 @@ def _is_zombie(pid: int) -> bool:
         return True
 
 
-def test_pixels_run_end_to_end_on_the_cpu(tmp_path):
+@pytest.mark.parametrize("network, conv1", [("auto", (16, 4, 8, 8)),  # the paper's network
+                                            ("nature_dueling_cnn", (32, 4, 8, 8))])
+def test_pixels_run_end_to_end_on_the_cpu(tmp_path, network, conv1):
     config = short_config(**{"env.obs": "pixels", "total_frames": 400,
                              "learner.learning_starts": 200, "learner.train_period": 4,
                              "acting.weight_period": 100, "acting.weight_lag": 100,
-                             "eval.final_episodes": 1})
+                             "eval.final_episodes": 1, "learner.dqn.network": network})
     summary = train(config, tmp_path / "px", device="cpu", progress=False)
     assert summary["frames"] == 400 and summary["updates"] == len(range(200, 401, 4))
     arch, params, _ = load_weights(tmp_path / "px" / "checkpoints" / "final.safetensors")
-    assert arch.name == "nature_dueling_cnn" and params["conv1.weight"].shape == (32, 4, 8, 8)
+    assert arch.name == {"auto": "mnih2013_dueling_cnn"}.get(network, network)
+    assert params["conv1.weight"].shape == conv1
     assert np.isfinite(summary["eval"]["mean_return"])
 
 

@@ -21,6 +21,7 @@ from protocol.models import ArchSpec, init_params, param_shapes, q_values
 RAYS = ArchSpec("dueling_mlp", (27,), 5, (256, 256))
 RAYS_ONE_LAYER = ArchSpec("dueling_mlp", (7,), 3, (16,))
 PIXELS = ArchSpec("nature_dueling_cnn", (4, 84, 84), 5)
+PAPER = ArchSpec("mnih2013_dueling_cnn", (4, 84, 84), 5)  # the paper's network (Mnih 2013)
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -35,7 +36,7 @@ def one_torch_thread() -> Iterator[None]:
 
 
 def random_obs(arch: ArchSpec, n: int, rng: np.random.Generator) -> np.ndarray:
-    if arch.name == "nature_dueling_cnn":
+    if arch.is_cnn:
         return rng.integers(0, 256, (n, *arch.in_shape), dtype=np.uint8)
     return rng.normal(size=(n, *arch.in_shape)).astype(np.float32)
 
@@ -53,7 +54,8 @@ def params_bytes(params: dict[str, np.ndarray]) -> list[tuple[str, bytes]]:
 
 
 # --------------------------------------------------------------------------- protocol parity
-@pytest.mark.parametrize("arch", [RAYS, RAYS_ONE_LAYER, PIXELS], ids=lambda a: f"{a.name}{a.hidden}")
+@pytest.mark.parametrize("arch", [RAYS, RAYS_ONE_LAYER, PIXELS, PAPER],
+                         ids=lambda a: f"{a.name}{a.hidden}")
 def test_torch_forward_matches_protocol_numpy_forward(arch: ArchSpec) -> None:
     rng = np.random.default_rng(0)
     params = init_params(arch, rng)
@@ -175,7 +177,7 @@ def test_bootstraps_through_the_target_network() -> None:
 
 
 # --------------------------------------------------------------------------- determinism, state
-@pytest.mark.parametrize("arch", [RAYS, PIXELS], ids=lambda a: a.name)
+@pytest.mark.parametrize("arch", [RAYS, PIXELS, PAPER], ids=lambda a: a.name)
 def test_same_seed_same_batches_bit_identical(arch: ArchSpec) -> None:
     config = DQNConfig(target_update_period=2)
     batches = [random_batch(arch, 32, np.random.default_rng(k)) for k in range(5)]
@@ -201,17 +203,18 @@ def test_target_syncs_every_period() -> None:
     assert agent.n_updates == 6
 
 
-def test_state_dict_round_trip_resumes_identically(tmp_path: Path) -> None:
+@pytest.mark.parametrize("arch", [RAYS, PAPER], ids=lambda a: a.name)
+def test_state_dict_round_trip_resumes_identically(tmp_path: Path, arch: ArchSpec) -> None:
     config = DQNConfig(target_update_period=4)
-    batches = [random_batch(RAYS, 32, np.random.default_rng(k)) for k in range(6)]
-    original = TorchDQN(RAYS, config, seed=0)
+    batches = [random_batch(arch, 32, np.random.default_rng(k)) for k in range(6)]
+    original = TorchDQN(arch, config, seed=0)
     for batch in batches[:3]:
         original.update(batch)
     state = original.state_dict()
     arrays = {k: v for k, v in state.items() if isinstance(v, np.ndarray)}
     assert set(state) - set(arrays) == {"n_updates"}
     save_file(arrays, str(tmp_path / "dqn.safetensors"))  # no pickle anywhere
-    restored = TorchDQN(RAYS, config, seed=99)
+    restored = TorchDQN(arch, config, seed=99)
     restored.load_state_dict({**load_file(str(tmp_path / "dqn.safetensors")), "n_updates": state["n_updates"]})
     for batch in batches[3:]:  # crosses a target sync at update 4
         assert original.update(batch) == restored.update(batch)

@@ -99,6 +99,11 @@ def huber(diff: np.ndarray, delta: float) -> tuple[float, np.ndarray]:
     return float(losses.mean()), np.clip(diff, -delta_, delta_) * diff.dtype.type(1.0 / diff.size)
 
 
+def squared(diff: np.ndarray) -> tuple[float, np.ndarray]:
+    """Mean squared error of `diff` (B,) (the paper's loss) and its gradient 2 diff / B."""
+    return float((diff * diff).mean()), diff * diff.dtype.type(2.0 / diff.size)
+
+
 def backward(layers: Layers, grads: Layers, x: np.ndarray, acts: Sequence[np.ndarray],
              dq_sa: np.ndarray, actions: np.ndarray) -> None:
     """Write dloss/dparams into `grads` (shaped as `layers`), given dloss/dQ(s, a) = dq_sa (B,).
@@ -214,7 +219,10 @@ class NumpyDQN:
             gap = q_target[:n].max(axis=1) - q_target[rows, batch.actions]
             target -= np.float32(cfg.al_alpha) * gap
         q_sa = q[rows, batch.actions]
-        loss, dq_sa = huber(q_sa - target, cfg.huber_delta)
+        if cfg.loss == "squared":
+            loss, dq_sa = squared(q_sa - target)
+        else:
+            loss, dq_sa = huber(q_sa - target, cfg.huber_delta)
         backward(self._layers, self._grad_layers, both, acts, dq_sa, batch.actions)
         grad_norm = self._clip_grad_norm()
         self._adam()

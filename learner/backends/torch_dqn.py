@@ -1,8 +1,9 @@
 """Dueling double DQN in torch, emitting the parameter layout owned by `protocol.models`.
 
-Networks: `dueling_mlp` (rays) and `nature_dueling_cnn` (pixels, uint8 in, /255 inside the net),
-laid out exactly as the `protocol.models` docstring says; the module attribute names (fc1, ...,
-value, advantage; conv1..conv3, value_fc, value, advantage_fc, advantage) are the parameter
+Networks: `dueling_mlp` (rays), `mnih2013_dueling_cnn` (the paper's) and `nature_dueling_cnn`
+(pixels, uint8 in, /255 inside the net), laid out exactly as the `protocol.models` docstring says;
+the module attribute names (fc1, ..., value, advantage; conv1, conv2[, conv3], value_fc, value,
+advantage_fc, advantage) are the parameter
 names, and their registration order is the wire order of `protocol.models.param_shapes`.
 Initial weights come from `protocol.models.init_params` with a numpy Generator seeded by
 `TorchDQN(seed=...)`, so the global torch RNG is never touched (modules are built on the meta
@@ -12,7 +13,8 @@ One `TorchDQN.update(batch)` is one Adam step:
 
     y    = reward_scale * r + gamma * (1 - terminated) * Q_target(s', argmax_a Q_online(s', a))
            - al_alpha * (max_b Q_target(s, b) - Q_target(s, a))      (advantage learning; 0: off)
-    loss = mean_B Huber_delta(Q_online(s, a) - y)
+    loss = mean_B Huber_delta(Q_online(s, a) - y)      (config.loss "huber")
+         or mean_B (Q_online(s, a) - y)^2             (config.loss "squared", the paper's)
     clip the global gradient L2 norm to grad_clip_norm; Adam step;
     every target_update_period updates: target <- target + tau (online - target)
         (tau = target_tau; 1 is a hard copy).
@@ -48,7 +50,7 @@ from torch import nn
 
 from learner.config import DEVICES, DQNConfig
 from learner.replay import Batch
-from protocol.models import NATURE_CONVS, NATURE_FC, conv_output_shape, init_params, param_shapes
+from protocol.models import CNNS, conv_output_shape, init_params, param_shapes
 
 
 class ArchLike(Protocol):
@@ -77,36 +79,56 @@ class DuelingMLP(nn.Module):
         # A plain list (not a ModuleList) so the parameter names stay fc1, fc2, ...
         self._trunk = [getattr(self, f"fc{i}") for i in range(1, len(sizes))]
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        x = obs
+    def prepare(self, obs: torch.Tensor) -> torch.Tensor:
+        """The network's input as ``body`` takes it: rays go in as they are."""
+        return obs
+
+    def body(self, x: torch.Tensor) -> torch.Tensor:
         for layer in self._trunk:
             x = F.relu(layer(x))
         return _dueling(self.value(x), self.advantage(x))
 
-
-class NatureDuelingCNN(nn.Module):
-    """`nature_dueling_cnn`: obs (B, C, H, W) uint8 -> Q (B, A)."""
-
-    def __init__(self, in_shape: tuple[int, int, int], n_actions: int) -> None:
-        super().__init__()
-        channels = in_shape[0]
-        for name, out, kernel, stride in NATURE_CONVS:
-            setattr(self, name, nn.Conv2d(channels, out, kernel, stride))
-            channels = out
-        features = math.prod(conv_output_shape(in_shape))
-        self.value_fc = nn.Linear(features, NATURE_FC)
-        self.value = nn.Linear(NATURE_FC, 1)
-        self.advantage_fc = nn.Linear(features, NATURE_FC)
-        self.advantage = nn.Linear(NATURE_FC, n_actions)
-        self._convs = [getattr(self, name) for name, *_ in NATURE_CONVS]
-
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        x = obs.to(torch.float32) / 255.0  # same float32 division as the numpy forward
+        return self.body(self.prepare(obs))
+
+
+class DuelingCNN(nn.Module):
+    """A pixel network of `protocol.models.CNNS` (`mnih2013_dueling_cnn`, `nature_dueling_cnn`):
+    obs (B, C, H, W) uint8 -> Q (B, A)."""
+
+    def __init__(self, name: str, in_shape: tuple[int, int, int], n_actions: int) -> None:
+        super().__init__()
+        convs, width = CNNS[name]
+        channels = in_shape[0]
+        for layer, out, kernel, stride in convs:
+            setattr(self, layer, nn.Conv2d(channels, out, kernel, stride))
+            channels = out
+        features = math.prod(conv_output_shape(in_shape, name))
+        self.value_fc = nn.Linear(features, width)
+        self.value = nn.Linear(width, 1)
+        self.advantage_fc = nn.Linear(features, width)
+        self.advantage = nn.Linear(width, n_actions)
+        self._convs = [getattr(self, layer) for layer, *_ in convs]
+        self.channels_last = False  # set by build_network with the weights' memory format
+
+    def prepare(self, obs: torch.Tensor) -> torch.Tensor:
+        """uint8 pixels -> float32 / 255 (the numpy forward's division), in the weights' memory
+        format. ``update`` prepares a batch once for the three networks' passes over it."""
+        if self.channels_last:  # convert the uint8 input (a quarter of the float bytes)
+            obs = obs.contiguous(memory_format=torch.channels_last)
+        return obs.to(torch.float32).div_(255.0)
+
+    def body(self, x: torch.Tensor) -> torch.Tensor:
         for conv in self._convs:
             x = F.relu(conv(x))
-        x = x.flatten(1)  # C order (64, 7, 7), as the protocol lays it out
+        # C order (channels, h, w), as the protocol lays it out (.reshape: a channels-last
+        # activation is not contiguous in that order, and flatten's view would fail).
+        x = x.reshape(len(x), -1)
         value = self.value(F.relu(self.value_fc(x)))
         return _dueling(value, self.advantage(F.relu(self.advantage_fc(x))))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.body(self.prepare(obs))
 
 
 def build_network(arch: ArchLike, rng: np.random.Generator | None = None,
@@ -119,11 +141,16 @@ def build_network(arch: ArchLike, rng: np.random.Generator | None = None,
     with torch.device("meta"):  # no default init, so no draw from the global torch RNG
         if arch.name == "dueling_mlp":
             net: nn.Module = DuelingMLP(arch.in_shape[0], tuple(arch.hidden), arch.n_actions)
-        elif arch.name == "nature_dueling_cnn":
-            net = NatureDuelingCNN(tuple(arch.in_shape), arch.n_actions)
+        elif arch.name in CNNS:
+            net = DuelingCNN(arch.name, tuple(arch.in_shape), arch.n_actions)
         else:
             raise ValueError(f"arch.name: unknown architecture {arch.name!r}")
     net = net.to_empty(device=device)
+    if isinstance(net, DuelingCNN) and torch.device(device).type == "cpu":
+        # NHWC convolutions: 1.33x the updates/s of NCHW for the paper's network on one CPU
+        # thread (``launch.py bench learner``); the same float32 arithmetic in another order.
+        net = net.to(memory_format=torch.channels_last)
+        net.channels_last = True
     if rng is None:
         with torch.no_grad():
             for p in net.parameters():
@@ -204,28 +231,34 @@ class TorchDQN:
         # tensor: about 25% more updates/s for the small rays MLP on one CPU thread.
         self._optim = torch.optim.Adam(self.online.parameters(), lr=config.lr, eps=config.adam_eps,
                                        fused=True)
-        self._obs_dtype = np.uint8 if arch.name == "nature_dueling_cnn" else np.float32
+        self._obs_dtype = np.uint8 if arch.name in CNNS else np.float32
         self.n_updates = 0  # [updates] Adam steps taken
 
     def update(self, batch: Batch) -> dict[str, float]:
         """One Adam step on the batch; returns loss [scaled], q_mean [reward units], grad_norm."""
         batch.check_fits(tuple(self.arch.in_shape), self.arch.n_actions, self._obs_dtype)
         cfg = self.config
-        obs, next_obs = self._tensor(batch.obs), self._tensor(batch.next_obs)
+        online, target_net = self.online, self.target
+        # Each batch is converted once (pixels: to float32 / 255), not once per network pass.
+        obs = online.prepare(self._tensor(batch.obs))
+        next_obs = online.prepare(self._tensor(batch.next_obs))
         actions = self._tensor(batch.actions)
         with torch.no_grad():
             if cfg.al_alpha:  # the target net on s too, for the advantage-learning term
-                q_target = self.target(torch.cat([obs, next_obs]))
-                q_target_s, next_q_target = q_target[:len(obs)], q_target[len(obs):]
+                q_target_s, next_q_target = target_net.body(obs), target_net.body(next_obs)
             else:
-                next_q_target = self.target(next_obs)
-            target = td_target(self._tensor(batch.rewards) * cfg.reward_scale, self.online(next_obs),
-                               next_q_target, self._tensor(batch.terminated), cfg.gamma)
+                next_q_target = target_net.body(next_obs)
+            target = td_target(self._tensor(batch.rewards) * cfg.reward_scale,
+                               online.body(next_obs), next_q_target,
+                               self._tensor(batch.terminated), cfg.gamma)
             if cfg.al_alpha:
                 gap = q_target_s.max(dim=1).values - q_target_s.gather(1, actions[:, None])[:, 0]
                 target = target - cfg.al_alpha * gap
-        q = self.online(obs).gather(1, actions[:, None]).squeeze(1)
-        loss = F.huber_loss(q, target, delta=cfg.huber_delta)
+        q = online.body(obs).gather(1, actions[:, None]).squeeze(1)
+        if cfg.loss == "squared":
+            loss = F.mse_loss(q, target)
+        else:
+            loss = F.huber_loss(q, target, delta=cfg.huber_delta)
         self._optim.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = nn.utils.clip_grad_norm_(self.online.parameters(), cfg.grad_clip_norm,
@@ -289,10 +322,16 @@ class TorchDQN:
         import_params(self.online, {n: state[f"online.{n}"] for n in names})
         import_params(self.target, {n: state[f"target.{n}"] for n in names})
         optim_state = self._optim.state_dict()
+        params = dict(self.online.named_parameters())
+
+        def moment(name: str, slot: str) -> torch.Tensor:
+            # In the parameter's own memory format (channels-last conv weights), as Adam keeps it.
+            value = torch.from_numpy(np.array(state[f"adam.{name}.{slot}"], np.float32))
+            return torch.empty_like(params[name], device="cpu").copy_(value)
+
         optim_state["state"] = {
             i: {"step": torch.tensor(float(np.asarray(state[f"adam.{n}.step"])), dtype=torch.float32),
-                "exp_avg": torch.from_numpy(np.array(state[f"adam.{n}.exp_avg"], np.float32)),
-                "exp_avg_sq": torch.from_numpy(np.array(state[f"adam.{n}.exp_avg_sq"], np.float32))}
+                "exp_avg": moment(n, "exp_avg"), "exp_avg_sq": moment(n, "exp_avg_sq")}
             for i, n in enumerate(names)}
         self._optim.load_state_dict(optim_state)  # moves the moments onto the parameters' device
         self.n_updates = n_updates
