@@ -30,9 +30,8 @@ Profiles
     * ``pixels``: the quick profile's question on pixels with the paper's network
       (``mnih2013_dueling_cnn``, torch-dqn): the same factor 0.015 (so every schedule, and the
       target runs' 64,500 frames, are the rays profile's and the two tables compare like with
-      like), one source-task expert (the pixels run config, 250,000 frames: pixels learn the
-      source task more slowly than rays) and 3 seeds on the target task: what fits in about 3
-      hours on 2 CPU cores.
+      like), one source-task expert (the pixels run config: the quick expert's 60,000 frames)
+      and 3 seeds on the target task: what fits in about 3 hours on 2 CPU cores.
 
 Layout of the experiment directory
     ``experiment.json`` (profile, scale, the command, experts, tasks with their seeds and
