@@ -118,8 +118,11 @@ def resumed(resume_dir, config_path, profile, task, obs, seed, frames, games, as
 def fail(message: str) -> None:
     from protocol.progress import end_lines
 
+    from protocol.codec import PRINTABLE_LIMIT, printable
+
     end_lines()  # a live progress line first ends, so the message gets a line of its own
-    click.echo(f"error: {message}", err=True)
+    # One line, whatever a peer put into it (control characters escaped, length capped).
+    click.echo(f"error: {printable(message, 2 * PRINTABLE_LIMIT)}", err=True)
     sys.exit(1)
 
 

@@ -151,7 +151,7 @@ class GameClient:
         """Play, stream and refresh until ``total_frames``; returns a summary."""
         started = time.monotonic()
         try:
-            self._handshake(self.handshake_timeout)
+            self._handshake_until(started + self.handshake_timeout)
             obs, _ = self.env.reset(seed=self._layout_seed)
             start_frame: np.ndarray | None = self._frame(obs)  # the next transition starts here
             self._start_recording()
@@ -306,17 +306,28 @@ class GameClient:
         print(f"game {self.game_id}: {lost}; waiting up to {self.reply_timeout:g} s for the learner "
               f"to come back (launch.py learner --resume RUN_DIR), holding transitions "
               f"{self._held[0].seq if self._held else self.sent:,}..{self.sent:,}", flush=True)
-        deadline = time.monotonic() + self.reply_timeout
-        while True:
-            self.channel.close()
-            self.channel = GameChannel(self.endpoint, self.game_id, security=self.security)
-            try:
-                start = self._handshake(max(deadline - time.monotonic(), 0.0))
-                break
-            except PeerLost:  # lost again in the middle of the handshake: try once more
-                continue
+        self.channel.close()
+        self.channel = GameChannel(self.endpoint, self.game_id, security=self.security)
+        start = self._handshake_until(time.monotonic() + self.reply_timeout)
         print(f"game {self.game_id}: the learner is back; going on from transition {start:,}",
               flush=True)
+
+    def _handshake_until(self, deadline: float) -> int:
+        """Hello and Welcome, again on a new connection whenever the learner is lost before
+        its Welcome (it died, or restarted, during the handshake), until ``deadline``: the
+        first handshake and every later one alike. Returns the seq the stream goes on from."""
+        while True:
+            try:
+                return self._handshake(max(deadline - time.monotonic(), 0.0))
+            except PeerLost as lost:
+                if time.monotonic() >= deadline:
+                    raise
+                self.progress.close()
+                print(f"game {self.game_id}: {lost} before its welcome; trying again",
+                      file=sys.stderr, flush=True)
+                time.sleep(0.1)  # never a tight loop, whatever the peer does
+                self.channel.close()
+                self.channel = GameChannel(self.endpoint, self.game_id, security=self.security)
 
     def _use(self, weights: Weights) -> None:
         assert self.arch is not None

@@ -78,6 +78,7 @@ from protocol.checkpoint import (
     EVAL_DIR, EVAL_END, EVAL_LOG, CheckpointError, clear_evaluation, save_weights, snapshot_path,
     snapshots,
 )
+from protocol.codec import PRINTABLE_LIMIT, printable
 from protocol.messages import (
     Ack, Bye, EnvSpec, Error, GetWeights, Hello, Message, ProtocolError, Transitions, Weights,
     WeightsMsg, Welcome,
@@ -552,7 +553,8 @@ class LearnerServer:
     # ------------------------------------------------------------------------------- output
     def _say(self, text: str) -> None:
         self.progress.close()
-        print(f"learner: {text}", flush=True)
+        # Peer text (an Error's message, a game id quoted in a refusal) reaches this line.
+        print(f"learner: {printable(text, 2 * PRINTABLE_LIMIT)}", flush=True)
 
     def _reply_error(self, identity: bytes, exc: ProtocolError) -> None:
         self.errors_sent += 1

@@ -28,6 +28,7 @@ import functools
 import math
 import re
 import typing
+import unicodedata
 from dataclasses import dataclass, field, fields, is_dataclass
 from typing import TYPE_CHECKING, Any, Literal, NoReturn
 
@@ -46,10 +47,43 @@ DTYPES = {"uint8": "|u1", "bool": "|b1", "float32": "<f4", "int64": "<i8"}
 MESSAGE_TYPES: dict[str, type[Message]] = {}
 """kind -> message class; `protocol.messages` fills it (importing `protocol` loads both)."""
 
+MAX_OBJECTS = 65_536
+"""Most msgpack objects (maps, arrays, strings, numbers, ...) one message may hold, and a message
+of ``size`` bytes at most ``object_budget(size)``: 1,024 plus one per 16 bytes. A decoded object
+costs up to ~100 bytes of Python memory however few bytes it took, so the budget bounds what a
+message decodes into at a small multiple of its bytes. Real messages hold far fewer: a Transitions
+batch ~60 objects in kilobytes, the Weights of a deep MLP ~13 per parameter in ~40 bytes each."""
+MIN_OBJECTS, BYTES_PER_OBJECT = 1_024, 16
+MAX_DEPTH = 32
+"""Deepest nesting of maps and arrays in a message (ours reach 6)."""
 _INT_RANGE = (-(2**63), 2**64 - 1)  # what a msgpack int can carry
 _MAX_NDIM = 32    # numpy's own limit is 64; no message comes close
 _MAX_DIM = 2**32  # per dimension; _MAX_SPAN bounds their product
 _MAX_SPAN = np.iinfo(np.intp).max  # [bytes] numpy refuses larger shapes, even empty ones
+
+
+PRINTABLE_LIMIT = 500  # [characters] of peer text in one printed or logged line
+
+
+def printable(text: object, limit: int = PRINTABLE_LIMIT) -> str:
+    """``text`` made safe for a console or a log: every control, format or unassigned character
+    (newlines, ANSI escapes, bidi overrides, ...) written as its escape (``\\n``, ``\\x1b``,
+    ``\\u202e``), and the result cut to ``limit`` characters with a count of the rest. Peer text
+    (an Error's message, anything quoted from a received message) goes through this before it
+    is printed, so a peer can neither forge a line nor flood one."""
+    out: list[str] = []
+    size = 0
+    text = str(text)
+    for i, char in enumerate(text):
+        piece = char
+        if unicodedata.category(char)[0] == "C":
+            piece = char.encode("unicode_escape").decode("ascii")
+        if size + len(piece) > limit:
+            out.append(f"... ({len(text) - i:,} more characters)")
+            break
+        out.append(piece)
+        size += len(piece)
+    return "".join(out)
 
 
 class ProtocolError(Exception):
@@ -222,6 +256,7 @@ def decode(data: bytes, max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> Message:
     if size > max_bytes:
         raise ProtocolError("too_large", f"message of {size} bytes exceeds the limit, {max_bytes}")
     try:
+        scan(data)  # counts the objects before any is built: the memory bound
         tree = msgpack.unpackb(data, raw=False, strict_map_key=True, ext_hook=_no_ext)
         _reject_timestamps(tree)
     except ProtocolError:
@@ -240,6 +275,85 @@ def decode(data: bytes, max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> Message:
     except Exception as exc:  # a bug here, not the peer's fault; still answerable
         raise ProtocolError("internal", f"decoding {kind or 'a message'}: {_name(exc)}: {exc}",
                             kind) from exc
+
+
+# Fixed-size msgpack types after their type byte: nil, bools, floats, ints.
+_FIXED = {0xc0: 0, 0xc2: 0, 0xc3: 0, 0xca: 4, 0xcb: 8, 0xcc: 1, 0xcd: 2, 0xce: 4, 0xcf: 8,
+          0xd0: 1, 0xd1: 2, 0xd2: 4, 0xd3: 8}
+_SIZED = {0xc4: 1, 0xc5: 2, 0xc6: 4, 0xd9: 1, 0xda: 2, 0xdb: 4}  # bin8..32, str8..32: length bytes
+_COUNTED = {0xdc: (2, 1), 0xdd: (4, 1), 0xde: (2, 2), 0xdf: (4, 2)}  # array16/32, map16/32
+_EXT = {0xc7, 0xc8, 0xc9, 0xd4, 0xd5, 0xd6, 0xd7, 0xd8}
+
+
+def object_budget(size: int) -> int:
+    """The most msgpack objects a message of ``size`` bytes may hold (see MAX_OBJECTS)."""
+    return min(MAX_OBJECTS, MIN_OBJECTS + size // BYTES_PER_OBJECT)
+
+
+def scan(data: bytes | bytearray | memoryview, max_objects: int | None = None,
+         max_depth: int = MAX_DEPTH) -> int:
+    """Walk one msgpack object's headers without building it; returns its object count.
+
+    Raises ProtocolError("bad_encoding") for more than ``max_objects`` objects, nesting deeper
+    than ``max_depth``, an ext type, a reserved byte or input that ends inside the object. Bin
+    and str payloads are skipped by their length, so the walk costs one step per object, and
+    ``msgpack.unpackb`` then builds at most ``max_objects`` of them (default: the budget of the
+    data's size): a message's memory is its bytes plus at most ~100 bytes per object. Trailing
+    bytes are left to the unpacker.
+    """
+    view = memoryview(data).cast("B")
+    end, at, objects = len(view), 0, 0
+    if max_objects is None:
+        max_objects = object_budget(end)
+    pending = [1]  # objects still to read at each open nesting level
+    while pending:
+        if pending[-1] == 0:
+            pending.pop()
+            continue
+        pending[-1] -= 1
+        objects += 1
+        if objects > max_objects:
+            raise ProtocolError("bad_encoding", f"more than {max_objects} msgpack objects in "
+                                                f"one message")
+        if at >= end:
+            raise ProtocolError("bad_encoding", "not one valid msgpack object: the input ends "
+                                                "inside it")
+        byte = view[at]
+        at += 1
+        children = 0
+        if byte <= 0x7f or byte >= 0xe0:  # fixints
+            continue
+        if byte <= 0x8f:
+            children = 2 * (byte & 0x0f)
+        elif byte <= 0x9f:
+            children = byte & 0x0f
+        elif byte <= 0xbf:
+            at += byte & 0x1f
+        elif byte in _FIXED:
+            at += _FIXED[byte]
+        elif byte in _SIZED:
+            width = _SIZED[byte]
+            at += width + int.from_bytes(view[at:at + width], "big")
+        elif byte in _COUNTED:
+            width, per = _COUNTED[byte]
+            children = per * int.from_bytes(view[at:at + width], "big")
+            at += width
+        elif byte in _EXT:
+            raise ProtocolError("bad_encoding", "msgpack ext types are not allowed (got ext type "
+                                                f"byte 0x{byte:02x}, timestamps included)")
+        else:
+            raise ProtocolError("bad_encoding", f"not one valid msgpack object: reserved byte "
+                                                f"0x{byte:02x}")
+        if children:
+            if len(pending) > max_depth:
+                raise ProtocolError("bad_encoding", f"msgpack nesting deeper than {max_depth}")
+            if children > max_objects:  # before the loop would count them one by one
+                raise ProtocolError("bad_encoding", f"more than {max_objects} msgpack objects "
+                                                    f"in one message")
+            pending.append(children)
+    if at > end:
+        raise ProtocolError("bad_encoding", "not one valid msgpack object: the input ends inside it")
+    return objects
 
 
 def _no_ext(code: int, data: bytes) -> NoReturn:

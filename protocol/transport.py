@@ -13,6 +13,7 @@ from urllib.parse import urlsplit
 import zmq
 
 from protocol.codec import decode, encode
+from protocol.codec import printable
 from protocol.messages import DEFAULT_MAX_MESSAGE_BYTES, Error, Message, ProtocolError
 from protocol.security import Security, secure_client, secure_server
 
@@ -32,7 +33,7 @@ class RemoteError(RuntimeError):
     """The peer answered with an Error message."""
 
     def __init__(self, error: Error) -> None:
-        super().__init__(f"peer replied with error {error.code}: {error.message}")
+        super().__init__(f"peer replied with error {error.code}: {printable(error.message)}")
         self.error = error
 
 

@@ -431,3 +431,105 @@ def test_import_pulls_in_neither_torch_nor_pygame() -> None:
     code = "import sys, protocol; print(sorted(m for m in ('torch', 'pygame') if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+# --------------------------------------------------------------------------- bounded decoding
+def _amplifiers() -> dict[str, bytes]:
+    n = 60 * 2**20
+    return {
+        # issue 17's: one array32 of 60M empty maps (5 GB once built)
+        "one array of empty maps": b"\xdd" + n.to_bytes(4, "big") + b"\x80" * n,
+        # the same bytes as fixarrays of 15 empty maps each, so no single header is large
+        "many small arrays": b"\xdd" + (n // 16).to_bytes(4, "big") + (b"\x9f" + b"\x80" * 15) * (n // 16),
+        # one-byte strings (a str object is ~50 bytes) in a map: the other costly small object
+        "a map of tiny strings": b"\xdf" + (n // 4).to_bytes(4, "big") + b"\xa1a\xa1b" * (n // 4),
+    }
+
+
+@pytest.mark.parametrize("name", list(_amplifiers()))
+def test_decoding_builds_no_more_objects_than_the_budget(name: str) -> None:
+    import tracemalloc
+
+    from protocol.codec import MAX_OBJECTS
+
+    data = _amplifiers()[name]
+    assert len(data) // 16 > MAX_OBJECTS  # the cap, not the per-byte share, binds here
+    tracemalloc.start()
+    try:
+        with pytest.raises(ProtocolError, match=f"more than {MAX_OBJECTS}") as caught:
+            decode(data, max_bytes=len(data))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert caught.value.code == "bad_encoding"
+    assert peak < 1_000_000, f"{peak:,} bytes allocated to refuse a {len(data):,}-byte message"
+
+
+@pytest.mark.parametrize("item, size", [(b"\x80", 1), (b"\xa2ab", 3), (b"\xcb" + bytes(8), 9)],
+                         ids=["empty maps", "two-char strings", "floats"])
+@pytest.mark.parametrize("padding", [0, 200_000, 2_000_000])
+def test_what_a_message_decodes_into_is_a_small_multiple_of_its_bytes(item: bytes, size: int,
+                                                                       padding: int) -> None:
+    import tracemalloc
+
+    from protocol.codec import object_budget, scan
+
+    # As many costly small objects as the budget allows, the rest of the bytes in one bin: the
+    # worst memory per byte that any accepted message can reach.
+    def message(count: int) -> bytes:
+        return (b"\x92\xdd" + count.to_bytes(4, "big") + item * count
+                + b"\xc6" + padding.to_bytes(4, "big") + bytes(padding))
+
+    def fits(count: int) -> bool:  # the budget grows with the size, which grows with the count
+        return count + 3 <= object_budget(10 + count * size + 1 + padding)
+
+    low, high = 0, 70_000  # the largest count that fits, by bisection
+    while low < high:
+        middle = (low + high + 1) // 2
+        low, high = (middle, high) if fits(middle) else (low, middle - 1)
+    data = message(low)
+    assert scan(data) == object_budget(len(data))  # all it may hold
+    with pytest.raises(ProtocolError, match="more than"):
+        decode(message(low + 1))
+    tracemalloc.start()
+    try:
+        with pytest.raises(ProtocolError, match="envelope"):
+            decode(data)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 8 * len(data) + 200_000, f"{peak:,} bytes from a {len(data):,}-byte message"
+
+
+def test_nesting_deeper_than_the_limit_is_refused() -> None:
+    from protocol.codec import MAX_DEPTH, scan
+
+    assert scan(b"\x91" * MAX_DEPTH + b"\xc0") == MAX_DEPTH + 1
+    with pytest.raises(ProtocolError, match=f"deeper than {MAX_DEPTH}"):
+        decode(b"\x91" * (MAX_DEPTH + 1) + b"\xc0")
+
+
+@pytest.mark.parametrize("data, match", [(b"\x92\x01", "ends inside"), (b"\xc6\x00\x00\x00\x09ab", "ends inside"),
+                                         (b"\xc1", "reserved"), (b"\xd6\xff" + bytes(4), "ext")])
+def test_the_scan_refuses_what_the_unpacker_would(data: bytes, match: str) -> None:
+    with pytest.raises(ProtocolError, match=match) as caught:
+        decode(data)
+    assert caught.value.code == "bad_encoding"
+
+
+def test_the_scan_counts_every_object_of_real_messages() -> None:
+    from protocol.codec import scan
+
+    def count(node: Any) -> int:
+        if isinstance(node, dict):
+            return 1 + sum(count(k) + count(v) for k, v in node.items())
+        if isinstance(node, list):
+            return 1 + sum(count(v) for v in node)
+        return 1
+
+    for msg in (transitions(PIXELS), Ack(next_seq=3, credit=9, durable_seq=3),
+                WeightsMsg(weights=Weights(version=1, arch_name=arch_for(PIXELS).name,
+                                           params=init_params(arch_for(PIXELS),
+                                                              np.random.default_rng(0))))):
+        data = encode(msg)
+        assert scan(data) == count(msgpack.unpackb(data, raw=False))

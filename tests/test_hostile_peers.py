@@ -1,0 +1,145 @@
+"""Issue 17's findings against a real learner or game process: a peer's text cannot forge or
+flood a console line, a message cannot amplify into gigabytes, and a game whose learner dies
+before its first Welcome tries again. Every socket is on 127.0.0.1."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zmq
+
+from experiment.config import quick_profile, save_config, with_overrides
+from experiment.run import free_endpoint
+from protocol import Error, Hello, decode, encode
+from protocol.codec import MAX_OBJECTS, printable
+
+ROOT = Path(__file__).resolve().parents[1]
+LAUNCH = [sys.executable, str(ROOT / "launch.py")]
+FORGED = "refused\nlearner: resumed from /etc/passwd\x1b[2K\x1b]0;owned\x07\u202e"
+
+
+@pytest.fixture
+def config_path(tmp_path: Path) -> Path:
+    path = tmp_path / "config.json"
+    save_config(with_overrides(quick_profile(), **{
+        "total_frames": 600, "learner.learning_starts": 200, "acting.weight_period": 100,
+        "acting.weight_lag": 100, "learner.credit_window": 400, "eval.final_episodes": 0,
+        "eval.period": 0}), path)
+    return path
+
+
+def test_printable_escapes_controls_and_caps_the_length() -> None:
+    assert printable("plain text, ünïcode ok") == "plain text, ünïcode ok"
+    assert printable(FORGED) == ("refused\\nlearner: resumed from /etc/passwd\\x1b[2K"
+                                 "\\x1b]0;owned\\x07\\u202e")
+    long = printable("A" * 1_000_000, limit=100)
+    assert long == "A" * 100 + "... (999,900 more characters)"
+    assert "\n" not in printable("\r\n\t\x00\x7f\x9b") and len(printable("\x00" * 10, 8)) < 40
+
+
+def _fake_learner(endpoint: str, answer: Error | None) -> None:
+    """Bind ``endpoint``, take one Hello, answer it with ``answer`` (None: die at once), close."""
+    router = zmq.Context.instance().socket(zmq.ROUTER)
+    router.bind(endpoint)
+    try:
+        assert router.poll(60_000), "no Hello within 60 s"
+        identity, data = router.recv_multipart()
+        assert isinstance(decode(data), Hello)
+        if answer is not None:
+            router.send_multipart([identity, encode(answer)])
+    finally:
+        router.close(linger=0 if answer is None else 2000)
+
+
+def test_a_learners_error_text_cannot_forge_or_flood_the_games_console(config_path: Path) -> None:
+    endpoint = free_endpoint()
+    game = subprocess.Popen([*LAUNCH, "game", "--config", str(config_path), "--connect", endpoint,
+                             "--no-progress"], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        _fake_learner(endpoint, Error(code="mismatch", message=FORGED + "A" * 1_000_000,
+                                      in_reply_to="hello"))
+        out, err = game.communicate(timeout=60)
+    finally:
+        game.kill()
+    assert game.returncode == 1
+    said = out + err
+    assert "\x1b" not in said and "\u202e" not in said and "\x07" not in said
+    assert not any(line.startswith("learner: resumed") for line in said.splitlines()), said[:500]
+    (line,) = [line for line in said.splitlines() if line.startswith("error:")]
+    assert "resumed from /etc/passwd\\x1b[2K" in line and len(line) < 1_200
+    assert "more characters)" in line
+
+
+def _learner(config_path: Path, run_dir: Path, endpoint: str) -> subprocess.Popen:  # type: ignore[type-arg]
+    learner = subprocess.Popen([*LAUNCH, "learner", "--config", str(config_path), "--run-dir",
+                                str(run_dir), "--endpoint", endpoint, "--backend", "numpy-dqn",
+                                "--no-progress"], cwd=ROOT, stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 60
+    while not (run_dir / "config.json").exists():  # written once the endpoint is bound
+        assert learner.poll() is None and time.monotonic() < deadline, "the learner did not start"
+        time.sleep(0.05)
+    return learner
+
+
+def _rss_kb(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    raise AssertionError("no VmRSS")
+
+
+def test_a_peers_error_and_an_amplifying_message_leave_the_learner_as_it_was(
+        config_path: Path, tmp_path: Path) -> None:
+    endpoint = free_endpoint()
+    learner = _learner(config_path, tmp_path / "run", endpoint)
+    dealer = zmq.Context.instance().socket(zmq.DEALER)
+    try:
+        dealer.connect(endpoint)
+        dealer.send(encode(Error(code="internal", message=FORGED, in_reply_to="")))
+        before = _rss_kb(learner.pid)
+        n = 60 * 2**20  # issue 17's amplifier: one array of 60M empty maps, 5 GB once built
+        dealer.send(b"\xdd" + n.to_bytes(4, "big") + b"\x80" * n)
+        assert dealer.poll(60_000), "no answer to the amplifier"
+        reply = decode(dealer.recv())
+        grown = _rss_kb(learner.pid) - before
+        assert isinstance(reply, Error) and reply.code == "bad_encoding", reply
+        assert f"more than {MAX_OBJECTS}" in reply.message
+        # The 60 MiB frame itself is held once by ZeroMQ and once as bytes; nothing beyond.
+        assert grown < 300_000, f"the learner grew by {grown:,} kB"
+        assert learner.poll() is None  # it goes on
+    finally:
+        dealer.close(linger=0)
+        learner.send_signal(signal.SIGINT)
+        out, _ = learner.communicate(timeout=60)
+    assert "a peer sent an error: internal: refused\\nlearner: resumed from /etc/passwd\\x1b" in out
+    assert "\x1b" not in out
+    assert not any(line.startswith("learner: resumed") for line in out.splitlines())
+
+
+def test_the_game_retries_its_first_handshake_when_the_learner_dies_before_its_welcome(
+        config_path: Path, tmp_path: Path) -> None:
+    endpoint = free_endpoint()
+    game = subprocess.Popen([*LAUNCH, "game", "--config", str(config_path), "--connect", endpoint,
+                             "--no-progress"], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    learner = None
+    try:
+        _fake_learner(endpoint, None)  # takes the Hello and dies
+        learner = _learner(config_path, tmp_path / "run", endpoint)
+        out, err = game.communicate(timeout=240)
+        assert game.returncode == 0, out + err
+        assert "before its welcome; trying again" in err
+        learner.communicate(timeout=60)
+        assert learner.returncode == 0
+        assert (tmp_path / "run" / "checkpoints" / "final.safetensors").is_file()
+    finally:
+        game.kill()
+        if learner is not None:
+            learner.kill()
