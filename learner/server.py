@@ -68,12 +68,12 @@ from pathlib import Path
 import numpy as np
 
 from learner.accounting import Accounting
-from learner.backends import Backend
+from learner.backends import Backend, NonFiniteUpdate
 from learner.config import LearnerConfig
 from learner.metrics import EpisodeLog
 from learner.replay import FrameReplay, ShardedReplay
 from learner.resume import LOGS, Stream, capture, check_resumable, restore
-from learner.state import latest_state, refuse_new_run, save_state
+from learner.state import latest_state, list_states, refuse_new_run, save_state
 from protocol.checkpoint import (
     EVAL_DIR, EVAL_END, EVAL_LOG, CheckpointError, clear_evaluation, save_weights, snapshot_path,
     snapshots,
@@ -424,7 +424,7 @@ class LearnerServer:
                                float(batch.epsilon[i]), int(batch.outcome[i]), self.frames, game)
             if self.frames >= cfg.learning_starts and self.frames % cfg.train_period == 0:
                 for _ in range(cfg.updates_per_train):
-                    self.backend.update(self.replay.sample(self.backend.batch_size, self.rng))
+                    self._update()
             if not self._lockstep:
                 self._snapshot_if_due()
             if cfg.checkpoint_period and self.frames % cfg.checkpoint_period == 0:
@@ -436,6 +436,19 @@ class LearnerServer:
         stream.episode_open = not bool(batch.terminated[-1] or batch.truncated[-1])
         session.credit = stream.next_seq + cfg.credit_window
         self.channel.send(session.identity, self._ack(stream, cfg.credit_window))
+
+    def _update(self) -> None:
+        try:
+            self.backend.update(self.replay.sample(self.backend.batch_size, self.rng))
+        except NonFiniteUpdate as exc:
+            # Our own numbers, not the peer's: the run stops with the last good weights, which
+            # are never published or saved as final; the states on disk are untouched.
+            states = list_states(self.run_dir)
+            kept = f"its newest state, {states[-1]}, is intact" if states else "it has no state"
+            raise LearnerStopped(f"at frame {self.frames:,}, {exc}. The run stops: no weights "
+                                 f"were published or saved from it, and {kept}. Typical causes: "
+                                 f"a learning rate too large for the rewards' scale, or absurd "
+                                 f"values from a game") from None
 
     def _version(self) -> int:
         """Frames per game that every game in the run has reached (lockstep), else all frames."""

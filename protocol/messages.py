@@ -74,6 +74,10 @@ __all__ = [
 
 GAME_ID_PATTERN = r"[A-Za-z0-9_.\-]{1,64}"
 """game_id doubles as the DEALER socket's routing id, so keep it short and printable."""
+REWARD_BOUND = 1_000.0
+"""|reward| of any transition (the game's are +200, -900 and -1)."""
+RAY_BOUND = 1.0
+"""|value| of any ray observation feature (clipped distances in [0, 1], sin and cos)."""
 OUTCOME_CODES: dict[int, tuple[str, str | None]] = {
     1: ("goal", None), 2: ("collision", "obstacle"), 3: ("collision", "wall"), 4: ("timeout", None)}
 """Transitions.outcome code -> (how the episode ended, what was hit); 0: it goes on."""
@@ -236,7 +240,9 @@ class Transitions(Message):
     seq: int = rule(min=0)  # [frames]
     frames: np.ndarray = rule(dtypes=("uint8", "float32"))  # (n, *frame_shape): newest of s_{t+1}
     actions: np.ndarray = rule(dtypes=("uint8",), ndim=1)
-    rewards: np.ndarray = rule(dtypes=("float32",), ndim=1)
+    # The game's rewards are +200, -900 and -1 (game/world.py); any game's must lie in this
+    # bound, so that no finite but absurd value (1e30) reaches a TD target.
+    rewards: np.ndarray = rule(dtypes=("float32",), ndim=1, min=-REWARD_BOUND, max=REWARD_BOUND)
     terminated: np.ndarray = rule(dtypes=("bool",), ndim=1)
     truncated: np.ndarray = rule(dtypes=("bool",), ndim=1)
     episode_start: np.ndarray = rule(dtypes=("bool",), ndim=1)  # s_t is a reset observation
@@ -299,6 +305,13 @@ class Transitions(Message):
         if top >= spec.n_actions:
             raise ProtocolError("mismatch", f"Transitions.actions: expected values < n_actions = "
                                 f"{spec.n_actions}, got {top}", self.kind)
+        if spec.obs_mode == "rays":  # every ray feature is a clipped distance, a sin or a cos
+            for name in ("frames", "first_frames"):
+                values = getattr(self, name)
+                if values.size and (values.min() < -RAY_BOUND or values.max() > RAY_BOUND):
+                    raise ProtocolError("bad_field", f"Transitions.{name}: ray observations lie "
+                                        f"in [-{RAY_BOUND:g}, {RAY_BOUND:g}], got values in "
+                                        f"[{values.min():.3g}, {values.max():.3g}]", self.kind)
         if self.seq != next_seq:
             raise ProtocolError("out_of_order",
                                 f"Transitions.seq: expected {next_seq}, got {self.seq}", self.kind)

@@ -143,3 +143,27 @@ def test_the_game_retries_its_first_handshake_when_the_learner_dies_before_its_w
         game.kill()
         if learner is not None:
             learner.kill()
+
+
+def test_weights_that_go_non_finite_end_the_run_with_an_error_not_nan_weights(tmp_path: Path,
+                                                                             capfd) -> None:
+    import numpy as np
+
+    from experiment.run import RunFailed, train
+    from protocol.checkpoint import load_weights
+
+    # Adam at 1e30: the first step throws the weights to ~1e30, the next forward overflows.
+    config = with_overrides(quick_profile(), **{
+        "total_frames": 1_500, "learner.learning_starts": 300, "learner.dqn.lr": 1e30,
+        "acting.weight_period": 100, "acting.weight_lag": 100, "learner.credit_window": 400,
+        "learner.state_period": 200, "eval.period": 0, "eval.final_episodes": 0})
+    run_dir = tmp_path / "run"
+    with pytest.raises(RunFailed, match="the learner process exited with code 1"):
+        train(config, run_dir, device="cpu", progress=False, backend="numpy-dqn")
+    said = capfd.readouterr().err
+    assert "is not finite; it was not applied. The run stops: no weights were published" in said
+    assert "its newest state" in said and "is intact" in said
+    assert not (run_dir / "checkpoints" / "final.safetensors").exists()
+    for path in (run_dir / "checkpoints").glob("*.safetensors"):
+        _, params, _ = load_weights(path)
+        assert all(np.isfinite(p).all() for p in params.values()), path

@@ -395,3 +395,31 @@ def test_module_imports_no_torch() -> None:
     code = "import sys, learner.backends.numpy_dqn; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False"]
+
+
+@pytest.mark.parametrize("backend", ["numpy-dqn", "torch-dqn"])
+@pytest.mark.parametrize("poison", ["inf reward", "nan observation"])
+def test_a_non_finite_update_changes_nothing_and_says_so(one_torch_thread: object, backend: str,
+                                                         poison: str) -> None:
+    from learner.backends import NonFiniteUpdate, make_backend
+
+    config = DQNConfig(target_update_period=1, target_tau=0.5)  # a target step would show too
+    agent = make_backend(backend, RAYS, config, seed=0, device="cpu")
+    twin = make_backend(backend, RAYS, config, seed=0, device="cpu")
+    rng = np.random.default_rng(3)
+    good = [random_batch(RAYS, 32, rng) for _ in range(3)]
+    for batch in good[:2]:
+        agent.update(batch), twin.update(batch)
+    bad = random_batch(RAYS, 32, rng)
+    if poison == "inf reward":
+        bad.rewards[5] = np.inf
+    else:
+        bad.obs[7, 2] = np.nan
+    before = agent.state_dict()
+    with pytest.raises(NonFiniteUpdate, match="update 3: the loss .* not finite; it was not applied"):
+        agent.update(bad)
+    after = agent.state_dict()
+    assert after.keys() == before.keys() and agent.n_updates == 2
+    for key in before:
+        assert np.array_equal(np.asarray(after[key]), np.asarray(before[key])), key
+    assert agent.update(good[2]) == twin.update(good[2])  # it goes on as if nothing happened

@@ -56,7 +56,7 @@ def transitions(env: EnvSpec = RAYS, seq: int = 0, n: int = 5, starts: tuple[int
     def frames(count: int) -> np.ndarray:
         if env.obs_dtype == "uint8":
             return rng.integers(0, 256, (count, *frame_shape), dtype=np.uint8)
-        return rng.standard_normal((count, *frame_shape)).astype(np.float32)
+        return rng.uniform(-1, 1, (count, *frame_shape)).astype(np.float32)  # rays' range
 
     start = np.zeros(n, bool)
     start[list(starts)] = True
@@ -533,3 +533,32 @@ def test_the_scan_counts_every_object_of_real_messages() -> None:
                                                               np.random.default_rng(0))))):
         data = encode(msg)
         assert scan(data) == count(msgpack.unpackb(data, raw=False))
+
+
+# --------------------------------------------------------------------------- values in range
+def test_rewards_outside_the_documented_bound_are_refused_at_the_wire() -> None:
+    from protocol.messages import REWARD_BOUND
+
+    transitions(rewards=np.full(5, REWARD_BOUND, np.float32))  # the bound itself is fine
+    for bad in (1e30, -1e30, REWARD_BOUND * 1.01):
+        with pytest.raises(ProtocolError, match="Transitions.rewards") as caught:
+            transitions(rewards=np.full(5, bad, np.float32))
+        assert caught.value.code == "bad_field"
+    good = transitions()
+    wire = msgpack.unpackb(encode(good), raw=False)
+    rewards = wire["body"]["rewards"]
+    rewards["data"] = np.full(5, 1e30, np.float32).tobytes()
+    with pytest.raises(ProtocolError, match="Transitions.rewards"):
+        decode(msgpack.packb(wire, use_bin_type=True))
+
+
+@pytest.mark.parametrize("name, value", [("frames", 3e38), ("frames", -1.5), ("first_frames", 2.0)])
+def test_rays_outside_their_range_are_refused_by_the_session(name: str, value: float) -> None:
+    batch = transitions()
+    batch.check(RAYS, 0)  # in range: accepted
+    values = getattr(batch, name).copy()
+    values.flat[3] = value
+    bad = transitions(**{name: values})  # a well-formed message ...
+    with pytest.raises(ProtocolError, match=f"Transitions.{name}: ray observations") as caught:
+        bad.check(RAYS, 0)  # ... that the rays session refuses
+    assert caught.value.code == "bad_field"

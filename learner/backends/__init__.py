@@ -9,6 +9,7 @@ does not pull in torch.
 from __future__ import annotations
 
 import importlib
+import math
 from collections.abc import Mapping
 from typing import Protocol
 
@@ -19,13 +20,29 @@ from learner.replay import Batch
 from protocol.models import ArchSpec
 
 
+class NonFiniteUpdate(RuntimeError):
+    """An update whose loss or gradient norm is not finite. A backend raises it before it
+    changes anything (weights, optimiser, target network, counters), so the weights in force are
+    the last good ones; the server then stops the run (never publishing or saving NaN)."""
+
+
+def check_finite(n_updates: int, loss: float, grad_norm: float) -> None:
+    """NonFiniteUpdate unless the update about to be applied has a finite loss and gradient."""
+    if not (math.isfinite(loss) and math.isfinite(grad_norm)):
+        raise NonFiniteUpdate(f"update {n_updates + 1}: the loss ({loss}) or the gradient norm "
+                              f"({grad_norm}) is not finite; it was not applied")
+
+
 class Backend(Protocol):
     """What the learner server needs from a backend."""
 
     batch_size: int  # [transitions] per update, which the server samples
     n_updates: int  # updates done so far
 
-    def update(self, batch: Batch) -> dict[str, float]: ...
+    def update(self, batch: Batch) -> dict[str, float]:
+        """One step; raises NonFiniteUpdate, having changed nothing, when its loss or gradient
+        is not finite."""
+        ...
 
     def params(self) -> dict[str, np.ndarray]:
         """The policy's weights (the online network's, or the target's if

@@ -43,6 +43,7 @@ from typing import Protocol
 
 import numpy as np
 
+from learner.backends import check_finite
 from learner.config import DQNConfig
 from learner.replay import Batch, td_target
 from protocol.models import init_params, param_shapes
@@ -225,6 +226,7 @@ class NumpyDQN:
             loss, dq_sa = huber(q_sa - target, cfg.huber_delta)
         backward(self._layers, self._grad_layers, both, acts, dq_sa, batch.actions)
         grad_norm = self._clip_grad_norm()
+        check_finite(self.n_updates, loss, grad_norm)  # raises before anything is changed
         self._adam()
         self.n_updates += 1
         if self.n_updates % cfg.target_update_period == 0:

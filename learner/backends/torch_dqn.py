@@ -48,6 +48,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from learner.backends import check_finite
 from learner.config import DEVICES, DQNConfig
 from learner.replay import Batch
 from protocol.models import CNNS, conv_output_shape, init_params, param_shapes
@@ -263,6 +264,10 @@ class TorchDQN:
         loss.backward()
         grad_norm = nn.utils.clip_grad_norm_(self.online.parameters(), cfg.grad_clip_norm,
                                              foreach=True)
+        loss_value, norm = loss.item(), float(grad_norm)
+        if not (math.isfinite(loss_value) and math.isfinite(norm)):
+            self._optim.zero_grad(set_to_none=True)
+            check_finite(self.n_updates, loss_value, norm)  # raises: nothing was changed
         self._optim.step()
         self.n_updates += 1
         if self.n_updates % cfg.target_update_period == 0:
@@ -272,8 +277,8 @@ class TorchDQN:
                 with torch.no_grad():
                     for t, o in zip(self.target.parameters(), self.online.parameters()):
                         t.add_((o - t).mul_(cfg.target_tau))
-        return {"loss": loss.item(), "q_mean": q.detach().mean().item() / cfg.reward_scale,
-                "grad_norm": float(grad_norm)}
+        return {"loss": loss_value, "q_mean": q.detach().mean().item() / cfg.reward_scale,
+                "grad_norm": norm}
 
     def q_values(self, obs: np.ndarray) -> np.ndarray:
         """Online Q(s, .) for a numpy batch (B, *in_shape) -> (B, A) float32."""
