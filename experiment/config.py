@@ -105,18 +105,23 @@ def paper_profile() -> RunConfig:
 
 
 def pixels_profile() -> RunConfig:
-    """The quick profile on pixels with the paper's network (``mnih2013_dueling_cnn``): the
-    same DQN, budget (60,000 frames), ε schedule (over 30,000) and evaluation points, so a pixel
-    result and a rays result differ only by what the agent sees. Pixels differ from rays in cost,
-    not in speed of learning: a first pixel run (ε over 100,000 frames) was at 82% greedy success
-    at 40,000 frames and 98% at 50,000 (README, "Pixels"). One update every 4 frames (Nature
-    DQN's period: an update costs ~15x a rays one), the paper's replay of 50,000 frames, the first
-    update at 5,000 frames, acting weights refreshed every 1,000 frames, and a state every 20,000
-    frames (a pixel state holds the ~354 MB replay)."""
+    """The quick profile's DQN on pixels with the paper's network (``mnih2013_dueling_cnn``), for
+    the source-task expert of the pixel experiment: 60,000 frames, ε annealed over 100,000 (so
+    it ends at 0.46) and an evaluation point every 2,500 frames (the best one is the expert).
+
+    Two pixel runs decided the ε schedule, one seed each (README, "Pixels"): with ε over 100,000
+    frames greedy success was 82% at 40,000 frames and 98% at 50,000; with ε over 30,000 (the
+    quick profile's), at most 22% by 50,000. One update every 4 frames (Nature DQN's period: an
+    update costs ~15x a rays one), the paper's replay of 50,000 frames, the first update at 5,000
+    frames, acting weights refreshed every 1,000 frames, and a state every 20,000 frames (a pixel
+    state holds the ~354 MB replay). The target runs take the quick profile's schedules
+    (``experiment/experiment.py``)."""
     quick = quick_profile()
     return replace(
         quick, env=EnvConfig(obs="pixels"),
-        acting=replace(quick.acting, weight_period=1_000, weight_lag=1_000),
+        acting=replace(quick.acting, epsilon=EpsilonSchedule(paper.EPSILON_START,
+                                                             paper.EPSILON_FINAL, 100_000),
+                       weight_period=1_000, weight_lag=1_000),
         learner=replace(quick.learner, train_period=4, learning_starts=5_000,
                         credit_window=4_000, state_period=20_000))
 

@@ -193,7 +193,7 @@ def test_the_pixels_profile_is_the_quick_question_on_pixels_with_the_papers_netw
     pixels, quick = PROFILES["pixels"], PROFILES["quick"]
     assert pixels.frame_scale == quick.frame_scale and pixels.backend == "torch-dqn"
     (expert,) = expert_runs(tmp_path, pixels)
-    assert expert.config.env.obs == "pixels" and expert.config.total_frames == 60_000
+    assert expert.config.env.obs == "pixels" and expert.config.total_frames == 60_000 and expert.config.acting.epsilon.anneal_frames == 100_000
     best = expert.run_dir / "checkpoints" / "best.safetensors"
     runs = plan(tmp_path, pixels, pixels.tasks(), [best], "expert")
     rays = {r.name: r.config for r in plan(tmp_path, quick, quick.tasks(3), [best] * 3, "expert")
