@@ -4,7 +4,9 @@ Both ends use the real stack: ``GameChannel``/``LearnerChannel``, ``Transitions`
 decoded and checked against the EnvSpec (shape, dtype, actions, sequence, episode flags), and
 ``Ack`` credits flowing back. The receiver stores nothing, so this measures the wire alone.
 Target (issue 3): >= 50,000 pixel transitions/s. Each repeat moves ``frames`` transitions; the
-figure is the median over repeats.
+figure is the median over repeats. ``train`` runs every run over CURVE with keys of its own
+(issue 17), so the batched case is measured both ways, plain and CURVE runs alternating: the
+ratio is what authentication and encryption cost the wire.
 """
 
 from __future__ import annotations
@@ -27,9 +29,21 @@ SPEC = env_spec(EnvConfig(obs="pixels"))
 WINDOW = 2_000  # [frames] credit window, as the learner's default
 
 
-def receiver(endpoint: str, total: int) -> None:
+def _security(keys: str, role: str):  # type: ignore[no-untyped-def]
+    """CURVE keys of ``experiment.run.run_keys`` in directory ``keys`` ("" : none)."""
+    if not keys:
+        return None
+    from protocol.security import ClientKeys, Security, ServerKeys
+
+    k = Path(keys)
+    if role == "learner":
+        return Security(ServerKeys(k / "learner.key_secret", (k / "games",)))
+    return Security(ClientKeys(k / "game-0.key_secret", k / "learner.key"))
+
+
+def receiver(endpoint: str, total: int, keys: str = "") -> None:
     """The learner side: decode, check, ack with credit, until ``total`` transitions arrived."""
-    channel = LearnerChannel(endpoint)
+    channel = LearnerChannel(endpoint, security=_security(keys, "learner"))
     print("ready", flush=True)
     next_seq = 0
     while next_seq < total:
@@ -61,11 +75,11 @@ def _batch(rng: np.random.Generator, n: int, seq: int) -> _Outbox:
     return box
 
 
-def send(endpoint: str, total: int, batch: int) -> float:
+def send(endpoint: str, total: int, batch: int, keys: str = "") -> float:
     """The game side: transitions/s for ``total`` transitions in messages of ``batch``."""
     rng = np.random.default_rng(0)
     boxes = [_batch(rng, batch, seq) for seq in (0, batch)]  # seq 0 starts the episode
-    channel = GameChannel(endpoint, "bench")
+    channel = GameChannel(endpoint, "bench", security=_security(keys, "game"))
     credit, acked, seq = WINDOW, 0, 0
     start = time.perf_counter()
     while seq < total:
@@ -85,16 +99,17 @@ def send(endpoint: str, total: int, batch: int) -> float:
     return total / elapsed
 
 
-def run_once(total: int, batch: int) -> float:
+def run_once(total: int, batch: int, keys: str = "") -> float:
     from experiment.run import free_endpoint
 
     endpoint = free_endpoint()
     code = (f"import sys; sys.path.insert(0, {str(ROOT)!r});"
-            f"from benchmarks.protocol_speed import receiver; receiver({endpoint!r}, {total})")
+            f"from benchmarks.protocol_speed import receiver; "
+            f"receiver({endpoint!r}, {total}, {keys!r})")
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
     try:
-        return send(endpoint, total, batch)
+        return send(endpoint, total, batch, keys)
     finally:
         proc.wait(timeout=60)
 
@@ -102,7 +117,23 @@ def run_once(total: int, batch: int) -> float:
 def main(frames: int = 100_000, repeats: int = 5) -> list[dict[str, object]]:
     print(f"pixel transitions/s over TCP loopback between two processes, {frames:,} per run, "
           f"median of {repeats}")
+    import tempfile
+
+    from experiment.run import run_keys
+
     rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        run_keys(Path(tmp), 1)
+        plain, curve = [], []
+        for _ in range(repeats):  # alternating, so that machine noise hits both alike
+            plain.append(run_once(frames, 50))
+            curve.append(run_once(frames, 50, str(Path(tmp) / "keys")))
+    ratio = statistics.median(curve) / statistics.median(plain)
+    print(f"   50 per message, plain {statistics.median(plain):10,.0f}/s, CURVE (train's run "
+          f"keys) {statistics.median(curve):10,.0f}/s: CURVE / plain {ratio:.2f}  (CURVE runs: "
+          f"{', '.join(f'{r:,.0f}' for r in curve)})")
+    rows.append({"batch": 50, "curve": True, "median": statistics.median(curve), "runs": curve,
+                 "plain_median": statistics.median(plain), "ratio": ratio})
     for batch in (50, 1):
         total = frames if batch > 1 else frames // 5
         rates = [run_once(total, batch) for _ in range(repeats)]

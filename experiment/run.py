@@ -147,6 +147,34 @@ def run_game(config: RunConfig, endpoint: str, index: int = 0, progress: bool = 
 
 
 # ------------------------------------------------------------------------------- train
+KEYS_DIR = "keys"
+
+
+def run_keys(run_dir: Path, games: int) -> tuple[list[str], list[list[str]]]:
+    """The run's own CURVE keys, so that only its own processes join it, on loopback too (any
+    local user can reach 127.0.0.1): made once in ``RUN_DIR/keys`` (mode 0700, secrets 0600) and
+    kept for a resume. Returns the learner's options and each game's (``--keys``,
+    ``--allow-keys`` / ``--server-key``). A process without a game's secret key cannot complete
+    the CURVE handshake, so it can neither send the learner a message nor take a game's id."""
+    import shutil
+
+    from protocol.security import write_key_pair
+
+    keys, allowed = run_dir / KEYS_DIR, run_dir / KEYS_DIR / "games"
+    keys.mkdir(mode=0o700, exist_ok=True)
+    os.chmod(keys, 0o700)
+    allowed.mkdir(exist_ok=True)
+    games_args = []
+    for name in ("learner", *(f"game-{i}" for i in range(games))):
+        if not (keys / f"{name}.key_secret").is_file() or not (keys / f"{name}.key").is_file():
+            write_key_pair(keys, name, force=True)
+        if name != "learner":
+            shutil.copyfile(keys / f"{name}.key", allowed / f"{name}.key")  # the public half
+            games_args.append(["--keys", str(keys / f"{name}.key_secret"), "--server-key",
+                               str(keys / "learner.key")])
+    return ["--keys", str(keys / "learner.key_secret"), "--allow-keys", str(allowed)], games_args
+
+
 def _child(args: list[str]) -> subprocess.Popen:
     env = dict(os.environ, **{PARENT_ENV: str(os.getpid())})
     return subprocess.Popen([sys.executable, str(ROOT / "launch.py"), *args], env=env, cwd=ROOT)
@@ -194,9 +222,11 @@ def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str 
     clear_evaluation(run_dir, fresh=not resume)
     where = ["--resume", str(run_dir)] if resume else ["--config", str(config_path), "--run-dir",
                                                          str(run_dir)]
+    learner_keys, game_keys = run_keys(run_dir, config.learner.games)
     procs = {
         "learner": _child(["learner", *where, "--endpoint", endpoint, "--device", device,
-                           "--backend", backend, "--progress" if progress else "--no-progress"]),
+                           "--backend", backend, "--progress" if progress else "--no-progress",
+                           *learner_keys]),
     }
     for index in range(config.learner.games):
         # Game 0 records the replays: one writer per recordings file.
@@ -204,7 +234,7 @@ def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str 
             if index == 0 else []
         procs[f"game-{index}" if index else "game"] = _child(
             ["game", "--config", str(config_path), "--connect", endpoint, "--no-progress",
-             "--index", str(index), *recording])
+             "--index", str(index), *recording, *game_keys[index]])
     if config.eval.period:
         # Below the game and the learner in CPU priority: it catches up when they leave time.
         # No idle limit: train watches its children (and they their parent).

@@ -167,3 +167,57 @@ def test_weights_that_go_non_finite_end_the_run_with_an_error_not_nan_weights(tm
     for path in (run_dir / "checkpoints").glob("*.safetensors"):
         _, params, _ = load_weights(path)
         assert all(np.isfinite(p).all() for p in params.values()), path
+
+
+def test_strangers_on_loopback_can_neither_squat_a_game_id_nor_take_a_place(tmp_path: Path,
+                                                                            capfd) -> None:
+    """Issue 17, findings 1 and 2, against `train`: a silent squatter as game-0, a stranger's
+    Hello as game-0 mid-run and one as a free id before the game joins. The run's own CURVE keys
+    keep them all out; the run completes as if they were not there."""
+    import json
+    import threading
+
+    from experiment.run import train
+    from protocol import EnvSpec
+    from game.client import env_spec
+
+    config = with_overrides(quick_profile(), **{
+        "total_frames": 4_000, "learner.learning_starts": 500, "acting.weight_period": 250,
+        "acting.weight_lag": 250, "learner.credit_window": 400, "eval.period": 0,
+        "eval.final_episodes": 0})
+    endpoint, run_dir = free_endpoint(), tmp_path / "run"
+    result: dict = {}
+    runner = threading.Thread(target=lambda: result.update(
+        train(config, run_dir, endpoint=endpoint, progress=False, backend="numpy-dqn",
+              evaluate_after=False)))
+    runner.start()
+    spec: EnvSpec = env_spec(config.env)
+
+    def stranger(game_id: str, hello: bool) -> None:
+        dealer = zmq.Context.instance().socket(zmq.DEALER)
+        dealer.setsockopt(zmq.ROUTING_ID, game_id.encode())
+        dealer.connect(endpoint)
+        if hello:
+            dealer.send(encode(Hello(game_id=game_id, seed=0, config_hash="x", mode="deterministic",
+                                     env=spec, next_seq=0, held_from=0)))
+        time.sleep(0.3)
+        dealer.close(linger=0)
+
+    try:
+        while not (run_dir / "config.json").exists() and runner.is_alive():
+            time.sleep(0.01)
+        stranger("game-7", hello=True)  # before (or as) the game joins: a free place
+        for _ in range(3):  # mid-run: the squatter, then an impostor's Hello
+            stranger("game-0", hello=False)
+            stranger("game-0", hello=True)
+    finally:
+        runner.join(240)
+    assert not runner.is_alive() and result["frames"] == 4_000, result
+    said = capfd.readouterr()
+    text = said.out + said.err
+    assert "game-7" not in text and "connected again" not in text and "is gone" not in text
+    summary = json.loads((run_dir / "learner_summary.json").read_text())
+    assert summary["frames"] == 4_000
+    keys = run_dir / "keys"
+    assert (keys.stat().st_mode & 0o777) == 0o700
+    assert all((p.stat().st_mode & 0o077) == 0 for p in keys.glob("*.key_secret"))
