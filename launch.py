@@ -19,7 +19,21 @@ from game.world import TASKS  # noqa: E402  (numpy only: every command needs it 
 TASK_NAMES = sorted(TASKS)
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+class _Commands(click.Group):
+    """The command group; a resource fault anywhere (a full disk, a read-only directory, too
+    many open files) ends the command in one line saying what to free, not a traceback."""
+
+    def invoke(self, ctx: click.Context):  # type: ignore[no-untyped-def]
+        try:
+            return super().invoke(ctx)
+        except OSError as exc:
+            from protocol.checkpoint import disk_fault
+
+            where = Path(exc.filename) if getattr(exc, "filename", None) else Path(".")
+            fail(f"{ctx.invoked_subcommand or 'launch.py'}: {disk_fault(where, exc)}")
+
+
+@click.group(cls=_Commands, context_settings={"help_option_names": ["-h", "--help"]})
 def cli() -> None:
     """Transfer reinforcement learning for collision avoidance (Liu and Jin), split into a game
     process and a learner process."""
@@ -276,6 +290,11 @@ def learner(config_path, profile, task, obs, seed, frames, games, async_mode, ru
         fail("learner: interrupted")
     except ValueError as exc:
         fail(f"learner: {exc}")
+    except OSError as exc:  # a log or checkpoint write: a full disk, EMFILE, ...
+        from protocol.checkpoint import disk_fault
+
+        fail(f"learner: {disk_fault(Path(exc.filename or run_dir), exc)}; the newest state in "
+             f"{run_dir / 'state'} is intact")
 
 
 @cli.command()

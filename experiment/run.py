@@ -213,6 +213,13 @@ def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str 
     """
     if not resume:
         refuse_to_overwrite(run_dir)
+    else:
+        from learner.state import refuse_unwritable
+
+        try:
+            refuse_unwritable(run_dir)
+        except CheckpointError as exc:
+            raise RunFailed(str(exc)) from None
     run_dir.mkdir(parents=True, exist_ok=True)
     config_path = run_dir / "config.json"
     if not resume:

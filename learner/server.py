@@ -73,7 +73,9 @@ from learner.config import LearnerConfig
 from learner.metrics import EpisodeLog
 from learner.replay import FrameReplay, ShardedReplay
 from learner.resume import LOGS, Stream, capture, check_resumable, restore
-from learner.state import latest_state, list_states, refuse_new_run, save_state
+from learner.state import (
+    latest_state, list_states, refuse_new_run, refuse_unwritable, save_state,
+)
 from protocol.checkpoint import (
     EVAL_DIR, EVAL_END, EVAL_LOG, CheckpointError, clear_evaluation, save_weights, snapshot_path,
     snapshots,
@@ -130,6 +132,7 @@ class LearnerServer:
                                     np.dtype(spec.obs_dtype), spec.stack)
         # Sampling randomness is separate from the network's initialisation stream.
         self.rng = np.random.default_rng(np.random.SeedSequence([seed, 1]))
+        refuse_unwritable(run_dir)  # before the socket: a read-only directory starts nothing
         self.channel = LearnerChannel(endpoint, config.max_message_bytes, security=security)
         self.endpoint = self.channel.endpoint
         self.security = security

@@ -33,7 +33,8 @@ from typing import Any
 import numpy as np
 from safetensors import SafetensorError, safe_open
 from protocol.checkpoint import (
-    CheckpointError, foreign_entries, read_safetensors, write_safetensors,
+    CheckpointError, DiskFault, disk_fault, foreign_entries, read_safetensors,
+    write_safetensors,
 )
 
 FORMAT = "trl-learner-state-1"
@@ -66,14 +67,26 @@ def save_state(run_dir: Path, frames: int, arrays: Mapping[str, np.ndarray],
                state: Mapping[str, Any], keep: int = 2) -> Path:
     """Write a state atomically, then delete all but the newest ``keep``; returns its path."""
     folder = state_dir(run_dir)
-    folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"state-{frames:012d}.safetensors"
     tensors = {k: np.require(v, requirements="C") for k, v in arrays.items()}  # keeps 0-d
     text = json.dumps(dict(state))
     meta = {"format": FORMAT, "digest": _digest(tensors, text), "state": text}
-    for stale in folder.glob(".state-*.tmp-*"):  # left by a learner killed while writing
-        stale.unlink(missing_ok=True)
-    write_safetensors(path, tensors, meta)
+    try:
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            for stale in folder.glob(".state-*.tmp-*"):  # left by a learner killed mid-write
+                stale.unlink(missing_ok=True)
+        except OSError as exc:
+            raise disk_fault(path, exc) from None
+        write_safetensors(path, tensors, meta)
+    except DiskFault as exc:
+        try:
+            kept = list_states(run_dir)
+            intact = (f"the newest state on disk, {kept[-1].name}, is intact: after freeing, go "
+                      f"on with --resume") if kept else "no earlier state was written"
+        except OSError:  # even listing fails (EMFILE): what is on disk was not touched
+            intact = "the states already on disk are untouched: after freeing, go on with --resume"
+        raise DiskFault(f"learner state: {exc}; {intact}") from None
     for old in list_states(run_dir)[:-keep]:
         old.unlink(missing_ok=True)
     return path
@@ -94,12 +107,34 @@ def load_state(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     return arrays, state
 
 
+def refuse_unwritable(run_dir: Path) -> None:
+    """CheckpointError, before anything starts, if ``run_dir`` (or, while it does not exist,
+    the nearest directory above it) cannot be written: read-only, not ours, or under a file."""
+    import os
+    import tempfile
+
+    run_dir = Path(run_dir)
+    where = run_dir
+    while not where.exists() and where != where.parent:
+        where = where.parent
+    if not where.is_dir():
+        raise CheckpointError(f"cannot make run directory {run_dir}: {where} is a file")
+    try:
+        with tempfile.TemporaryFile(dir=where):
+            pass
+    except OSError as exc:
+        reason = os.strerror(exc.errno) if exc.errno else str(exc)
+        raise CheckpointError(f"run directory {run_dir} cannot be written ({where}: {reason}): "
+                              "choose a writable one; nothing was started") from None
+
+
 def refuse_new_run(run_dir: Path, resume: str) -> None:
     """CheckpointError if a new run must not start in ``run_dir``: it holds files that no run
     writes, an earlier learner's states (``resume`` is the command that goes on from them), or a
-    finished run. Checked before anything is written there."""
+    finished run, or cannot be written. Checked before anything is written there."""
     run_dir = Path(run_dir)
-    foreign = foreign_entries(run_dir)
+    refuse_unwritable(run_dir)
+    foreign = foreign_entries(run_dir) if run_dir.is_dir() else []
     if foreign:
         raise CheckpointError(f"{run_dir} is not a run directory (it holds "
                               f"{', '.join(foreign[:5])}): choose another run directory; "

@@ -11,6 +11,7 @@ read an expert or a final network without torch. Writes are atomic (temporary fi
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import re
@@ -41,21 +42,60 @@ def arch_from_json(text: str) -> ArchSpec:
                     hidden=tuple(d["hidden"]))
 
 
+class DiskFault(CheckpointError):
+    """A file could not be written (no space, too many open files, read-only, ...); what was on
+    disk before is untouched."""
+
+
+_WHAT_TO_DO = {
+    errno.ENOSPC: "no space left on the device: free some there",
+    errno.EDQUOT: "the disk quota is exhausted: free some of it",
+    errno.EMFILE: "too many open files in this process: close connections to it or raise its "
+                  "limit (ulimit -n)",
+    errno.ENFILE: "too many open files on this machine: close some",
+    errno.EROFS: "the file system is read-only: choose a writable directory",
+    errno.EACCES: "permission denied: choose a directory this user may write",
+    errno.EPERM: "permission denied: choose a directory this user may write",
+}
+
+
+def disk_fault(path: Path, exc: BaseException, nbytes: int = 0) -> DiskFault:
+    """A one-line DiskFault for a failed write of ``path`` (an OSError or safetensors' own)."""
+    code = getattr(exc, "errno", None)
+    if code is None:  # safetensors reports "... (os error 28)"
+        found = re.search(r"os error (\d+)", str(exc))
+        code = int(found.group(1)) if found else None
+    why = _WHAT_TO_DO.get(code or -1)
+    if why is None:  # not a resource fault: say what the system said
+        return DiskFault(f"{path}: {getattr(exc, 'strerror', None) or exc}")
+    size = f" ({nbytes / 1e6:,.1f} MB)" if nbytes else ""
+    return DiskFault(f"could not write {path}{size}: {why}")
+
+
 def write_safetensors(path: Path, tensors: Mapping[str, np.ndarray],
                       metadata: Mapping[str, str]) -> Path:
     """Write a safetensors file atomically: a temporary file beside it (``.NAME.tmp-PID``),
-    fsync, rename over ``path``, fsync of the directory (so the rename survives a crash too)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+    fsync, rename over ``path``, fsync of the directory (so the rename survives a crash too).
+    A failed write (a full disk, EMFILE, ...) removes its temporary file, leaves ``path`` as it
+    was and raises DiskFault, one line saying what to free."""
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    save_file(dict(tensors), str(tmp), metadata=dict(metadata))
-    with tmp.open("rb+") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    dir_fd = os.open(path.parent, os.O_RDONLY)
     try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        save_file(dict(tensors), str(tmp), metadata=dict(metadata))
+        with tmp.open("rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+    except (OSError, SafetensorError) as exc:
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
+        raise disk_fault(path, exc, sum(t.nbytes for t in tensors.values())) from None
     return path
 
 
