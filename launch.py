@@ -54,7 +54,8 @@ def config_options(f):  # type: ignore[no-untyped-def]
                                              "for a GPU)."),
         click.option("--task", type=click.Choice(TASK_NAMES), help="Task to train on."),
         click.option("--obs", type=click.Choice(["pixels", "rays"]), help="Observation mode."),
-        click.option("--seed", type=click.IntRange(min=0), help="Seed of the whole run."),
+        click.option("--seed", type=click.IntRange(min=0, max=2**63 - 1),
+                     help="Seed of the whole run."),
         click.option("--frames", type=click.IntRange(min=1), help="Training budget [frames]."),
         click.option("--games", type=click.IntRange(min=1),
                      help="Games feeding the learner (one replay, Ape-X style)."),
@@ -432,7 +433,8 @@ def plot(run_dirs: tuple[Path, ...], out: Path, labels: tuple[str, ...], smooth:
               help="Observation mode.")
 @click.option("--episodes", type=click.IntRange(min=1), default=5, show_default=True,
               help="Episodes to play.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of layouts and actions.")
+@click.option("--seed", type=click.IntRange(min=0, max=2**63 - 1), default=0, show_default=True,
+              help="Seed of layouts and actions.")
 def demo(task: str, obs: str, episodes: int, seed: int) -> None:
     """Play a few episodes with uniformly random actions and print their outcomes."""
     import numpy as np
@@ -487,6 +489,7 @@ def experiment(profile, exp_dir, seeds, parallel, expert, student_init, print_co
     with four transfer periods on the target task (and the profile's sensitivity tasks), then
     the report. Rerun to resume."""
     from experiment.experiment import ExperimentRefused, run_experiment
+    from protocol.checkpoint import CheckpointError
 
     exp_dir = exp_dir or Path("runs") / f"experiment-{profile}"
     started = time.monotonic()
@@ -496,7 +499,7 @@ def experiment(profile, exp_dir, seeds, parallel, expert, student_init, print_co
                                 command=" ".join(["python", "launch.py", *sys.argv[1:]]))
     except KeyboardInterrupt:
         fail(f"interrupted; rerun the same command to resume ({exp_dir})")
-    except (FileNotFoundError, ExperimentRefused) as exc:
+    except (FileNotFoundError, ExperimentRefused, CheckpointError) as exc:
         fail(str(exc))
     if print_commands:
         return

@@ -59,10 +59,17 @@ class RunConfig:
     eval: EvalConfig = field(default_factory=EvalConfig)  # evaluation points and after training
 
     def __post_init__(self) -> None:
-        if type(self.seed) is not int or self.seed < 0:
-            raise ValueError(f"RunConfig.seed must be an int >= 0, got {self.seed!r}")
+        if type(self.seed) is not int or not 0 <= self.seed < 2**63:
+            # The Hello carries it as a msgpack int; 2**63 and above would not get there.
+            raise ValueError(f"RunConfig.seed must be an int in [0, 2**63), got {self.seed!r}")
         if type(self.total_frames) is not int or self.total_frames < 1:
             raise ValueError(f"RunConfig.total_frames must be an int >= 1, got {self.total_frames!r}")
+        frame = 84 * 84 if self.env.obs == "pixels" else 4 * (self.env.n_rays + 3)
+        largest = 2 * self.acting.send_batch * (frame + 32) + 4096  # frames, first frames, fields
+        if self.learner.max_message_bytes < largest:
+            raise ValueError(f"RunConfig: learner.max_message_bytes ({self.learner.max_message_bytes:,})"
+                             f" is below the game's largest message (~{largest:,} bytes with "
+                             f"acting.send_batch {self.acting.send_batch}): raise it")
         if self.learner.credit_window < self.acting.send_batch:
             # A message larger than the credit window could never be sent: the game would stall.
             raise ValueError(f"RunConfig: learner.credit_window ({self.learner.credit_window}) "
@@ -210,8 +217,13 @@ def load_config(path: Path) -> RunConfig:
         body = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ValueError(f"config file {path} does not exist") from None
+    except IsADirectoryError:
+        raise ValueError(f"config file {path} is a directory") from None
     except json.JSONDecodeError as exc:
         raise ValueError(f"config file {path} is not valid JSON: {exc}") from None
+    if not isinstance(body, dict):
+        raise ValueError(f"config file {path} holds a JSON {type(body).__name__}, not the object "
+                         f"{{\"config_hash\": ..., \"config\": {{...}}}} that a run writes")
     config = from_dict(RunConfig, body.get("config"), "RunConfig")
     if body.get("config_hash") not in (None, config_hash(config)):
         raise ValueError(f"config file {path}: its config_hash {body['config_hash']} does not match "

@@ -65,7 +65,7 @@ from experiment.config import (
 from experiment.load import Configuration
 from experiment.run import DONE, ROOT
 from game.policy import EpsilonSchedule, TransferSchedule
-from protocol.checkpoint import foreign_entries
+from protocol.checkpoint import CheckpointError, foreign_entries
 from protocol.progress import ProgressLine
 
 CONFIGURATION_NAMES = ("bootstrap", "copy_expert",
@@ -448,6 +448,17 @@ def run_experiment(exp_dir: Path, profile_name: str | ExperimentProfile = "quick
     profile = PROFILES[profile_name] if isinstance(profile_name, str) else profile_name
     if backend:
         profile = replace(profile, backend=backend)
+    if expert is not None:  # before anything is written: a missing or damaged one stops here
+        from experiment.evaluate import check_fits, obs_mode_of
+        from protocol.checkpoint import load_weights
+
+        if not Path(expert).is_file():
+            raise FileNotFoundError(f"expert checkpoint {expert} does not exist")
+        arch, _, _ = load_weights(Path(expert))  # CheckpointError if it is not a network
+        if obs_mode_of(arch.name) != profile.base.env.obs:
+            raise CheckpointError(f"expert {expert} is a {obs_mode_of(arch.name)} network, but "
+                                  f"the {profile.name} profile plays {profile.base.env.obs}")
+        check_fits(arch.in_shape, profile.base.env.obs, profile.base.env.n_rays, Path(expert))
     # Absolute paths: the expert's path is part of every target run's config (and hash), so the
     # same directory spelled another way must not make complete runs look incomplete.
     exp_dir = Path(exp_dir).resolve()

@@ -102,11 +102,11 @@ def _table(recordings: list[Recording]) -> str:
               help="Rays, for a rays network (with --checkpoint).")
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path),
               help="Video file to write: .mp4 (H.264), .webm (VP9) or .gif.")
-@click.option("--scale", type=click.FloatRange(min=1.0), default=1.0, show_default=True,
-              help="Size of the video relative to the 400x400 window.")
+@click.option("--scale", type=click.FloatRange(min=1.0, max=8.0), default=1.0, show_default=True,
+              help="Size of the video relative to the 400x400 window (at most 8: 3200x3200).")
 @click.option("--fps", type=click.IntRange(min=1, max=120), default=30, show_default=True,
               help="Frames (steps) per second.")
-@click.option("--hold", type=click.FloatRange(min=0.0), default=1.0, show_default=True,
+@click.option("--hold", type=click.FloatRange(min=0.0, max=60.0), default=1.0, show_default=True,
               help="Seconds the last frame, with the outcome, is held.")
 def replay(run_dir: Path | None, episode: int | None, kind: str | None, list_only: bool,
            checkpoint: Path | None, task: str, seed: int, obs: str | None, n_rays: int,

@@ -32,8 +32,10 @@ from protocol.messages import DEFAULT_MAX_MESSAGE_BYTES
 from protocol.models import ARCH_NAMES
 
 DEVICES = ("auto", "cpu", "cuda")
+MIN_MESSAGE_BYTES, MAX_MESSAGE_BYTES = 64 * 2**10, 2**30
 LOSSES = ("huber", "squared")
 NETWORKS = ("auto", *ARCH_NAMES)
+MAX_LAYERS, MAX_UNITS = 64, 16_384  # bounds of DQNConfig.hidden (16,384² floats: 1 GB a layer)
 # Fields added after runs were kept: at their default they are left out of the config hash, so a
 # run written before them keeps its hash (``experiment.config.config_hash``).
 LATER = {"later": True}
@@ -95,6 +97,9 @@ class DQNConfig:
             raise ValueError(f"DQNConfig.network must be one of {NETWORKS}, got {self.network!r}")
         if not self.hidden or any(type(h) is not int or h < 1 for h in self.hidden):
             raise ValueError(f"DQNConfig.hidden must be positive ints, got {self.hidden!r}")
+        if len(self.hidden) > MAX_LAYERS or max(self.hidden) > MAX_UNITS:
+            raise ValueError(f"DQNConfig.hidden: at most {MAX_LAYERS} layers of at most "
+                             f"{MAX_UNITS:,} units, got {self.hidden!r}")
 
 
 @dataclass(frozen=True)
@@ -132,6 +137,13 @@ class LearnerConfig:
             value = getattr(self, name)
             if type(value) is not int or value < 0:
                 raise ValueError(f"LearnerConfig.{name} must be an int >= 0, got {value!r}")
+        if type(self.max_message_bytes) is not int or not \
+                MIN_MESSAGE_BYTES <= self.max_message_bytes <= MAX_MESSAGE_BYTES:
+            # 0 or -1 would refuse every message; the run's config checks that its games'
+            # largest message fits (RunConfig).
+            raise ValueError(f"LearnerConfig.max_message_bytes must be an int in "
+                             f"[{MIN_MESSAGE_BYTES:,}, {MAX_MESSAGE_BYTES:,}], got "
+                             f"{self.max_message_bytes!r}")
         for name in ("idle_timeout", "join_timeout"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"LearnerConfig.{name} must be > 0, got {getattr(self, name)!r}")

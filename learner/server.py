@@ -55,6 +55,7 @@ Faults (PROTOCOL.md, section 11):
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import sys
@@ -92,6 +93,19 @@ from protocol.transport import LearnerChannel
 
 PROBE_AFTER = 1.0  # [s] of silence before the learner checks that a game's connection exists
 WAIT_NOTICE = 15.0  # [s] a learner waiting for its games says so this often
+
+
+@contextlib.contextmanager
+def _readable_state(path: Path):  # type: ignore[no-untyped-def]
+    """A state whose digest checks out but whose contents lack what this learner reads (another
+    version wrote it, or it was forged): a CheckpointError naming it, not a KeyError."""
+    try:
+        yield
+    except (KeyError, TypeError, IndexError) as exc:
+        raise CheckpointError(f"learner state {path} lacks what this learner needs "
+                              f"({type(exc).__name__}: {exc}): it was written by another "
+                              "version of the learner, or damaged; resume from another state "
+                              "or start a new run") from None
 
 
 class LearnerStopped(RuntimeError):
@@ -139,7 +153,8 @@ class LearnerServer:
         run_dir.mkdir(parents=True, exist_ok=True)
         restored = latest_state(run_dir) if resume else None
         if restored:  # before the logs are opened: they are cut back to the state's point
-            check_resumable(self, restored[0], restored[2])
+            with _readable_state(restored[0]):
+                check_resumable(self, restored[0], restored[2])
         else:  # a new learner: logs of one that died before its first state go
             refuse_new_run(run_dir, "launch.py learner --resume")
             for name in LOGS:
@@ -168,7 +183,8 @@ class LearnerServer:
         self._stop_signal: int | None = None
         self.state_path: Path | None = None
         if restored:
-            self._restore(*restored)
+            with _readable_state(restored[0]):
+                self._restore(*restored)
 
     # ------------------------------------------------------------------------------- loop
     def serve(self) -> None:

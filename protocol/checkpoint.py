@@ -140,6 +140,10 @@ def load_weights(path: Path) -> tuple[ArchSpec, dict[str, np.ndarray], dict[str,
     if order != [n for n, _ in want] or any(tuple(tensors[n].shape) != s for n, s in want
                                             if n in tensors) or set(tensors) != set(order):
         raise CheckpointError(f"checkpoint {path}: parameters do not match {arch}")
+    for name in order:
+        if tensors[name].dtype != np.float32 or not np.isfinite(tensors[name]).all():
+            raise CheckpointError(f"checkpoint {path}: parameter {name} is not finite float32 "
+                                  "(a network no run should have saved)")
     return arch, {name: tensors[name] for name in order}, meta
 
 

@@ -49,6 +49,7 @@ from typing import Union
 
 import zmq
 import zmq.auth
+import zmq.utils.z85
 from zmq.utils.monitor import recv_monitor_message
 
 ZAP_DOMAIN = "trl"  # the learner's ZAP domain; libzmq asks the authenticator only if one is set
@@ -136,7 +137,18 @@ def load_public(path: Path) -> bytes:
     if secret is not None:
         raise ValueError(f"{path} holds a secret key; give the other side only the public "
                          f"{Path(path).with_suffix('.key').name}")
+    _check_z85(path, public)
     return public
+
+
+def _check_z85(path: Path, key: bytes | None) -> None:
+    """ValueError unless ``key`` is a Curve25519 key in Z85: 40 characters for 32 bytes."""
+    try:
+        if key is None or len(key) != 40 or len(zmq.utils.z85.decode(key)) != 32:
+            raise ValueError
+    except (ValueError, KeyError, TypeError):
+        raise ValueError(f"{path} does not hold a CURVE public key (40 Z85 characters): remake "
+                         f"it with `python launch.py keys`") from None
 
 
 def load_allowed(paths: tuple[Path, ...]) -> frozenset[bytes]:
