@@ -147,6 +147,7 @@ class LearnerServer:
         # Sampling randomness is separate from the network's initialisation stream.
         self.rng = np.random.default_rng(np.random.SeedSequence([seed, 1]))
         refuse_unwritable(run_dir)  # before the socket: a read-only directory starts nothing
+        self._refused = ""  # the last refused handshake, for the join timeout's message
         self.channel = LearnerChannel(endpoint, config.max_message_bytes, security=security)
         self.endpoint = self.channel.endpoint
         self.security = security
@@ -207,9 +208,11 @@ class LearnerServer:
                     if not self.sessions and time.monotonic() - last_message > \
                             self.config.join_timeout:
                         if not self.streams:
+                            refused = (f" (a handshake was refused: {self._refused})"
+                                       if self._refused else "")
                             raise LearnerStopped(
                                 f"no game connected for {self.config.join_timeout:g} s on "
-                                f"{self.endpoint}; stopping")
+                                f"{self.endpoint}{refused}; stopping")
                         # Some games came and went; the others never came (back): finish.
                         finished = sum(s.status == "finished" for s in self.streams.values())
                         print(f"learner: {finished} of {self.config.games} games finished; no "
@@ -227,10 +230,11 @@ class LearnerServer:
                     self._dispatch(identity, msg)
                 except ProtocolError as exc:
                     self._reply_error(identity, exc)
-                    if isinstance(msg, Hello) and not self.streams:
-                        # A refused first handshake is a configuration error: it ends the run
-                        # on both sides with the same message, not a wait for a game that fits.
-                        raise LearnerStopped(f"handshake refused: {exc.message}") from None
+                    if isinstance(msg, Hello):
+                        # Answered, and the learner goes on: a stranger's Hello must not end
+                        # the run; a game with the wrong config ends on its side, and the
+                        # join timeout below names the last refusal.
+                        self._refused = f"{exc.code}: {exc.message}"
                 self._show_progress()
             if self._stop_signal is not None:
                 path = self._save_state()

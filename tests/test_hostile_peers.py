@@ -221,3 +221,34 @@ def test_strangers_on_loopback_can_neither_squat_a_game_id_nor_take_a_place(tmp_
     keys = run_dir / "keys"
     assert (keys.stat().st_mode & 0o777) == 0o700
     assert all((p.stat().st_mode & 0o077) == 0 for p in keys.glob("*.key_secret"))
+
+
+def test_an_impostors_hello_is_answered_and_the_learner_goes_on(config_path: Path,
+                                                                tmp_path: Path) -> None:
+    """Hand-started, without keys: a Hello whose game_id is not its routing id used to stop the
+    learner (exit 1) before its game joined. Now it is answered and the real game trains."""
+    from game.client import env_spec
+    from experiment.config import load_config
+
+    endpoint = free_endpoint()
+    learner = _learner(config_path, tmp_path / "run", endpoint)
+    dealer = zmq.Context.instance().socket(zmq.DEALER)
+    dealer.setsockopt(zmq.ROUTING_ID, b"stranger")
+    try:
+        dealer.connect(endpoint)
+        dealer.send(encode(Hello(game_id="game-0", seed=0, config_hash="x", mode="deterministic",
+                                 env=env_spec(load_config(config_path).env), next_seq=0,
+                                 held_from=0)))
+        assert dealer.poll(30_000)
+        reply = decode(dealer.recv())
+        assert isinstance(reply, Error) and reply.code == "mismatch", reply
+        game = subprocess.run([*LAUNCH, "game", "--config", str(config_path), "--connect",
+                               endpoint, "--no-progress"], cwd=ROOT, capture_output=True,
+                              text=True, timeout=240)
+        assert game.returncode == 0, game.stdout + game.stderr
+        out, _ = learner.communicate(timeout=60)
+    finally:
+        dealer.close(linger=0)
+        learner.kill()
+    assert learner.returncode == 0, out
+    assert "routing id" in out and (tmp_path / "run" / "checkpoints" / "final.safetensors").is_file()

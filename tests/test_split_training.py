@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -115,9 +116,14 @@ def test_config_mismatch_is_a_clear_error_on_both_sides(tmp_path):
     time.sleep(0.5)
     game = subprocess.run([*launch, "game", "--seed", "2", "--connect", endpoint, "--no-progress"],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
-    learner_out, _ = learner.communicate(timeout=60)
     assert game.returncode != 0 and "config hash differs" in game.stderr
-    assert learner.returncode != 0 and "config hash differs" in learner_out
+    # The learner answered and goes on (a stranger's Hello must not end a run), waiting for a
+    # game that fits; stopped, it says what it refused.
+    time.sleep(0.5)
+    assert learner.poll() is None
+    learner.send_signal(signal.SIGINT)
+    learner_out, _ = learner.communicate(timeout=60)
+    assert "config hash differs" in learner_out
 
 
 def test_a_game_without_a_learner_times_out_clearly():
