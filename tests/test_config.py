@@ -114,3 +114,16 @@ def test_the_profiles_networks_and_losses() -> None:
     for name in ("al_alpha", "target_tau", "target_update_period", "policy_net", "lr", "gamma",
                  "batch_size", "huber_delta", "reward_scale"):
         assert getattr(pixels.learner.dqn, name) == getattr(quick.learner.dqn, name), name
+
+
+def test_protocol_md_worked_example_is_what_the_code_computes() -> None:
+    from game.client import env_spec
+    from protocol.codec import PROTOCOL_VERSION
+
+    text = (Path(__file__).resolve().parents[1] / "PROTOCOL.md").read_text()
+    config = quick_profile()
+    assert f"prints `{config_hash(config)}`" in text
+    spec = env_spec(config.env)
+    assert (f'`("{spec.task}", "{spec.obs_mode}", {spec.obs_shape}, {spec.frame_shape}, '
+            f'"{spec.obs_dtype}", {spec.n_actions}, {spec.stack})`') in text
+    assert f"`PROTOCOL_VERSION` ({PROTOCOL_VERSION})" in text
