@@ -13,9 +13,9 @@ Each returns a list of :class:`Check` (name, passed, detail) and prints them. Wh
   the session goes on; GetWeights(K) after K frames answers version K in the layout;
   GetWeights(K + 1) gets Error(bad_field); Bye gets an Ack for every frame sent.
 * game: its Hello is valid and its EnvSpec consistent; it never sends past its credit (checked
-  while the credit is held back); its transitions are contiguous; its weight requests follow the
-  deterministic schedule (at frame m·K it asks for version m·K); it ends with a Bye whose frame
-  count matches.
+  while the credit is held back); its transitions are contiguous; its weight requests follow one
+  of the two deterministic schedules of PROTOCOL.md section 6 (at frame m·K it asks for version
+  m·K - lag when needed, or for m·K early); it ends with a Bye whose frame count matches.
 """
 
 from __future__ import annotations
@@ -210,9 +210,15 @@ def check_game(endpoint: str, spec: EnvSpec, weight_period: int, weight_lag: int
                 bye = msg
         report.check("its transitions are contiguous", contiguous)
         report.check("the game never sends past its credit", within_credit)
-        schedule = list(range(weight_period, frames, weight_period))
-        report.check("weight requests follow the deterministic schedule", asked == schedule,
-                     f"asked {asked[:6]}..., expected {schedule[:6]}...")
+        # PROTOCOL.md section 6 allows two schedules with the same weights per frame: at frame
+        # m·K ask for m·K - lag when it is needed (if >= 1), or ask for m·K at once, early.
+        boundaries = range(weight_period, frames, weight_period)
+        on_time = [b - weight_lag for b in boundaries if b - weight_lag >= 1]
+        early = list(boundaries)
+        which = "asks early" if asked == early else "asks on time" if asked == on_time else ""
+        report.check(f"weight requests follow a deterministic schedule of section 6"
+                     f"{f' ({which})' if which else ''}", bool(which),
+                     f"asked {asked[:6]}..., expected {early[:6]}... or {on_time[:6]}...")
         report.check("its Bye counts every frame", bye is not None and bye.frames == next_seq
                      == frames, f"Bye {bye and bye.frames}, received {next_seq}, expected {frames}")
         if bye is not None:

@@ -73,3 +73,57 @@ def test_the_kit_catches_a_game_that_ignores_credit():
     rude.close()
     failed = {c.name for c in result["checks"] if not c.passed}
     assert "the game never sends past its credit" in failed
+
+
+def _scripted_game(endpoint: str, spec, frames: int, K: int, lag: int, on_time: bool) -> None:  # type: ignore[no-untyped-def]
+    """A game written from PROTOCOL.md section 6 alone, with either weight schedule."""
+    import numpy as np
+
+    from protocol.conformance import random_transitions
+    from protocol.messages import Ack, Bye, GetWeights, Hello, WeightsMsg
+    from protocol.transport import GameChannel
+
+    channel = GameChannel(endpoint, "game-0")
+    channel.send(Hello(game_id="game-0", seed=0, config_hash="x", mode="deterministic", env=spec))
+    credit = channel.recv(10, "welcome").credit
+    rng, seq, waiting = np.random.default_rng(0), 0, None
+
+    def take(msg) -> None:  # type: ignore[no-untyped-def]
+        nonlocal credit, waiting
+        if isinstance(msg, Ack):
+            credit = max(credit, msg.credit)
+        elif isinstance(msg, WeightsMsg) and msg.weights.version == waiting:
+            waiting = None
+
+    while seq < frames:
+        if seq and seq % K == 0:  # every transition below m·K is sent (batches end on K)
+            version = seq - lag if on_time else seq
+            if version >= 1:
+                waiting = version
+                channel.send(GetWeights(version=version))
+                while waiting is not None:
+                    take(channel.recv(10, "weights"))
+        while seq + 50 > credit:
+            take(channel.recv(10, "an ack"))
+        channel.send(random_transitions(spec, "game-0", seq, 50, rng, episode_open=seq > 0))
+        seq += 50
+    channel.send(Bye(game_id="game-0", frames=frames, episodes=0))
+    channel.recv(10, "the final ack")
+    channel.close()
+
+
+@pytest.mark.parametrize("on_time", [True, False], ids=["asks-on-time", "asks-early"])
+def test_the_kit_accepts_both_weight_schedules_of_section_6(on_time: bool) -> None:
+    config = short_config(total_frames=1_000)
+    spec = env_spec(config.env)
+    endpoint = free_endpoint()
+    result: dict = {}
+    thread = threading.Thread(target=lambda: result.update(
+        checks=check_game(endpoint, spec, 250, 250, 1_000, timeout=10, hold=0.3)))
+    thread.start()
+    _scripted_game(endpoint, spec, 1_000, 250, 250, on_time)
+    thread.join(30)
+    checks = result["checks"]
+    assert all(c.passed for c in checks), format_checks(checks)
+    which = "asks on time" if on_time else "asks early"
+    assert any(which in c.name for c in checks)
