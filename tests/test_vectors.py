@@ -1,0 +1,107 @@
+"""The golden vectors (protocol/vectors/): the files are what the reference code writes, the codec
+decodes and re-encodes them exactly, both backends' networks compute their Q-values, and a real
+learner answers every invalid frame with the code the file gives."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zmq
+
+from protocol import ProtocolError, decode, encode
+from protocol.models import ArchSpec, q_values
+from protocol.vectors import FILES, HERE, _describe, build, formula_obs, formula_params
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load(name: str):  # type: ignore[no-untyped-def]
+    return json.loads((HERE / name).read_text())
+
+
+def test_the_files_are_what_the_reference_code_writes() -> None:
+    built = build()
+    for name in FILES:
+        assert load(name) == json.loads(json.dumps(built[name])), \
+            f"{name} is stale: run python -m protocol.vectors"
+    assert {m["kind"] for m in load("messages.json")} == {
+        "hello", "welcome", "transitions", "ack", "get_weights", "weights", "bye", "error"}
+
+
+@pytest.mark.parametrize("vector", load("messages.json"), ids=lambda v: v["kind"])
+def test_valid_vectors_decode_to_their_fields_and_encode_back_exactly(vector) -> None:  # type: ignore[no-untyped-def]
+    msg = decode(bytes.fromhex(vector["hex"]))
+    assert type(msg).kind == vector["kind"]
+    assert json.loads(json.dumps(_describe(msg))) == vector["fields"]
+    assert encode(msg).hex() == vector["hex"]
+
+
+@pytest.mark.parametrize("vector", load("invalid.json"), ids=lambda v: v["what"])
+def test_invalid_vectors_get_their_code(vector) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(ProtocolError) as caught:
+        decode(bytes.fromhex(vector["hex"]))
+    assert caught.value.code == vector["code"], caught.value.message
+
+
+def test_the_session_transcript_decodes_in_order() -> None:
+    session = load("session.json")
+    kinds = [(frame["from"], decode(bytes.fromhex(frame["hex"])).kind) for frame in session]
+    assert kinds[0] == ("game", "hello") and kinds[1] == ("learner", "welcome")
+    assert kinds[-2:] == [("game", "bye"), ("learner", "ack")]
+    game_kinds = {k for who, k in kinds if who == "game"}
+    assert game_kinds <= {"hello", "transitions", "get_weights", "bye"}
+
+
+@pytest.mark.parametrize("case", load("forward.json"), ids=lambda c: c["arch"]["name"])
+def test_forward_vectors_hold_for_numpy_and_torch(case) -> None:  # type: ignore[no-untyped-def]
+    import torch
+
+    from learner.backends.torch_dqn import build_network, import_params
+
+    a = case["arch"]
+    arch = ArchSpec(a["name"], tuple(a["in_shape"]), a["n_actions"], tuple(a["hidden"]))
+    params, obs = formula_params(arch), formula_obs(arch)
+    want = np.array(case["q"])
+    np.testing.assert_allclose(q_values(arch, params, obs), want, rtol=case["rtol"], atol=1e-6)
+    net = build_network(arch)
+    import_params(net, params)
+    with torch.no_grad():
+        got = net(torch.from_numpy(obs)).numpy()
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+
+
+def test_a_real_learner_answers_every_invalid_vector_with_its_code(tmp_path: Path) -> None:
+    from experiment.config import quick_profile, save_config
+    from experiment.run import free_endpoint
+
+    config = tmp_path / "config.json"
+    save_config(quick_profile(), config)
+    endpoint = free_endpoint()
+    learner = subprocess.Popen([sys.executable, str(ROOT / "launch.py"), "learner", "--config",
+                                str(config), "--run-dir", str(tmp_path / "run"), "--endpoint",
+                                endpoint, "--backend", "numpy-dqn", "--no-progress"], cwd=ROOT,
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    dealer = zmq.Context.instance().socket(zmq.DEALER)
+    got = {}
+    try:
+        deadline = time.monotonic() + 60
+        while not (tmp_path / "run" / "config.json").exists():
+            assert learner.poll() is None and time.monotonic() < deadline
+            time.sleep(0.05)
+        dealer.connect(endpoint)
+        for vector in load("invalid.json"):
+            dealer.send(bytes.fromhex(vector["hex"]))
+            assert dealer.poll(30_000), vector["what"]
+            got[vector["what"]] = (decode(dealer.recv()).code, vector["code"])
+    finally:
+        dealer.close(linger=0)
+        learner.kill()
+        learner.communicate(timeout=30)
+    wrong = {what: pair for what, pair in got.items() if pair[0] != pair[1]}
+    assert not wrong, wrong
