@@ -62,14 +62,19 @@ def config_options(f):  # type: ignore[no-untyped-def]
         click.option("--async", "async_mode", is_flag=True, default=None,
                      help="Act with the latest weights (faster, not reproducible) instead of the "
                           "deterministic weight schedule."),
+        click.option("--set", "settings", multiple=True, metavar="SECTION.FIELD=VALUE",
+                     help="Set any config field, e.g. --set learner.dqn.lr=0.0005 --set "
+                          "acting.weight_period=1000 (repeatable; applied after the other "
+                          "options; VALUE is JSON or a string)."),
     ]
     for option in reversed(options):
         f = option(f)
     return f
 
 
-def resolve_config(config_path, profile, task, obs, seed, frames, games, async_mode):  # type: ignore[no-untyped-def]
-    from experiment.config import PROFILES, load_config, with_overrides
+def resolve_config(config_path, profile, task, obs, seed, frames, games, async_mode,  # type: ignore[no-untyped-def]
+                   settings=()):
+    from experiment.config import PROFILES, apply_settings, load_config, with_overrides
 
     overrides = {"env.task": task, "env.obs": obs, "seed": seed, "total_frames": frames,
                  "learner.games": games,
@@ -78,9 +83,10 @@ def resolve_config(config_path, profile, task, obs, seed, frames, games, async_m
     try:
         if config_path is not None:
             if overrides:
-                raise click.UsageError(f"--config cannot be combined with {sorted(overrides)}")
-            return load_config(config_path)
-        return with_overrides(PROFILES[profile](), **overrides)
+                raise click.UsageError(f"--config cannot be combined with {sorted(overrides)}; "
+                                       "use --set")
+            return apply_settings(load_config(config_path), settings)
+        return apply_settings(with_overrides(PROFILES[profile](), **overrides), settings)
     except ValueError as exc:
         raise click.BadParameter(str(exc)) from None
 
@@ -114,14 +120,16 @@ backend_option = click.option("--backend", default=None, callback=check_backend,
 
 
 def resumed(resume_dir, config_path, profile, task, obs, seed, frames, games, async_mode,
-            run_dir, backend):  # type: ignore[no-untyped-def]
+            run_dir, backend, settings=()):  # type: ignore[no-untyped-def]
     """(config, run_dir, backend) for a --resume, or the usual ones without it."""
     if resume_dir is None:
-        config = resolve_config(config_path, profile, task, obs, seed, frames, games, async_mode)
+        config = resolve_config(config_path, profile, task, obs, seed, frames, games, async_mode,
+                                settings)
         return config, run_dir or default_run_dir(config), backend or "torch-dqn"
     given = [name for name, v in (("--config", config_path), ("--task", task), ("--obs", obs),
                                   ("--seed", seed), ("--frames", frames), ("--games", games),
-                                  ("--async", async_mode), ("--run-dir", run_dir)) if v]
+                                  ("--async", async_mode), ("--run-dir", run_dir),
+                                  ("--set", settings)) if v]
     if given:
         raise click.UsageError(f"--resume takes the run's own config; drop {', '.join(given)}")
     from learner.state import peek
@@ -197,8 +205,8 @@ def keys(out_dir: Path, name: str, force: bool) -> None:
 @backend_option
 @resume_option
 @progress_option
-def train(config_path, profile, task, obs, seed, frames, games, async_mode, run_dir, endpoint, device,
-          backend, resume_dir, progress) -> None:  # type: ignore[no-untyped-def]
+def train(config_path, profile, task, obs, seed, frames, games, async_mode, settings, run_dir,
+          endpoint, device, backend, resume_dir, progress) -> None:  # type: ignore[no-untyped-def]
     """Train: a learner, a game and an evaluator as child processes, then evaluate the network.
 
     With --resume RUN_DIR the learner goes on from its newest state and new game processes go on
@@ -207,7 +215,7 @@ def train(config_path, profile, task, obs, seed, frames, games, async_mode, run_
     from experiment.run import train as run_train
 
     config, run_dir, backend = resumed(resume_dir, config_path, profile, task, obs, seed, frames,
-                                       games, async_mode, run_dir, backend)
+                                       games, async_mode, run_dir, backend, settings)
     click.echo(f"run directory: {run_dir}" + (" (resumed)" if resume_dir else ""))
     try:
         summary = run_train(config, run_dir, device=device, endpoint=endpoint, backend=backend,
@@ -244,9 +252,9 @@ def train(config_path, profile, task, obs, seed, frames, games, async_mode, run_
                    "allowed; repeatable. Required with --keys.")
 @insecure_option
 @progress_option
-def learner(config_path, profile, task, obs, seed, frames, games, async_mode, run_dir, endpoint, device,
-            backend, resume_dir, list_backends, threads, keys_file, allow_keys, insecure,
-            progress) -> None:  # type: ignore[no-untyped-def]
+def learner(config_path, profile, task, obs, seed, frames, games, async_mode, settings, run_dir,
+            endpoint, device, backend, resume_dir, list_backends, threads, keys_file, allow_keys,
+            insecure, progress) -> None:  # type: ignore[no-untyped-def]
     """Start the learner process: bind, wait for a game, train, write the run directory."""
     from experiment.run import run_learner, watch_parent
     from learner.backends import BACKENDS
@@ -257,7 +265,7 @@ def learner(config_path, profile, task, obs, seed, frames, games, async_mode, ru
             click.echo(f"{name:12s} {target}")
         return
     config, run_dir, backend = resumed(resume_dir, config_path, profile, task, obs, seed, frames,
-                                       games, async_mode, run_dir, backend)
+                                       games, async_mode, run_dir, backend, settings)
     if backend not in BACKENDS:
         raise click.BadParameter(f"unknown backend {backend!r}; known backends: "
                                  f"{', '.join(sorted(BACKENDS))}", param_hint="--backend")
@@ -316,8 +324,8 @@ def learner(config_path, profile, task, obs, seed, frames, games, async_mode, ru
               help="The learner's public key (NAME.key). Required with --keys.")
 @insecure_option
 @progress_option
-def game(config_path, profile, task, obs, seed, frames, games, async_mode, connect, index, record_dir,
-         record_every, keys_file, server_key, insecure,
+def game(config_path, profile, task, obs, seed, frames, games, async_mode, settings, connect, index,
+         record_dir, record_every, keys_file, server_key, insecure,
          progress) -> None:  # type: ignore[no-untyped-def]
     """Start the game process: play, stream transitions to the learner, act with its weights."""
     from experiment.run import run_game, watch_parent
@@ -325,7 +333,8 @@ def game(config_path, profile, task, obs, seed, frames, games, async_mode, conne
     from protocol.transport import PeerTimeout, RemoteError
 
     watch_parent()
-    config = resolve_config(config_path, profile, task, obs, seed, frames, games, async_mode)
+    config = resolve_config(config_path, profile, task, obs, seed, frames, games, async_mode,
+                            settings)
     security = build_security("connect", keys_file, server_key, insecure, "--server-key")
     try:
         summary = run_game(config, connect, index=index, progress=progress,
@@ -482,19 +491,32 @@ def demo(task: str, obs: str, episodes: int, seed: int) -> None:
 @click.option("--backend", default=None, callback=check_backend,
               help="Learner backend of every run (default: the profile's: numpy-dqn for quick "
                    "and smoke, torch-dqn for pixels and paper).")
+@click.option("--set", "settings", multiple=True, metavar="SECTION.FIELD=VALUE",
+              help="Set a field of every run's config (the experts' and, under the experiment's "
+                   "own schedules of ε, T_tran, budget and evaluation, the target runs'), e.g. "
+                   "--set learner.dqn.lr=0.0005; repeatable.")
 @progress_option
 def experiment(profile, exp_dir, seeds, parallel, expert, student_init, print_commands, backend,
-               progress) -> None:  # type: ignore[no-untyped-def]
+               settings, progress) -> None:  # type: ignore[no-untyped-def]
     """The paper's experiment: the source-task experts, then bootstrap, copy expert and ε_T-greedy
     with four transfer periods on the target task (and the profile's sensitivity tasks), then
     the report. Rerun to resume."""
-    from experiment.experiment import ExperimentRefused, run_experiment
+    from dataclasses import replace
+
+    from experiment.config import apply_settings
+    from experiment.experiment import PROFILES, ExperimentRefused, run_experiment
     from protocol.checkpoint import CheckpointError
 
     exp_dir = exp_dir or Path("runs") / f"experiment-{profile}"
+    chosen = PROFILES[profile]
+    if settings:
+        try:
+            chosen = replace(chosen, base=apply_settings(chosen.base, settings))
+        except ValueError as exc:
+            raise click.BadParameter(str(exc), param_hint="--set") from None
     started = time.monotonic()
     try:
-        failed = run_experiment(exp_dir, profile, seeds, backend, parallel, expert,
+        failed = run_experiment(exp_dir, chosen, seeds, backend, parallel, expert,
                                 student_init, print_commands, progress,
                                 command=" ".join(["python", "launch.py", *sys.argv[1:]]))
     except KeyboardInterrupt:

@@ -234,6 +234,39 @@ def load_config(path: Path) -> RunConfig:
     return config
 
 
+def apply_settings(config: RunConfig, settings: tuple[str, ...] | list[str]) -> RunConfig:
+    """``config`` with ``--set SECTION.FIELD=VALUE`` settings applied, in order, type-checked
+    against the dataclasses. VALUE is read as JSON when it parses (``0.5``, ``true``,
+    ``[64, 64]``, ``"text"``), else taken as a string (``target``). ValueError naming the field
+    for an unknown field, a section set as a value, or a value of the wrong type or range."""
+    data = to_dict(config)
+    for setting in settings:
+        path, sep, text = setting.partition("=")
+        if not sep or not path:
+            raise ValueError(f"--set {setting!r}: expected SECTION.FIELD=VALUE, e.g. "
+                             f"learner.dqn.lr=0.0005")
+        try:
+            value = json.loads(text)
+        except ValueError:
+            value = text
+        node, parts = data, path.split(".")
+        for depth, part in enumerate(parts):
+            where = ".".join(parts[:depth]) or "the config"
+            if not isinstance(node, dict) or part not in node:
+                known = sorted(node) if isinstance(node, dict) else []
+                raise ValueError(f"--set {path}: {where} has no field {part!r}; known: {known}")
+            if depth < len(parts) - 1:
+                node = node[part]
+        if isinstance(node[parts[-1]], dict):
+            raise ValueError(f"--set {path}: {path} is a section; set one of its fields: "
+                             f"{sorted(node[parts[-1]])}")
+        node[parts[-1]] = value
+    try:
+        return from_dict(RunConfig, data, "RunConfig")
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"--set: {exc}") from None
+
+
 def with_overrides(config: RunConfig, **changes: Any) -> RunConfig:
     """``config`` with dotted-path fields replaced, e.g. ``{"env.obs": "pixels"}``."""
     for path, value in changes.items():

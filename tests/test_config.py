@@ -127,3 +127,36 @@ def test_protocol_md_worked_example_is_what_the_code_computes() -> None:
     assert (f'`("{spec.task}", "{spec.obs_mode}", {spec.obs_shape}, {spec.frame_shape}, '
             f'"{spec.obs_dtype}", {spec.n_actions}, {spec.stack})`') in text
     assert f"`PROTOCOL_VERSION` ({PROTOCOL_VERSION})" in text
+
+
+def test_set_overrides_any_field_type_checked_and_named() -> None:
+    from experiment.config import apply_settings
+
+    config = apply_settings(quick_profile(), ["learner.dqn.lr=0.0005", "env.task=target",
+                                              "learner.dqn.hidden=[64, 32]", "acting.mode=async",
+                                              "seed=3"])
+    assert config.learner.dqn.lr == 0.0005 and config.env.task == "target"
+    assert config.learner.dqn.hidden == (64, 32) and config.acting.mode == "async"
+    assert config.seed == 3 and config_hash(config) != config_hash(quick_profile())
+    for setting, message in [("learner.dqn.lr=abc", "RunConfig.learner.dqn.lr: expected float"),
+                             ("learner.dqn.lrr=1", "learner.dqn has no field 'lrr'"),
+                             ("learner=1", "learner is a section"),
+                             ("learner.dqn.lr=-1", "DQNConfig.lr must be"),
+                             ("env.task=moon", "EnvConfig.task: unknown task 'moon'"),
+                             ("lr", "expected SECTION.FIELD=VALUE")]:
+        with pytest.raises(ValueError, match=message):
+            apply_settings(quick_profile(), [setting])
+
+
+def test_set_reaches_every_run_of_an_experiment(tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from launch import cli
+
+    out = tmp_path / "exp"
+    result = CliRunner().invoke(cli, ["experiment", "--profile", "smoke", "--out", str(out),
+                                      "--print-commands", "--set", "learner.dqn.lr=0.0005"])
+    assert result.exit_code == 0, result.output
+    configs = [load_config(p) for p in out.rglob("config.json")]
+    assert len(configs) == 1 + 6 * 2  # the expert and 6 configurations x 2 seeds
+    assert all(c.learner.dqn.lr == 0.0005 for c in configs)
