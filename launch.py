@@ -171,6 +171,23 @@ def build_security(role: str, keys: Path | None, peer: tuple[Path, ...] | Path |
                     insecure=insecure)
 
 
+@cli.command("config-diff")
+@click.argument("first", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.argument("second", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+def config_diff(first: Path, second: Path) -> None:
+    """The fields in which two config.json files differ (why their config hashes differ)."""
+    from experiment.config import config_diff as diff
+    from experiment.config import config_hash, load_config
+
+    try:
+        a, b = load_config(first), load_config(second)
+    except ValueError as exc:
+        fail(str(exc))
+    lines = diff(a, b)
+    click.echo(f"{first}: {config_hash(a)}\n{second}: {config_hash(b)}")
+    click.echo("\n".join(lines) if lines else "the same config")
+
+
 @cli.command()
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               default=Path("keys"), show_default=True, help="Directory to write the pair into.")

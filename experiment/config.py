@@ -267,6 +267,22 @@ def apply_settings(config: RunConfig, settings: tuple[str, ...] | list[str]) -> 
         raise ValueError(f"--set: {exc}") from None
 
 
+def config_diff(a: RunConfig, b: RunConfig) -> list[str]:
+    """The fields in which two configs differ, as ``path: value_a -> value_b`` lines (what makes
+    two config hashes differ)."""
+    lines: list[str] = []
+
+    def walk(x: Any, y: Any, path: str) -> None:
+        if isinstance(x, dict) and isinstance(y, dict):
+            for key in sorted(set(x) | set(y)):
+                walk(x.get(key), y.get(key), f"{path}.{key}" if path else key)
+        elif x != y:
+            lines.append(f"{path}: {json.dumps(x)} -> {json.dumps(y)}")
+
+    walk(to_dict(a), to_dict(b), "")
+    return lines
+
+
 def with_overrides(config: RunConfig, **changes: Any) -> RunConfig:
     """``config`` with dotted-path fields replaced, e.g. ``{"env.obs": "pixels"}``."""
     for path, value in changes.items():

@@ -308,8 +308,9 @@ class LearnerServer:
                                 f"learner {self.mode}", hello.kind)
         if hello.config_hash != self.config_hash:
             raise ProtocolError("mismatch", f"config hash differs: game {hello.config_hash}, "
-                                f"learner {self.config_hash}; start both from the same config",
-                                hello.kind)
+                                f"learner {self.config_hash}; start both from the same config "
+                                f"(the fields that differ: launch.py config-diff "
+                                f"{self.run_dir / 'config.json'} THE_GAMES_CONFIG)", hello.kind)
         stream = self.streams.get(game)
         if stream is None and len(self.streams) >= self.config.games:
             raise ProtocolError("out_of_order", f"this learner serves {self.config.games} "

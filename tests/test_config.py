@@ -160,3 +160,21 @@ def test_set_reaches_every_run_of_an_experiment(tmp_path: Path) -> None:
     configs = [load_config(p) for p in out.rglob("config.json")]
     assert len(configs) == 1 + 6 * 2  # the expert and 6 configurations x 2 seeds
     assert all(c.learner.dqn.lr == 0.0005 for c in configs)
+
+
+def test_config_diff_names_the_fields_that_make_two_hashes_differ(tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from experiment.config import apply_settings, config_diff
+    from launch import cli
+
+    other = apply_settings(quick_profile(), ["seed=2", "learner.dqn.lr=0.0005"])
+    assert config_diff(quick_profile(), other) == ["learner.dqn.lr: 0.001 -> 0.0005",
+                                                   "seed: 0 -> 2"]
+    assert config_diff(other, other) == []
+    save_config(quick_profile(), tmp_path / "a.json")
+    save_config(other, tmp_path / "b.json")
+    result = CliRunner().invoke(cli, ["config-diff", str(tmp_path / "a.json"),
+                                      str(tmp_path / "b.json")])
+    assert result.exit_code == 0 and "seed: 0 -> 2" in result.output
+    assert config_hash(other) in result.output
