@@ -6,11 +6,15 @@ checks a game. Anyone writing a backend or a game, in any language, can run it a
 
 Each returns a list of :class:`Check` (name, passed, detail) and prints them. What is checked:
 
-* learner: a garbage frame gets Error(bad_encoding); a wrong version gets Error(bad_version); a
+* learner: every invalid golden vector (``protocol/vectors/invalid.json``) gets its error code;
+  a frame over the size limit gets Error(too_large); a message in two ZeroMQ frames gets
+  Error(bad_encoding); a garbage frame gets Error(bad_encoding); a wrong version gets Error(bad_version); a
   message before Hello gets Error(out_of_order); the Welcome's architecture fits the EnvSpec and
   its weights have the protocol's layout, version 0; transitions up to the credit are all acked,
   credits only grow and cover what was acked; an out-of-order batch gets Error(out_of_order) and
-  the session goes on; GetWeights(K) after K frames answers version K in the layout;
+  the session goes on; transitions naming another game_id get Error(mismatch); a batch past the
+  credit gets Error(out_of_order); a Bye with the wrong frame count gets Error(mismatch);
+  GetWeights(K) after K frames answers version K in the layout;
   GetWeights(K + 1) gets Error(bad_field); Bye gets an Ack for every frame sent.
 * game: its Hello is valid and its EnvSpec consistent; it never sends past its credit (checked
   while the credit is held back); its transitions are contiguous; its weight requests follow one
@@ -26,7 +30,7 @@ from dataclasses import dataclass
 import msgpack
 import numpy as np
 
-from protocol.codec import decode
+from protocol.codec import DEFAULT_MAX_MESSAGE_BYTES, decode, encode
 from protocol.messages import (
     Ack, Bye, EnvSpec, Error, GetWeights, Hello, Message, Transitions, Weights, WeightsMsg,
     Welcome, check_weights,
@@ -74,20 +78,48 @@ def random_transitions(spec: EnvSpec, game_id: str, seq: int, n: int, rng: np.ra
 
 
 def check_learner(endpoint: str, spec: EnvSpec, config_hash: str, seed: int = 0,
-                  mode: str = "deterministic", timeout: float = 60.0) -> list[Check]:
+                  mode: str = "deterministic", timeout: float = 60.0,
+                  max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> list[Check]:
     """Drive the learner at ``endpoint`` as a scripted game; the learner must expect ``spec``
-    and ``config_hash`` (start it from the same config)."""
+    and ``config_hash`` (start it from the same config; ``max_bytes`` is its size limit)."""
     report, rng = _Report(), np.random.default_rng(seed)
     channel = GameChannel(endpoint, "conformance")
 
-    def ask(payload: bytes | Message) -> Message | None:
-        if isinstance(payload, bytes):
+    granted = [0]  # the highest credit any Ack has carried
+
+    def ask(payload: bytes | Message | list[bytes], skip_acks: bool = False) -> Message | None:
+        """Send, and return the reply; with ``skip_acks``, the first reply that is not an Ack
+        (late Acks of earlier batches may come first)."""
+        if isinstance(payload, list):
+            channel.sock.send_multipart(payload)
+        elif isinstance(payload, bytes):
             channel.sock.send(payload)
         else:
             channel.send(payload)
-        return decode(channel.sock.recv()) if channel.poll(timeout) else None
+        while channel.poll(timeout):
+            reply = decode(channel.sock.recv())
+            if isinstance(reply, Ack):
+                granted[0] = max(granted[0], reply.credit)
+                if skip_acks:
+                    continue
+            return reply
+        return None
+
+    def error(reply: Message | None, code: str) -> bool:
+        return isinstance(reply, Error) and reply.code == code
 
     try:
+        # Section 3 and 4, before any session: every invalid golden vector gets its code.
+        for vector in _invalid_vectors():
+            reply = ask(bytes.fromhex(vector["hex"]))
+            report.check(f"§3 {vector['what']} gets Error({vector['code']})",
+                         error(reply, vector["code"]), repr(reply)[:120])
+        reply = ask(b"\x00" * (max_bytes + 1))
+        report.check(f"§3 a frame over the size limit ({max_bytes:,} bytes) gets "
+                     f"Error(too_large)", error(reply, "too_large"), repr(reply)[:120])
+        reply = ask([encode(GetWeights(version=0)), encode(GetWeights(version=0))])
+        report.check("§2 a message in two ZeroMQ frames gets Error(bad_encoding)",
+                     error(reply, "bad_encoding"), repr(reply)[:120])
         reply = ask(b"\x93not msgpack\xff")
         report.check("garbage gets Error(bad_encoding)",
                      isinstance(reply, Error) and reply.code == "bad_encoding", repr(reply)[:120])
@@ -126,13 +158,24 @@ def check_learner(endpoint: str, spec: EnvSpec, config_hash: str, seed: int = 0,
         while acked < sent and time.monotonic() < deadline:
             msg = channel.recv(timeout, "acks")
             if isinstance(msg, Ack):
-                credits_grow &= msg.credit >= msg.next_seq
-                acked = max(acked, msg.next_seq)
+                credits_grow &= msg.credit >= msg.next_seq and msg.credit >= credit
+                credit, acked = max(credit, msg.credit), max(acked, msg.next_seq)
         report.check("every transition sent is acked", acked == sent, f"{acked} of {sent}")
         report.check("credits only grow and cover what was acked", credits_grow)
-        reply = ask(random_transitions(spec, "conformance", sent + 5, 4, rng, episode_open))
+        reply = ask(random_transitions(spec, "conformance", sent + 5, 4, rng, episode_open), True)
         report.check("an out-of-order batch gets Error(out_of_order)",
                      isinstance(reply, Error) and reply.code == "out_of_order", repr(reply)[:120])
+        reply = ask(random_transitions(spec, "someone-else", sent, 4, rng, episode_open), True)
+        report.check("§5 transitions naming another game_id get Error(mismatch)",
+                     error(reply, "mismatch"), repr(reply)[:120])
+        # Every Ack is in by now (each batch was acked): the credit no longer moves.
+        past = max(credit, granted[0]) - sent + 1
+        reply = ask(random_transitions(spec, "conformance", sent, past, rng, episode_open), True)
+        report.check(f"§6 a batch past the credit ({past} transitions from {sent}) gets "
+                     f"Error(out_of_order)", error(reply, "out_of_order"), repr(reply)[:120])
+        reply = ask(Bye(game_id="conformance", frames=sent + 1, episodes=0), True)
+        report.check("§4 a Bye with the wrong frame count gets Error(mismatch)",
+                     error(reply, "mismatch"), repr(reply)[:120])
         reply = ask(GetWeights(version=K))
         report.check(f"GetWeights({K}) answers version {K} in the layout",
                      isinstance(reply, WeightsMsg) and reply.weights.version == K
@@ -146,6 +189,13 @@ def check_learner(endpoint: str, spec: EnvSpec, config_hash: str, seed: int = 0,
     finally:
         channel.close()
     return report.checks
+
+
+def _invalid_vectors() -> list[dict]:  # type: ignore[type-arg]
+    import json
+    from pathlib import Path
+
+    return json.loads((Path(__file__).parent / "vectors" / "invalid.json").read_text())
 
 
 def _layout_ok(weights: Weights, arch) -> bool:  # type: ignore[no-untyped-def]

@@ -30,7 +30,7 @@ def test_shipped_backends_pass_the_learner_checks(backend, tmp_path):
     checks = check_learner(endpoint, env_spec(config.env), config_hash(config))
     out, _ = learner.communicate(timeout=60)
     assert all(c.passed for c in checks), format_checks(checks) + "\n" + out
-    assert len(checks) >= 12 and learner.returncode == 0
+    assert len(checks) >= 37 and learner.returncode == 0
 
 
 def test_the_real_game_passes_the_game_checks():
@@ -127,3 +127,34 @@ def test_the_kit_accepts_both_weight_schedules_of_section_6(on_time: bool) -> No
     assert all(c.passed for c in checks), format_checks(checks)
     which = "asks on time" if on_time else "asks early"
     assert any(which in c.name for c in checks)
+
+
+def test_the_kit_catches_a_learner_that_answers_with_the_wrong_codes():
+    """A deliberately broken learner: it answers every message with Error(bad_field)."""
+    from protocol.messages import Error
+    from protocol.transport import LearnerChannel
+
+    config = short_config()
+    endpoint = free_endpoint()
+    channel = LearnerChannel(endpoint)
+    stop = threading.Event()
+
+    def broken() -> None:
+        while not stop.is_set():
+            if channel.poll(0.05):
+                identity, _ = channel.recv()
+                channel.send(identity, Error(code="bad_field", message="no", in_reply_to=""))
+
+    thread = threading.Thread(target=broken)
+    thread.start()
+    try:
+        checks = check_learner(endpoint, env_spec(config.env), config_hash(config), timeout=5)
+    finally:
+        stop.set()
+        thread.join(10)
+        channel.close()
+    failed = {c.name for c in checks if not c.passed}
+    assert "§3 version 1 gets Error(bad_version)" in failed
+    assert "§3 an ext type gets Error(bad_encoding)" in failed
+    assert any("too_large" in name for name in failed) and "Hello gets a Welcome" in failed
+    assert "§3 a missing field gets Error(bad_field)" not in failed  # right by accident
