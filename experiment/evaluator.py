@@ -100,6 +100,7 @@ class Evaluator:
     layout_seed: int
 
     def __post_init__(self) -> None:
+        self._tb = None
         self.log = self.run_dir / EVAL_LOG
         self.points = read_points(self.log)
         self._rewrite(self.points)  # drops a partial last line
@@ -160,6 +161,13 @@ class Evaluator:
             f.flush()
             os.fsync(f.fileno())
         self.points.append(point)
+        if self._tb is None:  # TensorBoard's copy of the curve (learner/tensorboard.py)
+            from learner.tensorboard import EventWriter
+
+            self._tb = EventWriter(self.run_dir, "evaluator")
+        self._tb.scalars(frame, {"eval/success_rate": point["success_rate"],
+                                 "eval/mean_return": point["mean_return"],
+                                 "eval/mean_length": point["mean_length"]})
         path.unlink(missing_ok=True)
         return point
 

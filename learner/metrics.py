@@ -16,8 +16,9 @@ from __future__ import annotations
 
 import json
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 import numpy as np
 
@@ -47,6 +48,7 @@ class EpisodeLog:
         self.recent_goals: deque[bool] = deque(maxlen=window)
         self.recent_returns: deque[float] = deque(maxlen=window)
         self._open: dict[str, _Open] = {}
+        self.on_episode: Callable[[dict[str, Any]], None] | None = None  # each finished one
 
     def start(self, game: str = "game-0") -> None:
         """A new episode of ``game`` begins (an unfinished one before it is dropped: it has no
@@ -67,6 +69,8 @@ class EpisodeLog:
                       "branches": dict(zip(BRANCH_NAMES, map(int, episode.branches)))}
             if self._file:
                 self._file.write(json.dumps(record) + "\n")
+            if self.on_episode:
+                self.on_episode(record)
             self.episodes += 1
             self.recent_goals.append(name == "goal")
             self.recent_returns.append(episode.ret)

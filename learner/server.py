@@ -57,6 +57,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import shutil
 import signal
 import sys
 import threading
@@ -77,6 +78,7 @@ from learner.resume import LOGS, Stream, capture, check_resumable, restore
 from learner.state import (
     latest_state, list_states, refuse_new_run, refuse_unwritable, save_state,
 )
+from learner.tensorboard import TB_DIR, EventWriter
 from protocol.checkpoint import (
     EVAL_DIR, EVAL_END, EVAL_LOG, CheckpointError, clear_evaluation, save_weights, snapshot_path,
     snapshots,
@@ -160,6 +162,7 @@ class LearnerServer:
             refuse_new_run(run_dir, "launch.py learner --resume")
             for name in LOGS:
                 (run_dir / name).unlink(missing_ok=True)
+            shutil.rmtree(run_dir / TB_DIR, ignore_errors=True)  # an earlier start's curves
         # This learner has not finished; a new one's weights were never evaluated.
         clear_evaluation(run_dir, fresh=not restored)
         self._eval_seen: tuple[float, dict | None] = (0.0, None)  # eval.jsonl's mtime, last point
@@ -176,6 +179,11 @@ class LearnerServer:
         self.accounting = Accounting(backend.batch_size)
         # A line of counters about once a second: rates over any window can be read off later.
         self.metrics_file = (run_dir / "learner_metrics.jsonl").open("a", encoding="utf-8")
+        # TensorBoard (tensorboard --logdir runs): each training episode, and the learner's
+        # counters, loss and Q-values with every metrics row; steps are frames.
+        self.tb = EventWriter(run_dir, "learner")
+        self.episodes.on_episode = self._tb_episode
+        self.last_update: dict[str, float] = {}
         self.metrics_file_at = 0.0
         self._state_frames = 0  # frames at the last state written
         # Each kept state's stream positions, oldest first: Acks advertise the oldest, so that
@@ -248,6 +256,7 @@ class LearnerServer:
             self.progress.close()
             self.episodes.close()
             self.metrics_file.close()
+            self.tb.close()
             self.channel.close()
 
     def _catch_signals(self):  # type: ignore[no-untyped-def]
@@ -461,9 +470,18 @@ class LearnerServer:
         session.credit = stream.next_seq + cfg.credit_window
         self.channel.send(session.identity, self._ack(stream, cfg.credit_window))
 
+    def _tb_episode(self, record: dict) -> None:  # type: ignore[type-arg]
+        length = max(int(record["length"]), 1)
+        shares = {f"train/branch_{name}": count / length
+                  for name, count in record["branches"].items()}
+        self.tb.scalars(int(record["frames"]), {
+            "train/return": record["return"], "train/success": float(record["outcome"] == "goal"),
+            "train/length": record["length"], "train/epsilon": record["epsilon"], **shares})
+
     def _update(self) -> None:
         try:
-            self.backend.update(self.replay.sample(self.backend.batch_size, self.rng))
+            self.last_update = self.backend.update(
+                self.replay.sample(self.backend.batch_size, self.rng))
         except NonFiniteUpdate as exc:
             # Our own numbers, not the peer's: the run stops with the last good weights, which
             # are never published or saved as final; the states on disk are untouched.
@@ -615,6 +633,11 @@ class LearnerServer:
                                         self.episodes.episodes, self.channel.bytes_in,
                                         self.channel.bytes_out)
         self.accounting.write(self.metrics_file, record)
+        self.tb.scalars(self.frames, {
+            **{f"learner/{key}": record[key] for key in (
+                "updates_per_s", "transitions_per_s", "bytes_in_per_s", "bytes_out_per_s",
+                "samples_per_insert") if key in record},
+            **{f"learner/{key}": value for key, value in self.last_update.items()}})
         self.progress.update(self.accounting.line(record, self.total_frames,
                                                   self.episodes.success_rate)
                              + self._eval_progress(), force)
