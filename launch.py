@@ -599,7 +599,7 @@ def conformance_learner(endpoint: str, config_path: Path) -> None:
     config = load_config(config_path)
     try:
         checks = check_learner(endpoint, env_spec(config.env), config_hash(config),
-                               mode=config.acting.mode)
+                               mode=config.acting.mode, games=config.learner.games)
     except ValueError as exc:  # e.g. a non-loopback endpoint (protocol/security.py)
         fail(f"conformance: {exc}")
     _print_checks(checks)
@@ -620,7 +620,8 @@ def conformance_game(endpoint: str, config_path: Path) -> None:
     config = load_config(config_path)
     try:
         checks = check_game(endpoint, env_spec(config.env), config.acting.weight_period,
-                            config.acting.weight_lag, config.total_frames)
+                            config.acting.weight_lag, config.total_frames,
+                            mode=config.acting.mode)
     except ValueError as exc:
         fail(f"conformance: {exc}")
     _print_checks(checks)

@@ -12,3 +12,12 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as launch.py: one BLAS thr
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+
+# A shell starts background jobs with SIGINT ignored, and an ignored signal stays ignored across
+# exec: a suite started that way (`cmd &`, nohup, some CI runners) would hand its processes a
+# Ctrl-C that does nothing, and the tests that press Ctrl-C would fail for that reason alone
+# (a `train` whose SIGINT is ignored sees only its learner stop). The tests act as a terminal.
+import signal  # noqa: E402
+
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)

@@ -263,7 +263,7 @@ def test_ctrl_c_stops_both_processes_with_a_readable_message(tmp_path):
     os.killpg(parent.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole group
     out, _ = parent.communicate(timeout=60)
     assert parent.returncode == 1
-    assert "interrupted" in out and "Traceback" not in out
+    assert "interrupted" in out and "Traceback" not in out, out
     time.sleep(0.5)
     assert all(not Path(f"/proc/{pid}").exists() or _is_zombie(pid) for pid in children)
 
