@@ -222,21 +222,40 @@ def keys(out_dir: Path, name: str, force: bool) -> None:
 @backend_option
 @resume_option
 @progress_option
+@click.option("--ray", "ray_address", is_flag=False, flag_value="local", default=None,
+              metavar="[ADDRESS]", help="Place the games on a Ray cluster (at ADDRESS, or a local "
+              "instance): the learner and evaluator run here, each game is a Ray task that "
+              "connects back over TCP with the run's CURVE keys. Give --endpoint "
+              "tcp://THIS_HOST:PORT for other nodes (default: this node's Ray address).")
 def train(config_path, profile, task, obs, seed, frames, games, async_mode, settings, run_dir,
-          endpoint, device, backend, resume_dir, progress) -> None:  # type: ignore[no-untyped-def]
+          endpoint, device, backend, resume_dir, progress,
+          ray_address) -> None:  # type: ignore[no-untyped-def]
     """Train: a learner, a game and an evaluator as child processes, then evaluate the network.
 
     With --resume RUN_DIR the learner goes on from its newest state and new game processes go on
     from its count, each with a new episode."""
-    from experiment.run import RunFailed
+    from experiment.run import RunFailed, watch_parent
     from experiment.run import train as run_train
 
+    watch_parent()  # a train started by a Ray task ends with that task's worker
     config, run_dir, backend = resumed(resume_dir, config_path, profile, task, obs, seed, frames,
                                        games, async_mode, run_dir, backend, settings)
     click.echo(f"run directory: {run_dir}" + (" (resumed)" if resume_dir else ""))
+    ray = None
+    if ray_address:
+        from experiment.cluster import ClusterError, connect, node_address
+        from experiment.run import free_endpoint
+
+        try:
+            ray = connect(ray_address)
+        except ClusterError as exc:
+            fail(str(exc))
+        if endpoint is None:  # a free port on the address the cluster's nodes reach this one at
+            port = free_endpoint().rsplit(":", 1)[1]
+            endpoint = f"tcp://{node_address(ray)}:{port}"
     try:
         summary = run_train(config, run_dir, device=device, endpoint=endpoint, backend=backend,
-                            progress=progress, resume=resume_dir is not None)
+                            progress=progress, resume=resume_dir is not None, ray=ray)
     except RunFailed as exc:
         fail(str(exc))
     click.echo(f"trained {summary['frames']:,} frames, {summary['updates']:,} updates, "
@@ -495,8 +514,18 @@ def demo(task: str, obs: str, episodes: int, seed: int) -> None:
               help="Experiment directory (default: runs/experiment-PROFILE).")
 @click.option("--seeds", type=click.IntRange(min=1), help="Seeds per configuration "
                                                           "(default: the profile's).")
-@click.option("--parallel", type=click.IntRange(min=1), default=2, show_default=True,
-              help="Runs at once (each is a game and a learner process).")
+@click.option("--parallel", type=click.IntRange(min=1), default=None,
+              help="Runs at once (each is a game and a learner process)  [default: 2; with "
+                   "--ray, as many as the cluster holds]")
+@click.option("--ray", "ray_address", is_flag=False, flag_value="local", default=None,
+              metavar="[ADDRESS]", help="Run every incomplete run as a Ray task: on the cluster "
+              "at ADDRESS (e.g. ray://head:10001 or auto), or alone, a local instance. The "
+              "experiment directory and the repository must be at the same paths on every node.")
+@click.option("--cpus-per-run", type=click.FloatRange(min=0.1), default=1.0, show_default=True,
+              help="With --ray: the CPUs Ray reserves for each run.")
+@click.option("--gpus-per-run", type=click.FloatRange(min=0), default=None,
+              help="With --ray: the GPUs Ray reserves for each run (then it trains on cuda) "
+                   "[default: 1 for the paper profile, else 0]")
 @click.option("--expert", type=click.Path(dir_okay=False, path_type=Path),
               help="Reuse this source-task network instead of training one.")
 @click.option("--student-init", type=click.Choice(["expert", "random"]), default="expert",
@@ -513,8 +542,9 @@ def demo(task: str, obs: str, episodes: int, seed: int) -> None:
                    "own schedules of ε, T_tran, budget and evaluation, the target runs'), e.g. "
                    "--set learner.dqn.lr=0.0005; repeatable.")
 @progress_option
-def experiment(profile, exp_dir, seeds, parallel, expert, student_init, print_commands, backend,
-               settings, progress) -> None:  # type: ignore[no-untyped-def]
+def experiment(profile, exp_dir, seeds, parallel, ray_address, cpus_per_run, gpus_per_run, expert,
+               student_init, print_commands, backend, settings,
+               progress) -> None:  # type: ignore[no-untyped-def]
     """The paper's experiment: the source-task experts, then bootstrap, copy expert and ε_T-greedy
     with four transfer periods on the target task (and the profile's sensitivity tasks), then
     the report. Rerun to resume."""
@@ -531,11 +561,26 @@ def experiment(profile, exp_dir, seeds, parallel, expert, student_init, print_co
             chosen = replace(chosen, base=apply_settings(chosen.base, settings))
         except ValueError as exc:
             raise click.BadParameter(str(exc), param_hint="--set") from None
+    on_ray = None
+    if ray_address and not print_commands:
+        from experiment.cluster import ClusterError, cluster_slots, connect
+        from experiment.experiment import OnRay
+
+        gpus = gpus_per_run if gpus_per_run is not None else 1.0 if profile == "paper" else 0.0
+        try:
+            ray = connect(ray_address)
+        except ClusterError as exc:
+            fail(str(exc))
+        on_ray = OnRay(ray, cpus_per_run, gpus)
+        parallel = parallel or cluster_slots(ray, cpus_per_run, gpus)
+        click.echo(f"experiment: on Ray ({ray_address}), {parallel} run(s) at once, each "
+                   f"{cpus_per_run:g} CPU(s)" + (f" and {gpus:g} GPU(s)" if gpus else ""))
     started = time.monotonic()
     try:
-        failed = run_experiment(exp_dir, chosen, seeds, backend, parallel, expert,
+        failed = run_experiment(exp_dir, chosen, seeds, backend, parallel or 2, expert,
                                 student_init, print_commands, progress,
-                                command=" ".join(["python", "launch.py", *sys.argv[1:]]))
+                                command=" ".join(["python", "launch.py", *sys.argv[1:]]),
+                                on_ray=on_ray)
     except KeyboardInterrupt:
         fail(f"interrupted; rerun the same command to resume ({exp_dir})")
     except (FileNotFoundError, ExperimentRefused, CheckpointError) as exc:

@@ -54,6 +54,7 @@ import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -333,17 +334,35 @@ def check_safe(runs: list[Run]) -> None:
                                 "or move those away yourself")
 
 
-def _start(run: Run) -> subprocess.Popen:
+@dataclass(frozen=True)
+class OnRay:
+    """Where ``execute`` runs: on the Ray cluster ``ray`` (the connected module), each run a
+    task of ``cpus`` CPUs and ``gpus`` GPUs (``--device cuda`` when it has one)."""
+
+    ray: Any
+    cpus: float = 1.0
+    gpus: float = 0.0
+
+
+def _start(run: Run, on_ray: OnRay | None = None):  # type: ignore[no-untyped-def]
     _clear(run.run_dir)
     run.run_dir.mkdir(parents=True, exist_ok=True)
     save_config(run.config, run.run_dir / "config.json")
+    if on_ray is not None:
+        from experiment.cluster import start_train
+
+        command = run.command(device="cuda" if on_ray.gpus else "cpu")[2:]  # after launch.py
+        return start_train(on_ray.ray, command, run.run_dir / "train.log", on_ray.cpus,
+                           on_ray.gpus)
     with (run.run_dir / "train.log").open("w") as log:  # the child keeps its own descriptor
         return subprocess.Popen(run.command(), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
 
 
-def execute(runs: list[Run], parallel: int, progress: ProgressLine) -> list[str]:
-    """Run every run not yet complete, ``parallel`` at a time; returns the names that failed.
-    ExperimentRefused first if that would destroy anything that is not an incomplete run's."""
+def execute(runs: list[Run], parallel: int, progress: ProgressLine,
+            on_ray: OnRay | None = None) -> list[str]:
+    """Run every run not yet complete, ``parallel`` at a time (here, or as Ray tasks with
+    ``on_ray``); returns the names that failed. ExperimentRefused first if that would destroy
+    anything that is not an incomplete run's."""
     check_safe(runs)
     todo = [run for run in runs if not run.done]
     total, skipped = len(runs), len(runs) - len(todo)
@@ -355,7 +374,7 @@ def execute(runs: list[Run], parallel: int, progress: ProgressLine) -> list[str]
         while todo or running:
             while todo and len(running) < parallel:
                 run = todo.pop(0)
-                running[run.name] = (run, _start(run), time.monotonic())
+                running[run.name] = (run, _start(run, on_ray), time.monotonic())
             for name, (run, proc, t0) in list(running.items()):
                 if proc.poll() is not None:
                     del running[name]
@@ -367,8 +386,10 @@ def execute(runs: list[Run], parallel: int, progress: ProgressLine) -> list[str]
                     else:
                         failed.append(name)
                         progress.close()
+                        why = getattr(proc, "error", "")  # a Ray task's own failure
                         print(f"experiment: run {name} failed (exit {proc.returncode}); "
-                              f"see {run.run_dir / 'train.log'}", flush=True)
+                              f"see {run.run_dir / 'train.log'}" + (f"; {why}" if why else ""),
+                              flush=True)
             done = total - len(todo) - len(running)
             mean = float(np.mean(durations)) if durations else float("nan")
             left = (len(todo) + len(running)) * mean / parallel if durations else float("nan")
@@ -439,7 +460,7 @@ def run_experiment(exp_dir: Path, profile_name: str | ExperimentProfile = "quick
                    seeds: int | None = None, backend: str | None = None,
                    parallel: int = 2, expert: Path | None = None, student_init: str = "expert",
                    print_commands: bool = False, progress: bool = True,
-                   command: str = "") -> list[str]:
+                   command: str = "", on_ray: OnRay | None = None) -> list[str]:
     """Train (or reuse) the experts, then every target run not yet complete; returns failures.
 
     With ``expert`` that one checkpoint teaches every run (no expert is trained). With
@@ -477,13 +498,22 @@ def run_experiment(exp_dir: Path, profile_name: str | ExperimentProfile = "quick
     earlier = json.loads(manifest.read_text()) if manifest.is_file() else {}
     write_manifest(exp_dir, profile, tasks, experts, student_init, command)
     if print_commands:
-        for run in (run for run in own + runs if not run.done):
-            run.run_dir.mkdir(parents=True, exist_ok=True)
-            save_config(run.config, run.run_dir / "config.json")
-            print(" ".join(shlex.quote(arg) for arg in run.command("python", "auto")))
+        groups = [("# 1. the experts: run these first, every run below learns from them", own),
+                  ("# 2. the target runs: after the experts, in any order or all at once", runs)]
+        if not any(not run.done for run in own + runs):
+            return []
+        for title, group in groups:
+            todo = [run for run in group if not run.done]
+            if todo:
+                print(title)
+            for run in todo:
+                run.run_dir.mkdir(parents=True, exist_ok=True)
+                save_config(run.config, run.run_dir / "config.json")
+                print(" ".join(shlex.quote(arg) for arg in run.command("python", "auto")))
+        print(f"# then: python launch.py report {shlex.quote(str(exp_dir))}")
         return []
     if own:
-        failed = execute(own, parallel, line)
+        failed = execute(own, parallel, line, on_ray)
         if failed:
             return failed
     for path in experts:
@@ -508,4 +538,4 @@ def run_experiment(exp_dir: Path, profile_name: str | ExperimentProfile = "quick
         if task not in levels:
             levels[task] = task_levels(task, n_rays)
     write_manifest(exp_dir, profile, tasks, experts, student_init, command, experts_eval, levels)
-    return execute(runs, parallel, line)
+    return execute(runs, parallel, line, on_ray)

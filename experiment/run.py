@@ -202,14 +202,37 @@ def _resume_hint(run_dir: Path, backend: str) -> str:
             f"--backend {backend}")
 
 
+def _collect_games(procs: dict, run_dir: Path, failure: str) -> str:  # type: ignore[type-arg]
+    """Ray games: print what each said, append game 0's recordings to the run's, and name a
+    task that Ray itself lost."""
+    from game.recording import RECORDINGS_DIR
+
+    for name, proc in procs.items():
+        result = getattr(proc, "result", None)
+        if isinstance(result, dict):
+            if result.get("output"):
+                print(result["output"], end="", flush=True)
+            for file, data in result.get("recordings", {}).items():
+                (run_dir / RECORDINGS_DIR).mkdir(exist_ok=True)
+                with (run_dir / RECORDINGS_DIR / file).open("ab") as out:
+                    out.write(data)
+        if getattr(proc, "error", "") and not failure:
+            failure = f"{proc.error}; the other processes were stopped"
+    return failure
+
+
 def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str | None = None,
           backend: str = "torch-dqn", progress: bool = True, evaluate_after: bool = True,
-          record_every: int = 100, resume: bool = False) -> dict:
+          record_every: int = 100, resume: bool = False,
+          ray=None) -> dict:  # type: ignore[no-untyped-def]
     """Train through two child processes; returns the learner summary plus the evaluation.
 
     ``resume``: the learner goes on from the newest state in ``run_dir`` and the games start
     as new processes that go on from the learner's count (``learner/server.py``, "Faults"):
     nothing is lost or counted twice, but the rest of the run differs from an uninterrupted one.
+
+    ``ray`` (the connected module, ``experiment/cluster.py``): the games are Ray tasks placed by
+    the cluster; the learner binds ``endpoint``, which they must reach.
     """
     if not resume:
         refuse_to_overwrite(run_dir)
@@ -236,10 +259,19 @@ def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str 
                            *learner_keys]),
     }
     for index in range(config.learner.games):
+        name = f"game-{index}" if index else "game"
+        if ray is not None:
+            from experiment.cluster import start_game
+
+            keys = run_dir / KEYS_DIR
+            procs[name] = start_game(ray, config_path.read_text(), endpoint, index,
+                                     (keys / f"game-{index}.key_secret").read_text(),
+                                     (keys / "learner.key").read_text(), record_every)
+            continue
         # Game 0 records the replays: one writer per recordings file.
         recording = ["--record-dir", str(run_dir), "--record-every", str(record_every)] \
             if index == 0 else []
-        procs[f"game-{index}" if index else "game"] = _child(
+        procs[name] = _child(
             ["game", "--config", str(config_path), "--connect", endpoint, "--no-progress",
              "--index", str(index), *recording, *game_keys[index]])
     if config.eval.period:
@@ -266,6 +298,8 @@ def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str 
         failure = "interrupted; the processes were stopped"
     finally:
         _stop(procs)  # a learner stopped by SIGTERM writes its state first
+        if ray is not None:
+            failure = _collect_games(procs, run_dir, failure)
     if failure:
         raise RunFailed(f"{failure}. Run directory: {run_dir}{_resume_hint(run_dir, backend)}")
     summary = json.loads((run_dir / "learner_summary.json").read_text())

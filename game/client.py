@@ -247,7 +247,7 @@ class GameClient:
                     waited += WAIT_NOTICE
                     self.progress.close()
                     print(f"game {self.game_id}: waiting for the learner at {self.endpoint} "
-                          f"({waited:.0f} of {timeout:g} s)", file=sys.stderr, flush=True)
+                          f"({waited:.0f} of {round(timeout, 1):g} s)", file=sys.stderr, flush=True)
                     continue
             else:
                 welcome = self._recv(left, "the learner's welcome")

@@ -41,7 +41,7 @@ import msgpack
 import numpy as np
 import zmq
 
-from protocol.codec import DEFAULT_MAX_MESSAGE_BYTES, decode, encode
+from protocol.codec import DEFAULT_MAX_MESSAGE_BYTES, PROTOCOL_VERSION, decode, encode
 from protocol.messages import (
     Ack, Bye, EnvSpec, Error, GetWeights, Hello, Message, Transitions, Weights, WeightsMsg,
     Welcome, check_weights,
@@ -284,8 +284,9 @@ def check_learner(endpoint: str, spec: EnvSpec, config_hash: str, seed: int = 0,
     return report.checks
 
 
-def _check_lockstep(report: _Report, endpoint, spec, hello, channel, new_channel, K,  # type: ignore[no-untyped-def]
-                    state, take, rng, games, timeout) -> int:
+def _check_lockstep(  # type: ignore[no-untyped-def]
+        report: _Report, endpoint, spec, hello, channel, new_channel, K, state, take, rng,
+        games, timeout) -> int:
     """Section 6 with several games: each joins, all send K transitions in equal batches; the
     first game's GetWeights(K) may be served only once every game has K processed, and every
     game gets the same version K; then the others say Bye. Returns the others' frames."""
@@ -321,15 +322,21 @@ def _check_lockstep(report: _Report, endpoint, spec, hello, channel, new_channel
     send(main, marks[-1])
     # Game 0 has sent K transitions, the others not yet: version K cannot exist.
     channel.send(GetWeights(version=K))
-    early = None
-    deadline = time.monotonic() + 1.0
-    while early is None and time.monotonic() < deadline:
-        if channel.poll(max(deadline - time.monotonic(), 0.0)):
-            msg = channel.recv(timeout, "acks")
-            early = msg if isinstance(msg, WeightsMsg) else None
-            if isinstance(msg, Ack):
-                main["credit"] = max(main["credit"], msg.credit)
-                main["acked"] = max(main["acked"], msg.next_seq)
+    # A barrier, not a timer: a GetWeights(-2) gets Error(bad_field) at once, and the replies
+    # on one connection keep their order, so a WeightsMsg before that Error came too early.
+    channel.sock.send(msgpack.packb({"v": PROTOCOL_VERSION, "kind": "get_weights",
+                                     "body": {"version": -2}}, use_bin_type=True))
+    early: Message | None = None
+    while True:
+        if not channel.poll(timeout):
+            break
+        msg = decode(channel.sock.recv())
+        if isinstance(msg, Error):
+            break
+        early = msg if isinstance(msg, WeightsMsg) else early
+        if isinstance(msg, Ack):
+            main["credit"] = max(main["credit"], msg.credit)
+            main["acked"] = max(main["acked"], msg.next_seq)
     report.check(f"§6 (lockstep) version {K} is not served before every game has sent {K} "
                  f"transitions", early is None, repr(early)[:120])
     for game in others:

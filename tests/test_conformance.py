@@ -44,6 +44,11 @@ def _learner_checks(tmp_path, backend: str = "numpy-dqn", patch: str = "", **mor
         f"import learner.server as S; {patch}; import launch; launch.cli()"]
     learner = subprocess.Popen(start + (args if not patch else []), cwd=ROOT,
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    said = []
+    for line in learner.stdout:  # type: ignore[union-attr]
+        said.append(line)  # bound, whatever the machine's load: the kit's timeouts start now
+        if "listening on" in line:
+            break
     try:
         checks = check_learner(endpoint, env_spec(config.env), config_hash(config),
                                mode=config.acting.mode, games=config.learner.games,
@@ -52,7 +57,7 @@ def _learner_checks(tmp_path, backend: str = "numpy-dqn", patch: str = "", **mor
         if patch:
             learner.terminate()
         out, _ = learner.communicate(timeout=60)
-    return checks, out, learner.returncode
+    return checks, "".join(said) + out, learner.returncode
 
 
 @pytest.mark.parametrize("backend", sorted(BACKENDS))
@@ -122,17 +127,18 @@ def test_the_kit_catches_a_game_that_ignores_credit():
     spec = env_spec(config.env)
     endpoint = free_endpoint()
     result: dict = {}
-    thread = threading.Thread(target=lambda: result.update(
-        checks=check_game(endpoint, spec, 250, 250, 300, timeout=10, hold=0.3, restart=False)))
-    thread.start()
+    # Everything is sent before the kit binds (the DEALER queues it), so it all arrives at once,
+    # however loaded the machine: straight past the Welcome's credit of 100, never waiting.
     rude = GameChannel(endpoint, "rude")
     rude.send(Hello(game_id="rude", seed=0, config_hash="x", mode="deterministic", env=spec))
-    rude.recv(10, "welcome")
     rng = np.random.default_rng(0)
-    for seq in range(0, 300, 50):  # straight past the Welcome's credit of 100, never waiting
+    for seq in range(0, 300, 50):
         batch = random_transitions(spec, "rude", seq, 50, rng, episode_open=seq > 0)
         rude.send(batch)
     rude.send(Bye(game_id="rude", frames=300, episodes=0))
+    thread = threading.Thread(target=lambda: result.update(
+        checks=check_game(endpoint, spec, 250, 250, 300, timeout=10, hold=0.3, restart=False)))
+    thread.start()
     thread.join(30)
     rude.close()
     failed = {c.name for c in result["checks"] if not c.passed}

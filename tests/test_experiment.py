@@ -109,10 +109,14 @@ def test_rerun_skips_complete_runs_and_redoes_an_incomplete_one(tiny):
 def test_print_commands_lists_one_train_command_per_run_not_yet_complete(tiny, tmp_path, capsys):
     fresh = tmp_path / "fresh"
     run_experiment(fresh, TINY, parallel=2, print_commands=True, progress=False)
-    lines = capsys.readouterr().out.strip().splitlines()
+    out = capsys.readouterr().out.strip().splitlines()
+    lines = [line for line in out if not line.startswith("#")]
     assert len(lines) == 16  # the two experts first, then 6 configurations x 2 seeds and 2 x 1
     assert all(line.startswith("python launch.py train --config ") for line in lines)
     assert "experts/expert_0/config.json" in lines[0] and "experts/expert_1/config" in lines[1]
+    # Marked: the experts must finish before the rest start; the report comes last.
+    assert out[0].startswith("# 1. the experts") and out[3].startswith("# 2. the target runs")
+    assert out[-1].startswith("# then: python launch.py report ")
     assert not list(fresh.glob("**/DONE"))  # nothing was trained
     run_experiment(tiny, TINY, parallel=2, print_commands=True, progress=False)
     assert capsys.readouterr().out.strip() == ""  # all complete

@@ -128,10 +128,10 @@ def test_learner_answers_bad_messages_and_keeps_serving(tmp_path):
     assert ask(encode(Ack(next_seq=0, credit=1))).code == "out_of_order"  # before any hello
     assert ask(encode(GetWeights(version=100))).code == "out_of_order"  # before any hello
     thread, result = _start_game(endpoint, 3000)
-    for _ in range(100):
-        if server.sessions:
-            break
+    deadline = time.monotonic() + 60
+    while not server.sessions and time.monotonic() < deadline:  # the game is welcomed first
         time.sleep(0.05)
+    assert server.sessions, "the game was not welcomed within 60 s"
     other = Hello(game_id="rogue", seed=0, config_hash="h", mode="deterministic", env=spec)
     assert ask(encode(other)).code == "out_of_order"  # one game per learner; the run goes on
     thread.join(60)

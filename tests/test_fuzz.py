@@ -79,7 +79,8 @@ GOOD_FRAMES = 1_500  # [frames] the well-behaved game's budget
 LEARNER_MESSAGES = 10_000  # generated messages sent to the learner, at least
 PER_EXAMPLE = 24  # messages per hypothesis example (hypothesis caps the data of one example)
 MAX_OVERSIZE = 20  # messages over the size limit (each ~100 KB): "a few"
-FUZZ_BUDGET_S = 45.0  # [s] wall clock for each fuzz loop; the count assertions say if it ran out
+# [s] only a guard against a hang: the message counts end each loop, however slow the machine
+FUZZ_BUDGET_S = 600.0
 SESSION, SILENT, GOOD = "fz-session", "fz-silent", "good"
 SESSION_FRAMES = 30  # [frames] valid transitions the fuzzing session sends before fuzzing
 SESSION_OPEN = True  # they end inside an episode
@@ -844,7 +845,6 @@ GAME_CONFIG = with_overrides(quick_profile(), **{
 GAME_ARCH = arch_for(SPEC, hidden=(16,))
 GAME_ALLOWED = (ProtocolError, RemoteError, PeerTimeout, RuntimeError)
 HANG_S = 8.0  # [s] a game neither going on nor stopping for this long hangs (its timeout is 3)
-GRACE_S = 0.5  # [s] a game that has ended: what it sent last may still be on its way this long
 STOP = Error(code="internal", message="fuzz: stop now", in_reply_to="")
 
 
@@ -1004,11 +1004,16 @@ class FuzzedGame:
         """Seconds since the game's thread ended (0 while it runs)."""
         return 0.0 if self.ended_at is None else time.monotonic() - self.ended_at
 
-    def drain(self) -> None:
-        """Serve what an ended game sent last, for up to GRACE_S after its end: a game that
-        stops right after its last message may end before that message has arrived."""
-        while (msg := self._next(0.0, after_end=GRACE_S)) is not None:
-            self.serve(msg, acks=False)
+    def drain(self, until: Callable[[], bool], limit: float = 30.0) -> None:
+        """Serve what an ended game sent last until ``until()``: a game that stops right after
+        its last message may end before that message has arrived, and on a loaded machine its
+        socket's I/O thread may take seconds to send it (its linger allows that), so this waits
+        for the message expected, up to ``limit`` seconds, not for a fixed grace."""
+        deadline = time.monotonic() + limit
+        while not until() and time.monotonic() < deadline:
+            msg = self._next(0.05, after_end=limit)
+            if msg is not None:
+                self.serve(msg, acks=False)
 
     @property
     def taken_in(self) -> int:
@@ -1327,7 +1332,7 @@ def test_game_refuses_a_welcome_whose_network_does_not_fit_its_observations(arch
         game = learner.game(frames=200, epsilon=EpsilonSchedule(0.0, 0.0, 1))  # always greedy
         game.welcome(arch=arch, credit=1_000)
         game.pump(lambda: False, "a welcome for another network")
-        game.drain()  # the Error the game sent just before it stopped
+        game.drain(lambda: bool(game.errors))  # the Error it sent just before it stopped
         exc = game.result.get("error")
         assert isinstance(exc, (RuntimeError, ProtocolError)), \
             f"the game ended with {type(exc).__name__}: {exc}"

@@ -53,7 +53,8 @@ def _fake_learner(endpoint: str, answer: Error | None) -> None:
         if answer is not None:
             router.send_multipart([identity, encode(answer)])
     finally:
-        router.close(linger=0 if answer is None else 2000)
+        # The answer is a megabyte: on a loaded machine it may take seconds to leave.
+        router.close(linger=0 if answer is None else 30_000)
 
 
 def test_a_learners_error_text_cannot_forge_or_flood_the_games_console(config_path: Path) -> None:

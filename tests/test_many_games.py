@@ -70,7 +70,10 @@ def _game(config_path: Path, endpoint: str, index: int) -> subprocess.Popen:
 
 def test_async_a_late_game_joins_and_a_dead_game_is_dropped(tmp_path):
     config = short_config(**{"learner.games": 3, "acting.mode": "async", "total_frames": 4_000,
-                             "learner.idle_timeout": 4.0, "learner.join_timeout": 10.0})
+                             "learner.idle_timeout": 30.0, "learner.join_timeout": 10.0})
+    # The dead game is found by the learner's probe ("its connection is gone"), not by its
+    # silence: a long idle_timeout (the games wait twice that) keeps a loaded machine's pauses
+    # from ending a live game.
     path = tmp_path / "c.json"
     save_config(config, path)
     endpoint = free_endpoint()
