@@ -509,7 +509,10 @@ def demo(task: str, obs: str, episodes: int, seed: int) -> None:
                    "the same schedules, 1 expert, 2 seeds, target task only, 7 min; pixels: the "
                    "quick schedules on pixels with the paper's network, 1 expert, 3 seeds "
                    "(torch-dqn), about 3 h on 2 cores; paper: the paper's table, for a GPU and "
-                   "days.")
+                   "days. Each is a spec file, experiment/specs/PROFILE.toml.")
+@click.option("--spec", "spec_path", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="Run the experiment of this spec file (TOML: copy one of experiment/specs/ and "
+                   "edit it) instead of --profile's.")
 @click.option("--out", "exp_dir", type=click.Path(file_okay=False, path_type=Path),
               help="Experiment directory (default: runs/experiment-PROFILE).")
 @click.option("--seeds", type=click.IntRange(min=1), help="Seeds per configuration "
@@ -528,9 +531,10 @@ def demo(task: str, obs: str, episodes: int, seed: int) -> None:
                    "[default: 1 for the paper profile, else 0]")
 @click.option("--expert", type=click.Path(dir_okay=False, path_type=Path),
               help="Reuse this source-task network instead of training one.")
-@click.option("--student-init", type=click.Choice(["expert", "random"]), default="expert",
-              show_default=True, help="ε_T-greedy students start from the expert's weights (the "
-                                      "paper) or from random ones (separates the two effects).")
+@click.option("--student-init", type=click.Choice(["expert", "random"]), default=None,
+              help="ε_T-greedy students start from the expert's weights (the paper) or from "
+                   "random ones (separates the two effects)  [default: the spec's "
+                   "student_start, expert in the shipped ones]")
 @click.option("--print-commands", is_flag=True,
               help="Write every run's config and print one command per run not yet complete, "
                    "for a scheduler; train nothing.")
@@ -542,8 +546,8 @@ def demo(task: str, obs: str, episodes: int, seed: int) -> None:
                    "own schedules of ε, T_tran, budget and evaluation, the target runs'), e.g. "
                    "--set learner.dqn.lr=0.0005; repeatable.")
 @progress_option
-def experiment(profile, exp_dir, seeds, parallel, ray_address, cpus_per_run, gpus_per_run, expert,
-               student_init, print_commands, backend, settings,
+def experiment(profile, spec_path, exp_dir, seeds, parallel, ray_address, cpus_per_run,
+               gpus_per_run, expert, student_init, print_commands, backend, settings,
                progress) -> None:  # type: ignore[no-untyped-def]
     """The paper's experiment: the source-task experts, then bootstrap, copy expert and ε_T-greedy
     with four transfer periods on the target task (and the profile's sensitivity tasks), then
@@ -554,8 +558,18 @@ def experiment(profile, exp_dir, seeds, parallel, ray_address, cpus_per_run, gpu
     from experiment.experiment import PROFILES, ExperimentRefused, run_experiment
     from protocol.checkpoint import CheckpointError
 
+    if spec_path is not None:
+        from experiment.experiment import profile_from_spec
+        from experiment.spec import SpecError
+
+        try:
+            chosen = profile_from_spec(spec_path)
+        except SpecError as exc:
+            fail(str(exc))
+        profile = chosen.name
+    else:
+        chosen = PROFILES[profile]
     exp_dir = exp_dir or Path("runs") / f"experiment-{profile}"
-    chosen = PROFILES[profile]
     if settings:
         try:
             chosen = replace(chosen, base=apply_settings(chosen.base, settings))

@@ -82,11 +82,6 @@ class TargetTask:
     seeds: int  # runs per configuration (seeds 0 .. seeds - 1)
     configurations: tuple[str, ...] = CONFIGURATION_NAMES
 
-    def __post_init__(self) -> None:
-        unknown = set(self.configurations) - set(CONFIGURATION_NAMES)
-        if unknown:
-            raise ValueError(f"TargetTask {self.task}: unknown configuration(s) {sorted(unknown)}")
-
 
 @dataclass(frozen=True)
 class ExperimentProfile:
@@ -100,38 +95,73 @@ class ExperimentProfile:
     experts: int = 1  # independently trained source-task experts
     sensitivity: tuple[TargetTask, ...] = ()  # further target tasks
     eval_points: int = 50  # greedy evaluation points per target run (evenly spaced in frames)
+    # Its configurations, periods in paper frames (empty: the paper's, from experiment/paper.py)
+    configs: tuple[Configuration, ...] = ()
+    student_start: str = "expert"  # where ε_T-greedy's student starts: "expert" or "random"
+    main_task: str = "target"
+    spec: str = ""  # the spec file it was read from, if any
+
+    def __post_init__(self) -> None:
+        names = [c.name for c in configurations(self)]
+        for task in self.sensitivity:
+            unknown = set(task.configurations) - set(names)
+            if unknown:
+                raise ValueError(f"TargetTask {task.task}: unknown configuration(s) "
+                                 f"{sorted(unknown)}; the profile has {names}")
 
     def tasks(self, seeds: int | None = None) -> list[TargetTask]:
         """The main target task (with ``seeds`` seeds if given), then the sensitivity tasks
         (with at most that many)."""
         seeds = self.seeds if seeds is None else seeds
-        return [TargetTask("target", "main", seeds),
+        names = tuple(c.name for c in configurations(self))
+        return [TargetTask(self.main_task, "main", seeds, names),
                 *(replace(t, seeds=min(t.seeds, seeds)) for t in self.sensitivity)]
 
 
-PROFILES = {
-    # numpy-dqn: the same dueling double DQN (a parity test holds it to torch's), about twice as
-    # many updates/s as torch for the rays MLP on one CPU thread.
-    "quick": ExperimentProfile(
-        "quick", 0.015, 10, quick_profile(), "numpy-dqn", experts=3,
-        sensitivity=(TargetTask("clutter", "sensitivity", 10,
-                                ("bootstrap", "copy_expert", "transfer_150k", "transfer_1m")),)),
-    "smoke": ExperimentProfile("smoke", 0.015, 2, quick_profile(), "numpy-dqn"),
-    "pixels": ExperimentProfile("pixels", 0.015, 3, pixels_profile(), "torch-dqn"),
-    "paper": ExperimentProfile("paper", 1.0, 10, paper_profile(), "torch-dqn", experts=3),
-}
+BASES = {"quick": quick_profile, "pixels": pixels_profile, "paper": paper_profile}
+
+
+def profile_from_spec(path: Path) -> ExperimentProfile:
+    """The experiment a spec file describes (``experiment/spec.py``); SpecError names what is
+    wrong with it."""
+    from experiment.spec import SpecError, read_spec
+
+    data = read_spec(path)
+    if data["base"] not in BASES:
+        raise SpecError(f"spec {path}: base must be one of {sorted(BASES)}, got "
+                        f"{data['base']!r}")
+    configs = tuple(Configuration(c["name"], c["label"], c["kind"], None,
+                                  c.get("transfer_period"), c.get("transfer_belief"),
+                                  c.get("top_k")) for c in data["configurations"])
+    main, *others = data["tasks"]
+    names = tuple(c.name for c in configs)
+    sensitivity = tuple(TargetTask(t["task"], t["role"], t.get("seeds", data["seeds"]),
+                                   tuple(t.get("configurations", names))) for t in others)
+    try:
+        return ExperimentProfile(
+            data["name"], float(data["frame_scale"]), data["seeds"], BASES[data["base"]](),
+            data["backend"], experts=data["experts"], sensitivity=sensitivity,
+            eval_points=data["eval_points"], configs=configs,
+            student_start=data["student_start"], main_task=main["task"], spec=str(path))
+    except ValueError as exc:
+        raise SpecError(f"spec {path}: {exc}") from None
 
 
 def configurations(profile: ExperimentProfile,
-                   names: tuple[str, ...] = CONFIGURATION_NAMES) -> list[Configuration]:
-    found = [Configuration("bootstrap", "bootstrap", "bootstrap"),
-             Configuration("copy_expert", "copy expert", "copy_expert")]
-    for tag, frames in paper.TRANSFER_PERIODS.items():
-        label = f"T_tran {tag.replace('m', 'M')}"  # the paper's spelling: 150k ... 1M
-        found.append(Configuration(f"transfer_{tag}", label, "transfer",
-                                   max(1, round(frames * profile.frame_scale)), frames,
-                                   paper.TRANSFER_BELIEF))
-    return [c for c in found if c.name in names]
+                   names: tuple[str, ...] | None = None) -> list[Configuration]:
+    """The profile's configurations (those of ``names``), T_tran scaled to its frames."""
+    found = list(profile.configs)
+    if not found:  # a profile made in code: the paper's
+        found = [Configuration("bootstrap", "bootstrap", "bootstrap"),
+                 Configuration("copy_expert", "copy expert", "copy_expert")]
+        for tag, frames in paper.TRANSFER_PERIODS.items():
+            label = f"T_tran {tag.replace('m', 'M')}"  # the paper's spelling: 150k ... 1M
+            found.append(Configuration(f"transfer_{tag}", label, "transfer", None, frames,
+                                       paper.TRANSFER_BELIEF, paper.TOP_K))
+    found = [replace(c, transfer_period=max(1, round(c.paper_transfer_period *
+                                                     profile.frame_scale)))
+             if c.kind == "transfer" else c for c in found]
+    return [c for c in found if names is None or c.name in names]
 
 
 def budget(profile: ExperimentProfile) -> int:
@@ -148,8 +178,10 @@ def target_config(profile: ExperimentProfile, configuration: Configuration, seed
                               round(paper.ANNEAL * scale))
     transfer, init = TransferSchedule(), ""
     if configuration.kind == "transfer":
-        transfer = TransferSchedule(paper.TRANSFER_BELIEF, int(configuration.transfer_period or 0),
-                                    paper.TOP_K)
+        transfer = TransferSchedule(
+            paper.TRANSFER_BELIEF if configuration.transfer_belief is None
+            else configuration.transfer_belief, int(configuration.transfer_period or 0),
+            paper.TOP_K if configuration.top_k is None else configuration.top_k)
         init = str(expert) if student_init == "expert" else ""
     elif configuration.kind == "copy_expert":
         init = str(expert)
@@ -391,8 +423,8 @@ def execute(runs: list[Run], parallel: int, progress: ProgressLine,
                               f"see {run.run_dir / 'train.log'}" + (f"; {why}" if why else ""),
                               flush=True)
             done = total - len(todo) - len(running)
-            mean = float(np.mean(durations)) if durations else float("nan")
-            left = (len(todo) + len(running)) * mean / parallel if durations else float("nan")
+            mean = float(np.mean(durations)) if durations else _projected(running)
+            left = (len(todo) + len(running)) * mean / parallel
             eta = "?" if np.isnan(left) else time.strftime("%M:%S", time.gmtime(left)) \
                 if left < 3600 else f"{left / 3600:.1f} h"
             progress.update(
@@ -412,6 +444,30 @@ def execute(runs: list[Run], parallel: int, progress: ProgressLine,
         raise
     progress.close()
     return failed
+
+
+def _frames_done(run_dir: Path) -> int:
+    """The frames a running run's learner has processed, from its metrics file's last line."""
+    path = run_dir / "learner_metrics.jsonl"
+    try:
+        with path.open("rb") as f:
+            f.seek(max(path.stat().st_size - 8192, 0))
+            last = f.read().splitlines()[-1]
+        return int(json.loads(last)["frames"])
+    except (OSError, IndexError, ValueError, KeyError, TypeError):
+        return 0
+
+
+def _projected(running: dict) -> float:  # type: ignore[type-arg]
+    """[s] a run's length before any has ended, from how far the running ones have got (NaN
+    until one has processed 5% of its frames)."""
+    guesses = []
+    for run, _, t0 in running.values():
+        total = run.config.total_frames * run.config.learner.games
+        frames = _frames_done(run.run_dir)
+        if total and frames >= 0.05 * total:
+            guesses.append((time.monotonic() - t0) * total / frames)
+    return float(np.median(guesses)) if guesses else float("nan")
 
 
 def _relative(path: Path, exp_dir: Path) -> str:
@@ -437,7 +493,8 @@ def write_manifest(exp_dir: Path, profile: ExperimentProfile, tasks: list[Target
             {"name": c.name, "label": c.label, "kind": c.kind,
              **({"transfer_period": c.transfer_period,
                  "paper_transfer_period": c.paper_transfer_period,
-                 "transfer_belief": paper.TRANSFER_BELIEF} if c.kind == "transfer" else {})}
+                 "transfer_belief": c.transfer_belief, "top_k": c.top_k}
+                if c.kind == "transfer" else {})}
             for c in configurations(profile)],
         "tasks": [{"task": t.task, "role": t.role, "seeds": list(range(t.seeds)),
                    "configurations": list(t.configurations),
@@ -458,7 +515,7 @@ def expert_runs(exp_dir: Path, profile: ExperimentProfile) -> list[Run]:
 
 def run_experiment(exp_dir: Path, profile_name: str | ExperimentProfile = "quick",
                    seeds: int | None = None, backend: str | None = None,
-                   parallel: int = 2, expert: Path | None = None, student_init: str = "expert",
+                   parallel: int = 2, expert: Path | None = None, student_init: str | None = None,
                    print_commands: bool = False, progress: bool = True,
                    command: str = "", on_ray: OnRay | None = None) -> list[str]:
     """Train (or reuse) the experts, then every target run not yet complete; returns failures.
@@ -467,6 +524,7 @@ def run_experiment(exp_dir: Path, profile_name: str | ExperimentProfile = "quick
     ``print_commands`` nothing is trained: the configs are written and one command is printed
     per run not yet complete (the experts' first, when they are to be trained here)."""
     profile = PROFILES[profile_name] if isinstance(profile_name, str) else profile_name
+    student_init = student_init or profile.student_start
     if backend:
         profile = replace(profile, backend=backend)
     if expert is not None:  # before anything is written: a missing or damaged one stops here
@@ -539,3 +597,18 @@ def run_experiment(exp_dir: Path, profile_name: str | ExperimentProfile = "quick
             levels[task] = task_levels(task, n_rays)
     write_manifest(exp_dir, profile, tasks, experts, student_init, command, experts_eval, levels)
     return execute(runs, parallel, line, on_ray)
+
+
+# The shipped experiments: each is its spec file, experiment/specs/NAME.toml. numpy-dqn (quick,
+# smoke): the same dueling double DQN (a parity test holds it to torch's), about twice as many
+# updates/s as torch for the rays MLP on one CPU thread.
+PROFILE_NAMES = ("quick", "smoke", "pixels", "paper")
+
+
+def _shipped() -> dict[str, ExperimentProfile]:
+    from experiment.spec import shipped
+
+    return {name: profile_from_spec(shipped(name)) for name in PROFILE_NAMES}
+
+
+PROFILES = _shipped()

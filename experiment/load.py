@@ -36,6 +36,7 @@ class Configuration:
     transfer_period: int | None = None  # [frames] as run (the paper's period × frame_scale)
     paper_transfer_period: int | None = None  # [frames] the paper's period it stands for
     transfer_belief: float | None = None  # β0
+    top_k: int | None = None  # the transfer action is one of the expert's top k
 
 
 @dataclass(frozen=True)

@@ -7,13 +7,23 @@ nothing else spells them.
 
 from __future__ import annotations
 
+import tomllib
+from pathlib import Path
+
 from game.world import N_ACTIONS
 
 ACTIONS = N_ACTIONS  # the seven (v, ω) actions of Table 1
-TRANSFER_BELIEF = 0.9  # β0: probability of the transfer branch at frame 0
-TOP_K = 3  # the transfer action is one of the expert's top three actions
-# T_tran of the four ε_T-greedy configurations [frames], keyed by the tag of their names
-TRANSFER_PERIODS = {"150k": 150_000, "300k": 300_000, "700k": 700_000, "1m": 1_000_000}
+# The transfer configurations are the paper's spec file's (experiment/specs/paper.toml): β0,
+# the probability of the transfer branch at frame 0; the transfer action is one of the expert's
+# top TOP_K actions; T_tran of the four ε_T-greedy configurations [frames], keyed by the tag of
+# their names ("transfer_150k" -> "150k").
+_TRANSFER = [c for c in tomllib.loads((Path(__file__).parent / "specs" / "paper.toml").read_text(
+    encoding="utf-8"))["configurations"] if c["kind"] == "transfer"]
+TRANSFER_BELIEF = float(_TRANSFER[0]["transfer_belief"])  # 0.9
+TOP_K = int(_TRANSFER[0]["top_k"])  # 3
+TRANSFER_PERIODS = {c["name"].removeprefix("transfer_"): int(c["transfer_period"])
+                    for c in _TRANSFER}  # 150k, 300k, 700k, 1M
+assert all(c["transfer_belief"] == TRANSFER_BELIEF and c["top_k"] == TOP_K for c in _TRANSFER)
 EPSILON_START, EPSILON_FINAL = 1.0, 0.1  # ε-greedy, annealed linearly ...
 ANNEAL = 1_000_000  # ... over this many frames
 EPISODES = 50_000  # a run's length in the paper [episodes]

@@ -142,11 +142,22 @@ def replay(run_dir: Path | None, episode: int | None, kind: str | None, list_onl
             recording = rollout(checkpoint, task, seed, n_rays=n_rays, obs=obs)
         from game.video import render_frames, write_video  # pygame only once there is work
 
+        # A fresh episode says what played it: the layout's seed and the checkpoint.
+        title, source = (f"greedy, seed {seed}", _short(checkpoint.name)) if checkpoint \
+            else (None, None)
         frames = write_video(render_frames(resimulate(recording), scale=scale, hold_seconds=hold,
-                                           fps=fps), out, fps=fps)
+                                           fps=fps, title=title, source=source), out, fps=fps)
     except (RecordingError, CheckpointError) as exc:
         raise click.ClickException(str(exc)) from None
     outcome = recording.outcome + (f" ({recording.collided_with})" if recording.collided_with
                                    else "")
-    click.echo(f"{out}: {recording.kind} episode {recording.episode}, {recording.steps} steps, "
-               f"{outcome}, return {recording.episode_return:.0f} ({frames} frames)")
+    what = (f"a fresh greedy episode of {checkpoint} (trained {recording.frames:,} frames), "
+            f"layout seed {seed}" if checkpoint else
+            f"{recording.kind} episode {recording.episode}")
+    click.echo(f"{out}: {what}, {recording.steps} steps, {outcome}, return "
+               f"{recording.episode_return:.0f} ({frames} frames)")
+
+
+def _short(name: str, limit: int = 22) -> str:
+    """A file name that fits the panel beside the step count."""
+    return name if len(name) <= limit else name[:limit - 1] + "…"

@@ -91,8 +91,11 @@ def _even(n: int) -> int:
 
 
 def render_frames(replay: Replay, scale: float = 1.0, hold_seconds: float = 1.0,
-                  fps: float = 30) -> Iterator[np.ndarray]:
-    """The episode's frames, (H, W, 3) uint8 each (module docstring)."""
+                  fps: float = 30, title: str | None = None,
+                  source: str | None = None) -> Iterator[np.ndarray]:
+    """The episode's frames, (H, W, 3) uint8 each (module docstring). ``title`` replaces
+    "KIND episode N" and ``source`` the run's frame count beside the step (a fresh episode:
+    its seed, and the checkpoint it played)."""
     if scale < 1.0:
         raise ValueError(f"scale must be >= 1 (frames at least the window's size), got {scale}")
     if hold_seconds < 0 or fps <= 0:
@@ -112,7 +115,7 @@ def render_frames(replay: Replay, scale: float = 1.0, hold_seconds: float = 1.0,
     small, large = round(19 * scale), round(72 * scale)
     pad, row = round(8 * scale), round(19 * scale)
     rows = [h + round(6 * scale) + i * row for i in range(3)]
-    title = f"{rec.kind} episode {rec.episode:,}"
+    title = title or f"{rec.kind} episode {rec.episode:,}"
     task_name = f"{rec.task.name} task"
     sx, sy = w / replay.task.world_size[0], h / replay.task.world_size[1]
     trail = max(1, round(2 * scale))
@@ -128,8 +131,9 @@ def render_frames(replay: Replay, scale: float = 1.0, hold_seconds: float = 1.0,
         final = t == rec.steps
         ret = replay.returns[t - 1] if t else 0.0
         canvas.blit(text(title, small, _TEXT), (pad, rows[0]))
+        where = source if source is not None else f"frame {rec.frames + t:,}"
         right = (f"end after {rec.steps} steps" if final else
-                 f"step {t + 1}/{rec.steps}  ·  frame {rec.frames + t:,}")
+                 f"step {t + 1}/{rec.steps}  ·  {where}")
         _blit_right(canvas, text(right, small, _DIM), width - pad, rows[0])
         canvas.blit(text(f"return {ret:+.0f}", small, _TEXT), (pad, rows[2]))
         _blit_centre(canvas, text(task_name, small, _DIM), width // 2, rows[2])

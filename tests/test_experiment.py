@@ -248,3 +248,17 @@ def test_nothing_that_is_not_an_incomplete_runs_is_destroyed(tmp_path):
     assert (exp / "experts" / "expert_0" / "notes.txt").read_text() == "mine"
     assert (other / "checkpoints" / "final.safetensors").read_text() == "weights"
     assert not (exp / "experts" / "expert_0" / "episodes.jsonl").exists()
+
+
+def test_the_time_left_is_projected_before_the_first_run_ends(tmp_path):
+    """Before any run has ended, a running run's share of its frames gives the estimate."""
+    from experiment.experiment import Run, _projected
+
+    config = with_overrides(TINY.base, total_frames=1_000)
+    run = Run("a/seed_0", config, tmp_path / "a")
+    run.run_dir.mkdir()
+    started = time.monotonic() - 10.0
+    assert _projected({"a": (run, None, started)}) != _projected({"a": (run, None, started)})  # NaN
+    metrics = run.run_dir / "learner_metrics.jsonl"
+    metrics.write_text(json.dumps({"frames": 100}) + "\n" + json.dumps({"frames": 500}) + "\n")
+    assert 19.0 < _projected({"a": (run, None, started)}) < 21.0  # 10 s for half its frames

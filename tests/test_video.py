@@ -169,7 +169,17 @@ def test_replay_command_plays_a_fresh_greedy_episode(tmp_path):
     made = CliRunner().invoke(replay_command, ["--checkpoint", str(mlp), "--task", "target",
                                                "--seed", "4", "--out", str(out)])
     assert made.exit_code == 0, made.output
-    assert made.output.startswith(f"{out}: eval episode 0,") and out.stat().st_size > 0
+    # Labelled by what played it: the checkpoint and the layout's seed, not "eval episode 0".
+    assert made.output.startswith(f"{out}: a fresh greedy episode of {mlp} (trained 0 frames), "
+                                  "layout seed 4,") and out.stat().st_size > 0
+    from experiment.replay import rollout
+    from game.recording import resimulate
+    from game.video import render_frames
+
+    episode = resimulate(rollout(mlp, "target", 4))
+    plain = next(render_frames(episode))
+    labelled = next(render_frames(episode, title="greedy, seed 4", source=mlp.name))
+    assert plain.shape == labelled.shape and (plain != labelled).any()
     clutter = CliRunner().invoke(replay_command, ["--checkpoint", str(mlp), "--task", "clutter",
                                                   "--out", str(tmp_path / "c.gif"), "--hold", "0"])
     assert clutter.exit_code == 0, clutter.output

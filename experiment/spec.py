@@ -1,0 +1,100 @@
+"""Experiment spec files (TOML): what an experiment runs, in a file a researcher can copy and edit.
+
+The shipped specs are ``experiment/specs/{quick,smoke,pixels,paper}.toml``; ``--profile NAME``
+runs one, ``--spec FILE`` any other. A spec names its base run config, backend, frame scale,
+seeds, experts, evaluation points, the student's start, its tasks and its configurations (each
+with its kind, and for ε_T-greedy its T_tran in paper frames, β0 and top-k). Every key is
+checked: an unknown or mistyped one is an error that names it.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any
+
+SPECS = Path(__file__).parent / "specs"
+KINDS = ("bootstrap", "copy_expert", "transfer")
+TOP = {"name": str, "base": str, "backend": str, "frame_scale": (int, float), "seeds": int,
+       "experts": int, "eval_points": int, "student_start": str, "tasks": list,
+       "configurations": list}
+CONFIGURATION = {"name": str, "label": str, "kind": str, "transfer_period": int,
+                 "transfer_belief": (int, float), "top_k": int}
+TASK = {"task": str, "role": str, "seeds": int, "configurations": list}
+
+
+class SpecError(ValueError):
+    """A spec file that cannot be an experiment; the message names the file and the key."""
+
+
+def read_spec(path: Path) -> dict[str, Any]:
+    """The spec at ``path`` as checked plain data (no defaults filled in beyond the tasks')."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise SpecError(f"cannot read spec {path}: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise SpecError(f"spec {path} is not valid TOML: {exc}") from None
+    _keys(path, "", data, TOP, required=tuple(TOP))
+    if not 0 < data["frame_scale"] <= 1 or data["seeds"] < 1 or data["experts"] < 1 or \
+            data["eval_points"] < 1:
+        raise SpecError(f"spec {path}: frame_scale must be in (0, 1], seeds, experts and "
+                        "eval_points >= 1")
+    if data["student_start"] not in ("expert", "random"):
+        raise SpecError(f"spec {path}: student_start must be 'expert' or 'random', got "
+                        f"{data['student_start']!r}")
+    names = []
+    for i, c in enumerate(data["configurations"]):
+        where = f"configurations[{i}]."
+        _keys(path, where, c, CONFIGURATION, required=("name", "label", "kind"))
+        if c["kind"] not in KINDS:
+            raise SpecError(f"spec {path}: {where}kind must be one of {KINDS}, got {c['kind']!r}")
+        transfer = ("transfer_period", "transfer_belief", "top_k")
+        if c["kind"] == "transfer":
+            missing = [k for k in transfer if k not in c]
+            if missing:
+                raise SpecError(f"spec {path}: {where[:-1]} ({c['name']}) is an ε_T-greedy "
+                                f"configuration and needs {', '.join(missing)}")
+            if c["transfer_period"] < 1 or not 0 <= c["transfer_belief"] <= 1 or c["top_k"] < 1:
+                raise SpecError(f"spec {path}: {where[:-1]}: transfer_period >= 1, "
+                                "transfer_belief in [0, 1] and top_k >= 1")
+        elif any(k in c for k in transfer):
+            raise SpecError(f"spec {path}: {where[:-1]} ({c['name']}) is {c['kind']}: "
+                            f"{', '.join(k for k in transfer if k in c)} apply to 'transfer' only")
+        names.append(c["name"])
+    if len(set(names)) != len(names) or not names:
+        raise SpecError(f"spec {path}: configuration names must be unique and at least one")
+    for i, t in enumerate(data["tasks"]):
+        where = f"tasks[{i}]."
+        _keys(path, where, t, TASK, required=("task", "role"))
+        unknown = set(t.get("configurations", names)) - set(names)
+        if unknown:
+            raise SpecError(f"spec {path}: {where}configurations names {sorted(unknown)}, which "
+                            f"the spec does not define (it has {names})")
+    if [t["role"] for t in data["tasks"]][:1] != ["main"] or \
+            [t["role"] for t in data["tasks"]].count("main") != 1:
+        raise SpecError(f"spec {path}: the first task, and only it, must have role 'main'")
+    return data
+
+
+def _keys(path: Path, where: str, table: Any, schema: dict, required: tuple) -> None:  # type: ignore[type-arg]
+    if not isinstance(table, dict):
+        raise SpecError(f"spec {path}: {where[:-1] or 'the file'} must be a table")
+    unknown = sorted(set(table) - set(schema))
+    if unknown:
+        raise SpecError(f"spec {path}: unknown key(s) {', '.join(where + k for k in unknown)}; "
+                        f"known: {', '.join(schema)}")
+    missing = [k for k in required if k not in table]
+    if missing:
+        raise SpecError(f"spec {path}: missing key(s) {', '.join(where + k for k in missing)}")
+    for key, value in table.items():
+        kinds = schema[key]
+        if isinstance(value, bool) or not isinstance(value, kinds):
+            want = " or ".join(k.__name__ for k in (kinds if isinstance(kinds, tuple) else (kinds,)))
+            raise SpecError(f"spec {path}: {where}{key} must be a {want}, got {value!r}")
+
+
+def shipped(name: str) -> Path:
+    """The shipped spec file of profile ``name``."""
+    return SPECS / f"{name}.toml"
