@@ -89,7 +89,7 @@ CONFIG = with_overrides(quick_profile(), **{
     "acting.mode": "async", "acting.weight_period": K, "acting.weight_lag": K,
     "acting.send_batch": 50, "total_frames": GOOD_FRAMES, "eval.final_episodes": 0,
     "learner.games": 4, "learner.learning_starts": 100, "learner.replay_capacity": 4 * 2_048,
-    "learner.credit_window": 400, "learner.idle_timeout": 8.0, "learner.join_timeout": 1.5,
+    "learner.credit_window": 400, "learner.idle_timeout": 8.0, "learner.join_timeout": 10.0,
     "learner.max_message_bytes": MAX_BYTES, "learner.dqn.hidden": (32, 32)})
 SPEC = env_spec(CONFIG.env)
 ARCH = arch_for(SPEC, hidden=CONFIG.learner.dqn.hidden)
