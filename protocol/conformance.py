@@ -486,7 +486,7 @@ def check_game(endpoint: str, spec: EnvSpec, weight_period: int, weight_lag: int
             elif channel.poll(timeout):
                 msg = channel.recv()[1]
             else:
-                report.check("the game keeps talking", False, f"silent for {timeout} s")
+                report.check("§9 the game keeps talking", False, f"silent for {timeout} s")
                 break
             if isinstance(msg, Transitions):
                 n = len(msg.actions)
