@@ -259,7 +259,12 @@ def test_ctrl_c_stops_both_processes_with_a_readable_message(tmp_path):
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                               start_new_session=True)
     children = _wait_for_children(parent.pid, 3)  # with the evaluator
-    time.sleep(3.0)
+    # Not a fixed sleep: the game and the learner are past their imports once an episode is in.
+    episodes = tmp_path / "int" / "episodes.jsonl"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not (episodes.exists() and episodes.stat().st_size):
+        time.sleep(0.1)
+    time.sleep(1.0)  # and the evaluator, started with them, past its own
     os.killpg(parent.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole group
     out, _ = parent.communicate(timeout=60)
     assert parent.returncode == 1
