@@ -5,6 +5,7 @@ run is checked against the same run without Ray: identical in deterministic mode
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import shutil
@@ -19,11 +20,10 @@ from experiment.config import save_config
 from protocol.checkpoint import load_weights
 from tests.test_split_training import ROOT, short_config
 
-ray = pytest.importorskip("ray", reason="Ray is not installed (requirements.txt has it)")
-
-
 def _namespace_works() -> str:
     """'' if this process may make a loopback-only network namespace, else why not."""
+    if importlib.util.find_spec("ray") is None:  # not imported here: only the runs use it
+        return "Ray is not installed (requirements.txt has it)"
     if not shutil.which("unshare") or not shutil.which("ip"):
         return "unshare or ip is missing"
     probe = subprocess.run(["unshare", "-n", "--", "sh", "-c", "ip link set lo up"],
