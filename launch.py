@@ -243,11 +243,12 @@ def train(config_path, profile, task, obs, seed, frames, games, async_mode, sett
     click.echo(f"run directory: {run_dir}" + (" (resumed)" if resume_dir else ""))
     ray = None
     if ray_address:
-        from experiment.cluster import ClusterError, connect, node_address
+        from experiment.cluster import ClusterError, check_fits, connect, node_address
         from experiment.run import free_endpoint
 
         try:
             ray = connect(ray_address)
+            check_fits(ray, 1.0, 0.0, tasks=config.learner.games, what="game")
         except ClusterError as exc:
             fail(str(exc))
         if endpoint is None:  # a free port on the address the cluster's nodes reach this one at
@@ -566,7 +567,7 @@ def experiment(profile, spec_path, exp_dir, seeds, parallel, ray_address, cpus_p
             chosen = profile_from_spec(spec_path)
         except SpecError as exc:
             fail(str(exc))
-        profile = chosen.name
+        profile = spec_path.stem  # runs/experiment-STEM: never a shipped profile's directory
     else:
         chosen = PROFILES[profile]
     exp_dir = exp_dir or Path("runs") / f"experiment-{profile}"
@@ -577,13 +578,18 @@ def experiment(profile, spec_path, exp_dir, seeds, parallel, ray_address, cpus_p
             raise click.BadParameter(str(exc), param_hint="--set") from None
     on_ray = None
     if ray_address and not print_commands:
-        from experiment.cluster import ClusterError, cluster_slots, connect
+        from experiment.cluster import (
+            ClusterError, check_fits, check_resources, cluster_slots, connect,
+        )
         from experiment.experiment import OnRay
 
-        gpus = gpus_per_run if gpus_per_run is not None else 1.0 if profile == "paper" else 0.0
+        gpus = gpus_per_run if gpus_per_run is not None else \
+            1.0 if chosen.base_name == "paper" else 0.0
         try:
+            check_resources(cpus_per_run, gpus)
             ray = connect(ray_address)
-        except ClusterError as exc:
+            check_fits(ray, cpus_per_run, gpus)
+        except (ClusterError, ValueError) as exc:
             fail(str(exc))
         on_ray = OnRay(ray, cpus_per_run, gpus)
         parallel = parallel or cluster_slots(ray, cpus_per_run, gpus)
@@ -597,7 +603,7 @@ def experiment(profile, spec_path, exp_dir, seeds, parallel, ray_address, cpus_p
                                 on_ray=on_ray)
     except KeyboardInterrupt:
         fail(f"interrupted; rerun the same command to resume ({exp_dir})")
-    except (FileNotFoundError, ExperimentRefused, CheckpointError) as exc:
+    except (FileNotFoundError, ExperimentRefused, CheckpointError, ValueError) as exc:
         fail(str(exc))
     if print_commands:
         return

@@ -5,7 +5,7 @@
 #
 #   here:   bash benchmarks/gpu_check.sh prepare      # wheels into .gpu-wheels/ (git-ignored)
 #   there:  device run, carry [".gpu-wheels"], command "bash benchmarks/gpu_check.sh run"
-#           (timeout_s about 540; the figures come back under $OUT)
+#           (timeout_s 540: the steps take at most 450 s; the figures come back under $OUT)
 #
 # `run` installs the wheels without touching the machine's torch or numpy, then measures, each
 # step bounded in time so that one slow step cannot take the rest with it:
@@ -31,6 +31,10 @@ prepare)
 run)
     OUT=${OUT:-/tmp/gpu-check}
     mkdir -p "$OUT"
+    failed=0
+    # Only small files come back, whatever stops the script: the run's summary and evaluation.
+    trap 'cp "$OUT/pixel-train/learner_summary.json" "$OUT/pixel-train/eval.json" "$OUT" \
+          2>/dev/null; rm -rf "$OUT/pixel-train"' EXIT
     export SDL_VIDEODRIVER=dummy SDL_AUDIODRIVER=dummy PYGAME_HIDE_SUPPORT_PROMPT=1
     {
         nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
@@ -39,16 +43,16 @@ run)
             pygame gymnasium pyzmq msgpack click safetensors cloudpickle farama-notifications \
             typing-extensions 2>&1 | tail -2
         echo "== 1. bench learner --device cuda"
-        timeout 180 python launch.py bench learner --device cuda --repeats 3
+        timeout 150 python launch.py bench learner --device cuda --repeats 3 || echo "FAILED 1"
         echo "== 2. a 20,000-frame pixel train on cuda"
-        timeout 240 python launch.py train --profile pixels --frames 20000 --device cuda \
-            --backend torch-dqn --run-dir "$OUT/pixel-train" --no-progress
+        timeout 210 python launch.py train --profile pixels --frames 20000 --device cuda \
+            --backend torch-dqn --run-dir "$OUT/pixel-train" --no-progress || echo "FAILED 2"
         echo "== 3. tests/test_torch_dqn.py"
-        timeout 120 python -m pytest -q -p no:cacheprovider tests/test_torch_dqn.py
+        timeout 90 python -m pytest -q -p no:cacheprovider tests/test_torch_dqn.py \
+            || echo "FAILED 3"
     } 2>&1 | tee "$OUT/gpu-check.log"
-    # Only small files come back: the run's summary and evaluation, not its states.
-    cp "$OUT/pixel-train/learner_summary.json" "$OUT/pixel-train/eval.json" "$OUT" 2>/dev/null
-    rm -rf "$OUT/pixel-train"
+    grep -q "^FAILED" "$OUT/gpu-check.log" && failed=1
+    exit $failed
     ;;
 *)
     echo "usage: bash benchmarks/gpu_check.sh prepare|run" >&2

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
+GAME_DIR_PREFIX = "trl-game-"  # + the worker's pid: a game task's private directory
 PARENT_ENV = "TRL_PARENT_PID"  # as experiment.run: a child exits when this process is gone
 
 
@@ -76,18 +77,40 @@ def _popen(args: list[str], **kw: Any) -> subprocess.Popen:
                             **kw)
 
 
+STOP_GRACE_S = 30.0  # [s] a cancelled task's child gets this long to stop before it is killed
+
+
 def _wait(proc: subprocess.Popen) -> int:
-    """The child's exit code; a cancelled task (KeyboardInterrupt) stops it first, as SIGTERM
-    would (a learner writes its state)."""
+    """The child's exit code. Polled, not a blocking wait: Ray cancels a task by raising
+    KeyboardInterrupt in it, which only a running interpreter can take, not one blocked in a
+    system call. Cancelled, the child gets Ctrl-C (``train`` then stops its learner with
+    SIGTERM, which writes its state; a game says Bye-less goodbye) and STOP_GRACE_S to go."""
     try:
-        return proc.wait()
+        while proc.poll() is None:
+            time.sleep(0.2)
+        return proc.returncode
     except KeyboardInterrupt:
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(signal.SIGINT)
         try:
-            return proc.wait(10)
+            return proc.wait(STOP_GRACE_S)
         except subprocess.TimeoutExpired:
             proc.kill()
             return proc.wait()
+
+
+def _clear_stale(prefix: str) -> None:
+    """Remove the private directories of this node's game tasks whose worker is gone (a task
+    killed outright cannot clean up after itself; each holds a game's secret key)."""
+    import shutil
+
+    for path in Path(tempfile.gettempdir()).glob(f"{prefix}*"):
+        try:
+            pid = int(path.name[len(prefix):].split("-", 1)[0])
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            shutil.rmtree(path, ignore_errors=True)
+        except (ValueError, PermissionError):
+            continue
 
 
 def train_task(command: list[str], log: str) -> int:
@@ -102,7 +125,8 @@ def game_task(config_json: str, endpoint: str, index: int, secret: str, learner_
               record_every: int) -> dict:
     """A Ray task: game ``index`` of a run, connecting to ``endpoint`` with CURVE. Returns its
     exit code, its output, and (game 0) its recordings' bytes."""
-    with tempfile.TemporaryDirectory(prefix="trl-game-") as tmp:  # 0700
+    _clear_stale(GAME_DIR_PREFIX)
+    with tempfile.TemporaryDirectory(prefix=f"{GAME_DIR_PREFIX}{os.getpid()}-") as tmp:  # 0700
         work = Path(tmp)
         (work / "config.json").write_text(config_json)
         name = f"game-{index}"
@@ -115,14 +139,11 @@ def game_task(config_json: str, endpoint: str, index: int, secret: str, learner_
                 str(work / f"{name}.key_secret"), "--server-key", str(work / "learner.key")]
         if index == 0:
             args += ["--record-dir", str(work), "--record-every", str(record_every)]
-        proc = _popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        try:
-            output, _ = proc.communicate()
-        except KeyboardInterrupt:
-            code = _wait(proc)
-            return {"code": code, "output": "cancelled", "recordings": {}}
+        with (work / "game.log").open("w") as log:
+            code = _wait(_popen(args, stdout=log, stderr=subprocess.STDOUT))
+        output = (work / "game.log").read_text(errors="replace")
         recordings = {p.name: p.read_bytes() for p in (work / "recordings").glob("*.jsonl")}
-        return {"code": proc.returncode, "output": output, "recordings": recordings}
+        return {"code": code, "output": output, "recordings": recordings}
 
 
 class RayProcess:
@@ -163,6 +184,8 @@ class RayProcess:
             self.ray.cancel(self.ref, force=True)
 
     def wait(self, timeout: float | None = None) -> int:
+        # A cancelled task gives its child STOP_GRACE_S: never kill it sooner than that.
+        timeout = None if timeout is None else max(timeout, STOP_GRACE_S + 5.0)
         deadline = None if timeout is None else time.monotonic() + timeout
         while self.poll() is None:
             if deadline is not None and time.monotonic() >= deadline:
@@ -184,6 +207,32 @@ def start_game(ray: Any, config_json: str, endpoint: str, index: int, secret: st
     task = ray.remote(num_cpus=1, max_retries=0)(game_task)
     return RayProcess(ray, task.remote(config_json, endpoint, index, secret, learner_public,
                                        record_every), f"game {index}")
+
+
+def check_resources(cpus: float, gpus: float) -> None:
+    """ValueError unless Ray can reserve that much for one task (a fraction below 1, or a whole
+    number)."""
+    for name, value in (("CPUs", cpus), ("GPUs", gpus)):
+        if value < 0 or (value > 1 and value != int(value)):
+            raise ValueError(f"{value:g} {name} per task: Ray reserves a fraction below 1 or a "
+                             "whole number")
+
+
+def check_fits(ray: Any, cpus: float, gpus: float, tasks: int = 1, what: str = "run") -> None:
+    """ClusterError unless some live node can hold one task of ``cpus`` CPUs and ``gpus`` GPUs,
+    and the cluster ``tasks`` of them at once: Ray would otherwise keep a task pending forever,
+    and a run would wait for it in silence."""
+    nodes = [n.get("Resources", {}) for n in ray.nodes() if n.get("Alive")]
+    have = ", ".join(f"{r.get('CPU', 0):g} CPU {r.get('GPU', 0):g} GPU" for r in nodes) or "none"
+    if not any(r.get("CPU", 0) >= cpus and r.get("GPU", 0) >= gpus for r in nodes):
+        raise ClusterError(f"no node of the Ray cluster can hold a {what} of {cpus:g} CPU(s) and "
+                           f"{gpus:g} GPU(s) (its nodes: {have}); use fewer (--cpus-per-run, "
+                           "--gpus-per-run) or a bigger cluster")
+    total = ray.cluster_resources()
+    if tasks * cpus > total.get("CPU", 0) or tasks * gpus > total.get("GPU", 0) + 1e-9:
+        raise ClusterError(f"the Ray cluster cannot hold {tasks} {what}s of {cpus:g} CPU(s) at "
+                           f"once (it has {total.get('CPU', 0):g} CPUs, "
+                           f"{total.get('GPU', 0):g} GPUs), and they must all run together")
 
 
 def cluster_slots(ray: Any, cpus: float, gpus: float) -> int:

@@ -100,6 +100,7 @@ class ExperimentProfile:
     student_start: str = "expert"  # where ε_T-greedy's student starts: "expert" or "random"
     main_task: str = "target"
     spec: str = ""  # the spec file it was read from, if any
+    base_name: str = ""  # the spec's base run config: "quick", "pixels" or "paper"
 
     def __post_init__(self) -> None:
         names = [c.name for c in configurations(self)]
@@ -142,7 +143,8 @@ def profile_from_spec(path: Path) -> ExperimentProfile:
             data["name"], float(data["frame_scale"]), data["seeds"], BASES[data["base"]](),
             data["backend"], experts=data["experts"], sensitivity=sensitivity,
             eval_points=data["eval_points"], configs=configs,
-            student_start=data["student_start"], main_task=main["task"], spec=str(path))
+            student_start=data["student_start"], main_task=main["task"], spec=str(path),
+            base_name=data["base"])
     except ValueError as exc:
         raise SpecError(f"spec {path}: {exc}") from None
 

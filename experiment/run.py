@@ -216,8 +216,9 @@ def _collect_games(procs: dict, run_dir: Path, failure: str) -> str:  # type: ig
                 (run_dir / RECORDINGS_DIR).mkdir(exist_ok=True)
                 with (run_dir / RECORDINGS_DIR / file).open("ab") as out:
                     out.write(data)
-        if getattr(proc, "error", "") and not failure:
-            failure = f"{proc.error}; the other processes were stopped"
+        if getattr(proc, "error", ""):  # Ray's own word on a task it lost
+            failure = f"{failure + '; ' if failure else ''}{proc.error}" + \
+                ("" if failure else "; the other processes were stopped")
     return failure
 
 

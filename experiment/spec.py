@@ -9,12 +9,16 @@ checked: an unknown or mistyped one is an error that names it.
 
 from __future__ import annotations
 
+import re
 import tomllib
 from pathlib import Path
 from typing import Any
 
+from game.world import N_ACTIONS, TASKS
+
 SPECS = Path(__file__).parent / "specs"
 KINDS = ("bootstrap", "copy_expert", "transfer")
+NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")  # a directory name, never a path
 TOP = {"name": str, "base": str, "backend": str, "frame_scale": (int, float), "seeds": int,
        "experts": int, "eval_points": int, "student_start": str, "tasks": list,
        "configurations": list}
@@ -41,6 +45,14 @@ def read_spec(path: Path) -> dict[str, Any]:
             data["eval_points"] < 1:
         raise SpecError(f"spec {path}: frame_scale must be in (0, 1], seeds, experts and "
                         "eval_points >= 1")
+    if not NAME.fullmatch(data["name"]):
+        raise SpecError(f"spec {path}: name must be letters, digits, '_', '.' or '-', got "
+                        f"{data['name']!r}")
+    from learner.backends import BACKENDS
+
+    if data["backend"] not in BACKENDS:
+        raise SpecError(f"spec {path}: backend must be one of {sorted(BACKENDS)}, got "
+                        f"{data['backend']!r}")
     if data["student_start"] not in ("expert", "random"):
         raise SpecError(f"spec {path}: student_start must be 'expert' or 'random', got "
                         f"{data['student_start']!r}")
@@ -48,6 +60,9 @@ def read_spec(path: Path) -> dict[str, Any]:
     for i, c in enumerate(data["configurations"]):
         where = f"configurations[{i}]."
         _keys(path, where, c, CONFIGURATION, required=("name", "label", "kind"))
+        if not NAME.fullmatch(c["name"]):
+            raise SpecError(f"spec {path}: {where}name must be letters, digits, '_', '.' or '-' "
+                            f"(it names a directory), got {c['name']!r}")
         if c["kind"] not in KINDS:
             raise SpecError(f"spec {path}: {where}kind must be one of {KINDS}, got {c['kind']!r}")
         transfer = ("transfer_period", "transfer_belief", "top_k")
@@ -56,9 +71,10 @@ def read_spec(path: Path) -> dict[str, Any]:
             if missing:
                 raise SpecError(f"spec {path}: {where[:-1]} ({c['name']}) is an ε_T-greedy "
                                 f"configuration and needs {', '.join(missing)}")
-            if c["transfer_period"] < 1 or not 0 <= c["transfer_belief"] <= 1 or c["top_k"] < 1:
+            if c["transfer_period"] < 1 or not 0 <= c["transfer_belief"] <= 1 or \
+                    not 1 <= c["top_k"] <= N_ACTIONS:
                 raise SpecError(f"spec {path}: {where[:-1]}: transfer_period >= 1, "
-                                "transfer_belief in [0, 1] and top_k >= 1")
+                                f"transfer_belief in [0, 1] and top_k in [1, {N_ACTIONS}]")
         elif any(k in c for k in transfer):
             raise SpecError(f"spec {path}: {where[:-1]} ({c['name']}) is {c['kind']}: "
                             f"{', '.join(k for k in transfer if k in c)} apply to 'transfer' only")
@@ -68,10 +84,24 @@ def read_spec(path: Path) -> dict[str, Any]:
     for i, t in enumerate(data["tasks"]):
         where = f"tasks[{i}]."
         _keys(path, where, t, TASK, required=("task", "role"))
+        if t["task"] not in TASKS:
+            raise SpecError(f"spec {path}: {where}task must be one of {sorted(TASKS)}, got "
+                            f"{t['task']!r}")
+        if t["role"] not in ("main", "sensitivity"):
+            raise SpecError(f"spec {path}: {where}role must be 'main' or 'sensitivity', got "
+                            f"{t['role']!r}")
+        if t["role"] == "main" and ("seeds" in t or "configurations" in t):
+            raise SpecError(f"spec {path}: {where[:-1]} is the main task: its seeds are the "
+                            "spec's `seeds` and it runs every configuration (no seeds or "
+                            "configurations keys)")
+        if t.get("seeds", 1) < 1:
+            raise SpecError(f"spec {path}: {where}seeds must be >= 1")
         unknown = set(t.get("configurations", names)) - set(names)
         if unknown:
             raise SpecError(f"spec {path}: {where}configurations names {sorted(unknown)}, which "
                             f"the spec does not define (it has {names})")
+    if len({t["task"] for t in data["tasks"]}) != len(data["tasks"]):
+        raise SpecError(f"spec {path}: each task may appear once")
     if [t["role"] for t in data["tasks"]][:1] != ["main"] or \
             [t["role"] for t in data["tasks"]].count("main") != 1:
         raise SpecError(f"spec {path}: the first task, and only it, must have role 'main'")

@@ -41,13 +41,15 @@ import msgpack
 import numpy as np
 import zmq
 
-from protocol.codec import DEFAULT_MAX_MESSAGE_BYTES, PROTOCOL_VERSION, decode, encode
+from protocol.codec import (
+    DEFAULT_MAX_MESSAGE_BYTES, PROTOCOL_VERSION, ProtocolError, decode, encode,
+)
 from protocol.messages import (
     Ack, Bye, EnvSpec, Error, GetWeights, Hello, Message, Transitions, Weights, WeightsMsg,
     Welcome, check_weights,
 )
 from protocol.models import arch_for, init_params, param_shapes, q_values
-from protocol.transport import GameChannel, LearnerChannel
+from protocol.transport import GameChannel, LearnerChannel, PeerLost, PeerTimeout, RemoteError
 
 
 @dataclass(frozen=True)
@@ -191,10 +193,10 @@ def check_learner(endpoint: str, spec: EnvSpec, config_hash: str, seed: int = 0,
                 take(channel.recv(timeout, "acks"))
 
         others = 0  # [frames] processed for the other games
-        if games > 1:
+        if games > 1 and mode == "deterministic":  # async has no rounds
             others = _check_lockstep(report, endpoint, spec, hello, channel, new_channel, K,
                                      state, take, rng, games, timeout)
-        else:
+        elif games == 1:
             reply = ask(hello("conformance-2"), True, via=new_channel("conformance-2"))
             report.check("§5 a new game_id beyond the run's places (games = 1) gets "
                          "Error(out_of_order)", error(reply, "out_of_order"), repr(reply)[:120])
@@ -278,6 +280,12 @@ def check_learner(endpoint: str, spec: EnvSpec, config_hash: str, seed: int = 0,
         report.check("§4 Bye gets an Ack for every frame, with no credit beyond",
                      isinstance(reply, Ack) and reply.next_seq == reply.credit
                      == reply.durable_seq == sent, repr(reply)[:120])
+    except (RemoteError, PeerTimeout, PeerLost, ProtocolError, AttributeError) as exc:
+        # A learner that answers out of turn, not at all, or with nonsense: a failed check
+        # that says where the script stopped, never a traceback.
+        report.check(f"the learner kept to the protocol until the end of the script "
+                     f"(stopped after: {report.checks[-1].name if report.checks else 'nothing'})",
+                     False, f"{type(exc).__name__}: {exc}"[:300])
     finally:
         for ch in opened:
             ch.close()
@@ -573,8 +581,10 @@ def check_game(endpoint: str, spec: EnvSpec, weight_period: int, weight_lag: int
             # A request sent into the dead socket is not asked again: those of the restart's
             # window may be missing.
             due = [b for b in boundaries if not window[0] <= b <= window[1]]
+            # (one asked again while it sends its held messages is placed before their end)
+            placed = [b for b in asked_at if not window[0] <= b <= window[1]]
             report.check("§6 (async) at every multiple of K it asks for GetWeights(-1)", async_ok
-                         and set(due) <= set(asked_at) and all(b % K == 0 for b in asked_at),
+                         and set(due) <= set(asked_at) and all(b % K == 0 for b in placed),
                          f"asked {asked[:6]}... after transitions {asked_at[:6]}..., expected "
                          f"-1 after each of {due[:6]}...")
         else:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -78,7 +79,8 @@ def test_a_tiny_experiment_on_ray_is_the_same_as_without(tmp_path: Path) -> None
             ray = connect(None)
             on_ray = OnRay(ray, 1.0, 0.0)
             print("node", ray.nodes()[0]["NodeManagerAddress"], "slots",
-                  cluster_slots(ray, 1.0, 0.0), flush=True)
+                  cluster_slots(ray, 1.0, 0.0), "cpus", int(ray.cluster_resources()["CPU"]),
+                  flush=True)
         failed = run_experiment(Path(sys.argv[1]), TINY, parallel=2, progress=False,
                                 on_ray=on_ray)
         print("failed", failed)
@@ -87,7 +89,9 @@ def test_a_tiny_experiment_on_ray_is_the_same_as_without(tmp_path: Path) -> None
     (tmp_path / "tiny.py").write_text(script)
     on_ray = in_namespace(sys.executable, str(tmp_path / "tiny.py"), str(tmp_path / "ray"), "ray")
     assert on_ray.returncode == 0, on_ray.stdout[-3000:] + on_ray.stderr[-3000:]
-    assert "node 127.0.0.1 slots 2" in on_ray.stdout  # loopback alone, the machine's 2 CPUs
+    found = re.search(r"node (\S+) slots (\d+) cpus (\d+)", on_ray.stdout)
+    assert found and found[1] == "127.0.0.1", on_ray.stdout  # loopback alone
+    assert found[2] == found[3]  # one run per CPU
     local = subprocess.run([sys.executable, str(tmp_path / "tiny.py"), str(tmp_path / "local"),
                             "local"], cwd=ROOT, capture_output=True, text=True, timeout=420,
                            env=dict(os.environ, PYTHONPATH=str(ROOT)))
@@ -121,8 +125,15 @@ def test_a_failed_run_on_ray_is_reported_and_the_others_go_on(tmp_path: Path) ->
         # The bad run's train refuses its backend and exits 2 on its node.
         runs = [Run("good", good, out / "good", "numpy-dqn"),
                 Run("bad", good, out / "bad", "no-such-backend")]
-        failed = execute(runs, 2, ProgressLine(False), OnRay(connect(None), 1.0, 0.0))
+        ray = connect(None)
+        failed = execute(runs, 2, ProgressLine(False), OnRay(ray, 1.0, 0.0))
         print("failed", failed)
+        from experiment.cluster import ClusterError, check_fits
+        for cpus, gpus, tasks in ((64.0, 0.0, 1), (1.0, 1.0, 1), (1.0, 0.0, 64)):
+            try:  # never submitted: Ray would keep it pending for ever
+                check_fits(ray, cpus, gpus, tasks)
+            except ClusterError as exc:
+                print("refused:", str(exc)[:60])
     """)
     (tmp_path / "fail.py").write_text(script)
     done = in_namespace(sys.executable, str(tmp_path / "fail.py"), str(tmp_path / "x"))
@@ -131,6 +142,7 @@ def test_a_failed_run_on_ray_is_reported_and_the_others_go_on(tmp_path: Path) ->
     assert "experiment: run bad failed (exit 2); see" in done.stdout
     assert "unknown backend" in (tmp_path / "x" / "bad" / "train.log").read_text()
     assert (tmp_path / "x" / "good" / "DONE").is_file()
+    assert done.stdout.count("refused: ") == 3  # too many CPUs, a GPU, too many at once
 
 
 def test_train_with_two_games_on_ray_is_the_same_as_without(tmp_path: Path) -> None:

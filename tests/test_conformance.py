@@ -263,3 +263,45 @@ def test_the_kit_catches_a_learner_that_answers_with_the_wrong_codes():
     assert "§3 an ext type gets Error(bad_encoding)" in failed
     assert any("too_large" in name for name in failed) and "§5 Hello gets a Welcome" in failed
     assert "§3 a missing field gets Error(bad_field)" not in failed  # right by accident
+
+
+def test_a_learner_that_falls_silent_is_a_failed_check_not_a_traceback():
+    """It welcomes, then never acks: the kit reports where its script stopped. (Before its
+    Hello it answers everything with an Error, so that the kit's first checks go fast.)"""
+    import numpy as np
+
+    from protocol.messages import Error, Hello, Transitions, Weights, Welcome
+    from protocol.models import arch_for, init_params
+    from protocol.transport import LearnerChannel
+
+    config = short_config()
+    spec = env_spec(config.env)
+    endpoint = free_endpoint()
+    channel = LearnerChannel(endpoint)
+    stop = threading.Event()
+
+    def silent() -> None:
+        arch = arch_for(spec)
+        weights = Weights(version=0, arch_name=arch.name,
+                          params=init_params(arch, np.random.default_rng(0)))
+        while not stop.is_set():
+            if channel.poll(0.05):
+                identity, msg = channel.recv()
+                if isinstance(msg, Hello) and msg.game_id == "conformance":
+                    channel.send(identity, Welcome(run_id="silent", arch=arch, weights=weights,
+                                                   weight_period=250, weight_lag=250, credit=100))
+                elif not isinstance(msg, Transitions):
+                    channel.send(identity, Error(code="bad_field", message="no", in_reply_to=""))
+
+    thread = threading.Thread(target=silent)
+    thread.start()
+    try:
+        checks = check_learner(endpoint, spec, config_hash(config), timeout=3)
+    finally:
+        stop.set()
+        thread.join(10)
+        channel.close()
+    last = checks[-1]
+    assert not last.passed and last.name.startswith("the learner kept to the protocol")
+    assert "PeerTimeout" in last.detail and "§5 Hello gets a Welcome" in {
+        c.name for c in checks if c.passed}
