@@ -27,15 +27,14 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
+from experiment.run import ROOT, launch_child
+
 GAME_DIR_PREFIX = "trl-game-"  # + the worker's pid: a game task's private directory
-PARENT_ENV = "TRL_PARENT_PID"  # as experiment.run: a child exits when this process is gone
 
 
 class ClusterError(RuntimeError):
@@ -68,13 +67,6 @@ def connect(address: str | None) -> Any:
 def node_address(ray: Any) -> str:
     """This machine's address as the cluster sees it (where the games reach the learner)."""
     return str(ray.util.get_node_ip_address())
-
-
-def _popen(args: list[str], **kw: Any) -> subprocess.Popen:
-    """``launch.py ARGS`` on this node, exiting when this (worker) process is gone."""
-    env = dict(os.environ, **{PARENT_ENV: str(os.getpid())}, **kw.pop("env", {}))
-    return subprocess.Popen([sys.executable, str(ROOT / "launch.py"), *args], cwd=ROOT, env=env,
-                            **kw)
 
 
 STOP_GRACE_S = 30.0  # [s] a cancelled task's child gets this long to stop before it is killed
@@ -118,7 +110,7 @@ def train_task(command: list[str], log: str) -> int:
     its output into ``log``; returns its exit code."""
     Path(log).parent.mkdir(parents=True, exist_ok=True)
     with open(log, "w") as out:
-        return _wait(_popen(command, stdout=out, stderr=subprocess.STDOUT))
+        return _wait(launch_child(command, stdout=out, stderr=subprocess.STDOUT))
 
 
 def game_task(config_json: str, endpoint: str, index: int, secret: str, learner_public: str,
@@ -140,7 +132,7 @@ def game_task(config_json: str, endpoint: str, index: int, secret: str, learner_
         if index == 0:
             args += ["--record-dir", str(work), "--record-every", str(record_every)]
         with (work / "game.log").open("w") as log:
-            code = _wait(_popen(args, stdout=log, stderr=subprocess.STDOUT))
+            code = _wait(launch_child(args, stdout=log, stderr=subprocess.STDOUT))
         output = (work / "game.log").read_text(errors="replace")
         recordings = {p.name: p.read_bytes() for p in (work / "recordings").glob("*.jsonl")}
         return {"code": code, "output": output, "recordings": recordings}

@@ -20,6 +20,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -175,9 +176,11 @@ def run_keys(run_dir: Path, games: int) -> tuple[list[str], list[list[str]]]:
     return ["--keys", str(keys / "learner.key_secret"), "--allow-keys", str(allowed)], games_args
 
 
-def _child(args: list[str]) -> subprocess.Popen:
+def launch_child(args: list[str], **popen: Any) -> subprocess.Popen:
+    """``launch.py ARGS`` as a child that exits when this process is gone (watch_parent)."""
     env = dict(os.environ, **{PARENT_ENV: str(os.getpid())})
-    return subprocess.Popen([sys.executable, str(ROOT / "launch.py"), *args], env=env, cwd=ROOT)
+    return subprocess.Popen([sys.executable, str(ROOT / "launch.py"), *args], env=env, cwd=ROOT,
+                            **popen)
 
 
 def _stop(procs: dict[str, subprocess.Popen], grace: float = 5.0) -> None:
@@ -255,7 +258,7 @@ def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str 
                                                          str(run_dir)]
     learner_keys, game_keys = run_keys(run_dir, config.learner.games)
     procs = {
-        "learner": _child(["learner", *where, "--endpoint", endpoint, "--device", device,
+        "learner": launch_child(["learner", *where, "--endpoint", endpoint, "--device", device,
                            "--backend", backend, "--progress" if progress else "--no-progress",
                            *learner_keys]),
     }
@@ -272,13 +275,13 @@ def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str 
         # Game 0 records the replays: one writer per recordings file.
         recording = ["--record-dir", str(run_dir), "--record-every", str(record_every)] \
             if index == 0 else []
-        procs[name] = _child(
+        procs[name] = launch_child(
             ["game", "--config", str(config_path), "--connect", endpoint, "--no-progress",
              "--index", str(index), *recording, *game_keys[index]])
     if config.eval.period:
         # Below the game and the learner in CPU priority: it catches up when they leave time.
         # No idle limit: train watches its children (and they their parent).
-        procs["evaluator"] = _child(["evaluator", str(run_dir), "--nice", "10",
+        procs["evaluator"] = launch_child(["evaluator", str(run_dir), "--nice", "10",
                                      "--idle-timeout", "0"])
     failure = ""
     try:

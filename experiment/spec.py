@@ -50,12 +50,8 @@ def read_spec(path: Path) -> dict[str, Any]:
                         f"{data['name']!r}")
     from learner.backends import BACKENDS
 
-    if data["backend"] not in BACKENDS:
-        raise SpecError(f"spec {path}: backend must be one of {sorted(BACKENDS)}, got "
-                        f"{data['backend']!r}")
-    if data["student_start"] not in ("expert", "random"):
-        raise SpecError(f"spec {path}: student_start must be 'expert' or 'random', got "
-                        f"{data['student_start']!r}")
+    _choice(path, "backend", data["backend"], sorted(BACKENDS))
+    _choice(path, "student_start", data["student_start"], ["expert", "random"])
     names = []
     for i, c in enumerate(data["configurations"]):
         where = f"configurations[{i}]."
@@ -63,8 +59,7 @@ def read_spec(path: Path) -> dict[str, Any]:
         if not NAME.fullmatch(c["name"]):
             raise SpecError(f"spec {path}: {where}name must be letters, digits, '_', '.' or '-' "
                             f"(it names a directory), got {c['name']!r}")
-        if c["kind"] not in KINDS:
-            raise SpecError(f"spec {path}: {where}kind must be one of {KINDS}, got {c['kind']!r}")
+        _choice(path, f"{where}kind", c["kind"], list(KINDS))
         transfer = ("transfer_period", "transfer_belief", "top_k")
         if c["kind"] == "transfer":
             missing = [k for k in transfer if k not in c]
@@ -84,12 +79,8 @@ def read_spec(path: Path) -> dict[str, Any]:
     for i, t in enumerate(data["tasks"]):
         where = f"tasks[{i}]."
         _keys(path, where, t, TASK, required=("task", "role"))
-        if t["task"] not in TASKS:
-            raise SpecError(f"spec {path}: {where}task must be one of {sorted(TASKS)}, got "
-                            f"{t['task']!r}")
-        if t["role"] not in ("main", "sensitivity"):
-            raise SpecError(f"spec {path}: {where}role must be 'main' or 'sensitivity', got "
-                            f"{t['role']!r}")
+        _choice(path, f"{where}task", t["task"], sorted(TASKS))
+        _choice(path, f"{where}role", t["role"], ["main", "sensitivity"])
         if t["role"] == "main" and ("seeds" in t or "configurations" in t):
             raise SpecError(f"spec {path}: {where[:-1]} is the main task: its seeds are the "
                             "spec's `seeds` and it runs every configuration (no seeds or "
@@ -106,6 +97,11 @@ def read_spec(path: Path) -> dict[str, Any]:
             [t["role"] for t in data["tasks"]].count("main") != 1:
         raise SpecError(f"spec {path}: the first task, and only it, must have role 'main'")
     return data
+
+
+def _choice(path: Path, key: str, value: str, choices: list[str]) -> None:
+    if value not in choices:
+        raise SpecError(f"spec {path}: {key} must be one of {choices}, got {value!r}")
 
 
 def _keys(path: Path, where: str, table: Any, schema: dict, required: tuple) -> None:  # type: ignore[type-arg]

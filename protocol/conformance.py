@@ -194,8 +194,8 @@ def check_learner(endpoint: str, spec: EnvSpec, config_hash: str, seed: int = 0,
 
         others = 0  # [frames] processed for the other games
         if games > 1 and mode == "deterministic":  # async has no rounds
-            others = _check_lockstep(report, endpoint, spec, hello, channel, new_channel, K,
-                                     state, take, rng, games, timeout)
+            others = _check_lockstep(report, spec, hello, channel, new_channel, K, state, rng,
+                                     games, timeout)
         elif games == 1:
             reply = ask(hello("conformance-2"), True, via=new_channel("conformance-2"))
             report.check("§5 a new game_id beyond the run's places (games = 1) gets "
@@ -293,8 +293,8 @@ def check_learner(endpoint: str, spec: EnvSpec, config_hash: str, seed: int = 0,
 
 
 def _check_lockstep(  # type: ignore[no-untyped-def]
-        report: _Report, endpoint, spec, hello, channel, new_channel, K, state, take, rng,
-        games, timeout) -> int:
+        report: _Report, spec, hello, channel, new_channel, K, state, rng, games,
+        timeout) -> int:
     """Section 6 with several games: each joins, all send K transitions in equal batches; the
     first game's GetWeights(K) may be served only once every game has K processed, and every
     game gets the same version K; then the others say Bye. Returns the others' frames."""
@@ -310,13 +310,15 @@ def _check_lockstep(  # type: ignore[no-untyped-def]
     n = min(50, K)
     marks = list(range(0, K, n))
 
+    def absorb(game: dict, msg: Message) -> None:  # type: ignore[type-arg]
+        if isinstance(msg, Ack):
+            game["credit"] = max(game["credit"], msg.credit)
+            game["acked"] = max(game["acked"], msg.next_seq)
+
     def send(game: dict, seq: int) -> None:  # type: ignore[type-arg]
         size = min(n, K - seq)
         while seq + size > game["credit"]:
-            msg = game["ch"].recv(timeout, "an ack")
-            if isinstance(msg, Ack):
-                game["credit"] = max(game["credit"], msg.credit)
-                game["acked"] = max(game["acked"], msg.next_seq)
+            absorb(game, game["ch"].recv(timeout, "an ack"))
         batch = random_transitions(spec, game["id"], seq, size, rng, game["open"])
         game["open"] = not bool(batch.terminated[-1])
         game["ch"].send(batch)
@@ -342,9 +344,7 @@ def _check_lockstep(  # type: ignore[no-untyped-def]
         if isinstance(msg, Error):
             break
         early = msg if isinstance(msg, WeightsMsg) else early
-        if isinstance(msg, Ack):
-            main["credit"] = max(main["credit"], msg.credit)
-            main["acked"] = max(main["acked"], msg.next_seq)
+        absorb(main, msg)
     report.check(f"§6 (lockstep) version {K} is not served before every game has sent {K} "
                  f"transitions", early is None, repr(early)[:120])
     for game in others:
@@ -355,9 +355,7 @@ def _check_lockstep(  # type: ignore[no-untyped-def]
         msg = channel.recv(timeout, f"weights version {K}")
         if isinstance(msg, WeightsMsg):
             served["conformance"] = msg.weights
-        elif isinstance(msg, Ack):
-            main["credit"] = max(main["credit"], msg.credit)
-            main["acked"] = max(main["acked"], msg.next_seq)
+        absorb(main, msg)
     for game in others:
         game["ch"].send(GetWeights(version=K))
         while game["id"] not in served:
@@ -380,10 +378,7 @@ def _check_lockstep(  # type: ignore[no-untyped-def]
     report.check(f"§6 (lockstep) the other {games - 1} game(s) end with Bye after {K} frames",
                  all(byes), str(byes))
     while main["acked"] < K:
-        take_msg = channel.recv(timeout, "acks")
-        if isinstance(take_msg, Ack):
-            main["credit"] = max(main["credit"], take_msg.credit)
-            main["acked"] = max(main["acked"], take_msg.next_seq)
+        absorb(main, channel.recv(timeout, "acks"))
     state.update(credit=main["credit"], sent=K, acked=main["acked"], open=main["open"])
     return K * (games - 1)
 
