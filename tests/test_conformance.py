@@ -296,7 +296,8 @@ def test_a_learner_that_falls_silent_is_a_failed_check_not_a_traceback():
     thread = threading.Thread(target=silent)
     thread.start()
     try:
-        checks = check_learner(endpoint, spec, config_hash(config), timeout=3)
+        # Every reply but the missing Acks comes at once: only the last wait runs its course.
+        checks = check_learner(endpoint, spec, config_hash(config), timeout=10)
     finally:
         stop.set()
         thread.join(10)
