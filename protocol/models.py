@@ -174,17 +174,33 @@ def init_params(arch: ArchSpec, rng: np.random.Generator) -> dict[str, np.ndarra
 def q_values(arch: ArchSpec, params: Mapping[str, np.ndarray], obs: np.ndarray) -> np.ndarray:
     """Q(s, .) for a batch: obs (B, *in_shape), uint8 (CNN) or float32 (MLP) -> (B, A) float32.
 
-    Raises ValueError when params or obs do not fit `arch`.
+    Raises ValueError when params or obs do not fit `arch`. A caller that acts many times with
+    the same params checks them once (``check_params``) and then calls ``forward``.
     """
+    check_params(arch, params)
+    check_obs(arch, obs)
+    return forward(arch, params, obs)
+
+
+def check_params(arch: ArchSpec, params: Mapping[str, np.ndarray]) -> None:
+    """Raises ValueError unless ``params`` hold every parameter of ``arch`` in its layout."""
     for name, shape in param_shapes(arch):
         p = params.get(name)
         if p is None or p.shape != shape or p.dtype != np.float32:
             got = "missing" if p is None else f"{p.shape} {p.dtype}"
             raise ValueError(f"params[{name!r}]: expected {shape} float32, got {got}")
+
+
+def check_obs(arch: ArchSpec, obs: np.ndarray) -> None:
+    """Raises ValueError unless ``obs`` is a batch of ``arch``'s observations."""
     want = np.uint8 if arch.is_cnn else np.float32
     if obs.dtype != want or obs.shape[1:] != arch.in_shape or obs.ndim != len(arch.in_shape) + 1:
         raise ValueError(f"obs: expected (B, *{arch.in_shape}) {np.dtype(want)}, "
                          f"got {obs.shape} {obs.dtype}")
+
+
+def forward(arch: ArchSpec, params: Mapping[str, np.ndarray], obs: np.ndarray) -> np.ndarray:
+    """``q_values`` without its checks: for params already checked and obs known to fit."""
     if arch.is_cnn:
         # NHWC inside the trunk: the im2col windows then come out in torch's (C, kh, kw) order.
         x = (obs.astype(np.float32) / np.float32(255.0)).transpose(0, 2, 3, 1)
