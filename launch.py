@@ -141,7 +141,7 @@ def resumed(resume_dir, config_path, profile, task, obs, seed, frames, games, as
 def fail(message: str) -> None:
     from protocol.progress import end_lines
 
-    from protocol.codec import PRINTABLE_LIMIT, printable
+    from protocol.fields import PRINTABLE_LIMIT, printable
 
     end_lines()  # a live progress line first ends, so the message gets a line of its own
     # One line, whatever a peer put into it (control characters escaped, length capped).
@@ -366,7 +366,7 @@ def game(config_path, profile, task, obs, seed, frames, games, async_mode, setti
          progress) -> None:  # type: ignore[no-untyped-def]
     """Start the game process: play, stream transitions to the learner, act with its weights."""
     from experiment.run import run_game, watch_parent
-    from protocol.messages import ProtocolError
+    from protocol.fields import ProtocolError
     from protocol.transport import PeerTimeout, RemoteError
 
     watch_parent()

@@ -23,7 +23,7 @@ from game.env import CollisionAvoidanceEnv
 from learner.backends.torch_dqn import TorchDQN, build_network, torch_device
 from learner.config import DQNConfig
 from learner.replay import FrameReplay
-from protocol.models import arch_for
+from protocol.messages import arch_for
 
 
 def filled_replay(obs: str, frames: int, seed: int = 0) -> FrameReplay:

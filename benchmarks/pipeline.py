@@ -34,8 +34,10 @@ def null_learner(endpoint: str, config_json: str) -> None:
     """Acks everything at once and answers every GetWeights with the initial weights."""
     from experiment.config import from_dict
     from game.client import env_spec
-    from protocol.messages import Ack, Bye, GetWeights, Hello, Transitions, Weights, WeightsMsg, Welcome
-    from protocol.models import arch_for, init_params
+    from protocol.messages import (
+        Ack, Bye, GetWeights, Hello, Transitions, Weights, WeightsMsg, Welcome, arch_for,
+    )
+    from protocol.models import init_params
     from protocol.transport import LearnerChannel
 
     config = from_dict(RunConfig, json.loads(config_json))
@@ -89,7 +91,7 @@ def learner_alone(config: RunConfig, frames: int, warmup: int) -> float:
     from learner.backends import make_backend
     from learner.resume import Stream
     from learner.server import LearnerServer, _Session
-    from protocol.models import arch_for
+    from protocol.messages import arch_for
 
     torch.set_num_threads(1)
     batches = record_batches(config, warmup + frames)

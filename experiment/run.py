@@ -85,7 +85,7 @@ def run_learner(config: RunConfig, run_dir: Path, endpoint: str, device: str = "
     from game.client import env_spec  # pure: builds the EnvSpec, imports no pygame
     from learner.backends import BACKENDS
     from learner.server import LearnerServer
-    from protocol.models import arch_for
+    from protocol.messages import arch_for
 
     if "torch" in BACKENDS.get(backend, ""):  # a numpy backend's process never loads torch
         import torch

@@ -41,10 +41,11 @@ from game.env import CollisionAvoidanceEnv, observation_shape
 from game.policy import epsilon_t_greedy
 from game.recording import EpisodeRecorder
 from protocol.messages import (
-    OUTCOME_CODE, Ack, Bye, EnvSpec, Error, GetWeights, Hello, Message, ProtocolError, Transitions,
+    OUTCOME_CODE, Ack, Bye, EnvSpec, Error, GetWeights, Hello, Message, Transitions,
     Weights, WeightsMsg, Welcome, check_weights,
 )
 from protocol.checkpoint import CheckpointError, load_weights
+from protocol.fields import ProtocolError
 from protocol.models import ArchSpec, q_values
 from protocol.progress import ProgressLine, rate
 from protocol.transport import GameChannel, PeerLost, PeerTimeout

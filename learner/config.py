@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from protocol.messages import DEFAULT_MAX_MESSAGE_BYTES
+from protocol.fields import DEFAULT_MAX_MESSAGE_BYTES
 from protocol.models import ARCH_NAMES
 
 DEVICES = ("auto", "cpu", "cuda")

@@ -83,9 +83,9 @@ from protocol.checkpoint import (
     EVAL_DIR, EVAL_END, EVAL_LOG, CheckpointError, clear_evaluation, save_weights, snapshot_path,
     snapshots,
 )
-from protocol.codec import PRINTABLE_LIMIT, printable
+from protocol.fields import PRINTABLE_LIMIT, ProtocolError, printable
 from protocol.messages import (
-    Ack, Bye, EnvSpec, Error, GetWeights, Hello, Message, ProtocolError, Transitions, Weights,
+    Ack, Bye, EnvSpec, Error, GetWeights, Hello, Message, Transitions, Weights,
     WeightsMsg, Welcome,
 )
 from protocol.models import ArchSpec

@@ -41,14 +41,13 @@ import msgpack
 import numpy as np
 import zmq
 
-from protocol.codec import (
-    DEFAULT_MAX_MESSAGE_BYTES, PROTOCOL_VERSION, ProtocolError, decode, encode,
-)
+from protocol.codec import decode, encode
+from protocol.fields import DEFAULT_MAX_MESSAGE_BYTES, PROTOCOL_VERSION, ProtocolError
 from protocol.messages import (
     Ack, Bye, EnvSpec, Error, GetWeights, Hello, Message, Transitions, Weights, WeightsMsg,
-    Welcome, check_weights,
+    Welcome, arch_for, check_weights,
 )
-from protocol.models import arch_for, init_params, param_shapes, q_values
+from protocol.models import init_params, param_shapes, q_values
 from protocol.transport import GameChannel, LearnerChannel, PeerLost, PeerTimeout, RemoteError
 
 

@@ -36,10 +36,14 @@ Error           either way      code: str (one of ERROR_CODES); message: str;   
 ==============  ==============  ==================================================  =================
 
 Nested maps: EnvSpec (below), ArchSpec (`protocol.models`) and Weights (below). PROTOCOL.md is
-the full contract: sockets, handshake, credits, the weight refresh, timeouts.
+the full contract: sockets, handshake, credits, the weight refresh, timeouts. `MESSAGE_TYPES`, at
+the end, maps each kind to its class: the registry the codec (`protocol.codec`, the layer above)
+reads. `check_weights` (do Weights fit an ArchSpec?) and `arch_for` (the network for an EnvSpec)
+join a message to the model format; they live here because `protocol.models` sits below the
+messages and knows none of them.
 
 Every dataclass here checks itself on construction, so an invalid message can be neither built
-nor decoded: `protocol.codec.check_field` reads each field's type hint and `Rule` (bounds,
+nor decoded: `protocol.fields.check_field` reads each field's type hint and `Rule` (bounds,
 choices, array dtypes), then `_invariants` adds the few cross-field rules. A violation raises
 `ProtocolError("bad_field", ...)` naming the field, what was expected and what came. Don't modify
 a message's arrays after building it: the checks have already run.
@@ -52,24 +56,13 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from protocol.codec import (
-    DEFAULT_MAX_MESSAGE_BYTES,
-    DTYPES,
-    ERROR_CODES,
-    MESSAGE_TYPES,
-    PROTOCOL_VERSION,
-    ProtocolError,
-    check_field,
-    fail,
-    rule,
-    schema,
-)
-from protocol.models import ARCH_NAMES, ArchSpec, param_shapes
+from protocol.fields import ERROR_CODES, ProtocolError, check_field, fail, rule, schema
+from protocol.models import ARCH_NAMES, CNNS, PAPER_CNN, ArchSpec, Shape, param_shapes
 
 __all__ = [
-    "DEFAULT_MAX_MESSAGE_BYTES", "DTYPES", "ERROR_CODES", "GAME_ID_PATTERN", "MESSAGE_TYPES",
-    "OUTCOME_CODE", "OUTCOME_CODES", "PROTOCOL_VERSION", "Ack", "Bye", "EnvSpec", "Error", "GetWeights", "Hello", "Message",
-    "ProtocolError", "Struct", "Transitions", "Weights", "WeightsMsg", "Welcome", "check_weights",
+    "GAME_ID_PATTERN", "MESSAGE_TYPES", "OUTCOME_CODE", "OUTCOME_CODES", "Ack", "Bye", "EnvSpec",
+    "Error", "GetWeights", "Hello", "Message", "Struct", "Transitions", "Weights", "WeightsMsg",
+    "Welcome", "arch_for", "check_weights",
 ]
 
 GAME_ID_PATTERN = r"[A-Za-z0-9_.\-]{1,64}"
@@ -181,6 +174,21 @@ def check_weights(w: Weights, arch: ArchSpec) -> None:
         raise ProtocolError("mismatch", f"Weights.params: expected {len(want)} parameters for "
                             f"{arch}, got {len(got)}; first difference at #{i}: expected "
                             f"{expected}, got {came}")
+
+
+def arch_for(env: EnvSpec, hidden: Shape = (256, 256), network: str = "auto") -> ArchSpec:
+    """The network for an env: ``network`` by name, or with "auto" the paper's dueling CNN
+    (``mnih2013_dueling_cnn``) for pixels and the dueling MLP for rays."""
+    if env.obs_mode not in ("pixels", "rays"):
+        raise ValueError(f"EnvSpec.obs_mode: expected 'pixels' or 'rays', got {env.obs_mode!r}")
+    if network == "auto":
+        network = PAPER_CNN if env.obs_mode == "pixels" else "dueling_mlp"
+    if network not in ARCH_NAMES:
+        raise ValueError(f"network: expected 'auto' or one of {ARCH_NAMES}, got {network!r}")
+    if (network in CNNS) != (env.obs_mode == "pixels"):
+        kind = "a CNN, which takes pixels" if network in CNNS else "an MLP, which takes rays"
+        raise ValueError(f"network {network!r} is {kind}, but the game gives {env.obs_mode}")
+    return ArchSpec(network, env.obs_shape, env.n_actions, hidden)
 
 
 def _game_id() -> Any:
@@ -380,5 +388,6 @@ class Error(Message):
                  f"expected \"\" or one of {list(MESSAGE_TYPES)}, got {self.in_reply_to!r:.40}")
 
 
-MESSAGE_TYPES.update((cls.kind, cls) for cls in (
-    Hello, Welcome, Transitions, Ack, GetWeights, WeightsMsg, Bye, Error))
+MESSAGE_TYPES: dict[str, type[Message]] = {cls.kind: cls for cls in (
+    Hello, Welcome, Transitions, Ack, GetWeights, WeightsMsg, Bye, Error)}
+"""kind -> message class: every message there is (the codec's envelope names one of them)."""

@@ -48,13 +48,9 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
-
-if TYPE_CHECKING:  # only for the hint; messages imports this module, not the other way round
-    from protocol.messages import EnvSpec
 
 NATURE_CONVS = (("conv1", 32, 8, 4), ("conv2", 64, 4, 2), ("conv3", 64, 3, 1))
 """(name, out_channels, kernel, stride) of the Nature DQN trunk."""
@@ -238,17 +234,3 @@ def _linear(x: np.ndarray, params: Mapping[str, np.ndarray], name: str) -> np.nd
 def _relu(x: np.ndarray) -> np.ndarray:
     return np.maximum(x, np.float32(0.0))
 
-
-def arch_for(env: EnvSpec, hidden: Shape = (256, 256), network: str = "auto") -> ArchSpec:
-    """The network for an env: ``network`` by name, or with "auto" the paper's dueling CNN
-    (``mnih2013_dueling_cnn``) for pixels and the dueling MLP for rays."""
-    if env.obs_mode not in ("pixels", "rays"):
-        raise ValueError(f"EnvSpec.obs_mode: expected 'pixels' or 'rays', got {env.obs_mode!r}")
-    if network == "auto":
-        network = PAPER_CNN if env.obs_mode == "pixels" else "dueling_mlp"
-    if network not in ARCH_NAMES:
-        raise ValueError(f"network: expected 'auto' or one of {ARCH_NAMES}, got {network!r}")
-    if (network in CNNS) != (env.obs_mode == "pixels"):
-        kind = "a CNN, which takes pixels" if network in CNNS else "an MLP, which takes rays"
-        raise ValueError(f"network {network!r} is {kind}, but the game gives {env.obs_mode}")
-    return ArchSpec(network, env.obs_shape, env.n_actions, hidden)

@@ -13,8 +13,8 @@ from urllib.parse import urlsplit
 import zmq
 
 from protocol.codec import decode, encode
-from protocol.codec import printable
-from protocol.messages import DEFAULT_MAX_MESSAGE_BYTES, Error, Message, ProtocolError
+from protocol.fields import DEFAULT_MAX_MESSAGE_BYTES, ProtocolError, printable
+from protocol.messages import Error, Message
 from protocol.security import Security, secure_client, secure_server
 
 DEFAULT_ENDPOINT = "tcp://127.0.0.1:5555"

@@ -270,8 +270,8 @@ def test_a_learner_that_falls_silent_is_a_failed_check_not_a_traceback():
     Hello it answers everything with an Error, so that the kit's first checks go fast.)"""
     import numpy as np
 
-    from protocol.messages import Error, Hello, Transitions, Weights, Welcome
-    from protocol.models import arch_for, init_params
+    from protocol.messages import Error, Hello, Transitions, Weights, Welcome, arch_for
+    from protocol.models import init_params
     from protocol.transport import LearnerChannel
 
     config = short_config()

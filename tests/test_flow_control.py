@@ -14,9 +14,9 @@ from experiment.run import free_endpoint
 from game.client import GameClient, env_spec
 from protocol.codec import decode, encode
 from protocol.messages import (
-    Ack, Bye, Error, GetWeights, Hello, Transitions, Weights, WeightsMsg, Welcome,
+    Ack, Bye, Error, GetWeights, Hello, Transitions, Weights, WeightsMsg, Welcome, arch_for,
 )
-from protocol.models import arch_for, init_params
+from protocol.models import init_params
 from protocol.transport import LearnerChannel
 
 CONFIG = with_overrides(quick_profile(), **{"acting.weight_period": 100, "acting.weight_lag": 100,

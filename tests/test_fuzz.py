@@ -63,11 +63,13 @@ from game.config import ActingConfig
 from game.policy import EpsilonSchedule
 from learner.backends import make_backend
 from learner.server import LearnerServer
-from protocol.codec import MESSAGE_TYPES, PROTOCOL_VERSION, ProtocolError, decode, encode
+from protocol.codec import decode, encode
+from protocol.fields import PROTOCOL_VERSION, ProtocolError
 from protocol.messages import (
-    Ack, Bye, Error, GetWeights, Hello, Message, Transitions, Weights, WeightsMsg, Welcome,
+    MESSAGE_TYPES, Ack, Bye, Error, GetWeights, Hello, Message, Transitions, Weights, WeightsMsg,
+    Welcome, arch_for,
 )
-from protocol.models import ArchSpec, arch_for, init_params
+from protocol.models import ArchSpec, init_params
 from protocol.transport import LearnerChannel, PeerTimeout, RemoteError
 
 ROOT = Path(__file__).resolve().parents[1]

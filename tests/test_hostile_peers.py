@@ -16,7 +16,8 @@ import zmq
 from experiment.config import quick_profile, save_config, with_overrides
 from experiment.run import free_endpoint
 from protocol import Error, Hello, decode, encode
-from protocol.codec import MAX_OBJECTS, printable
+from protocol.codec import MAX_OBJECTS
+from protocol.fields import printable
 
 ROOT = Path(__file__).resolve().parents[1]
 LAUNCH = [sys.executable, str(ROOT / "launch.py")]

@@ -39,7 +39,7 @@ from protocol import (
     encode,
     init_params,
 )
-from protocol.codec import Rule, check_field
+from protocol.fields import Rule, check_field
 
 REPO = Path(__file__).resolve().parents[1]
 PIXELS = EnvSpec("lane_keep", "pixels", (4, 84, 84), (84, 84), "uint8", 5, 4)

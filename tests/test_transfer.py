@@ -8,7 +8,8 @@ from experiment.experiment import PROFILES, configurations, target_config
 from experiment.run import build_backend
 from game.client import env_spec
 from protocol.checkpoint import CheckpointError, save_weights
-from protocol.models import arch_for, init_params
+from protocol.messages import arch_for
+from protocol.models import init_params
 
 
 @pytest.fixture()

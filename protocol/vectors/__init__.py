@@ -121,7 +121,7 @@ def valid_messages() -> list[Any]:
 
 
 def _envelope(kind: Any, body: Any, v: Any = None) -> bytes:
-    from protocol.codec import PROTOCOL_VERSION
+    from protocol.fields import PROTOCOL_VERSION
 
     return msgpack.packb({"v": PROTOCOL_VERSION if v is None else v, "kind": kind, "body": body},
                          use_bin_type=True)
