@@ -1,6 +1,7 @@
 """Who may talk to a learner: loopback by default, CURVE keys beyond it (PROTOCOL.md, "Security").
 
-The rules, which ``protocol/transport.py`` applies to every socket it opens:
+The rules, which ``protocol/transport.py`` applies to every socket it opens (``check_endpoint``
+first: ``tcp://HOST:PORT`` or ``ipc://PATH``):
 
 - **Loopback is the default and needs nothing.** ``tcp://127.0.0.1``, any other loopback address,
   ``localhost`` and ``ipc://`` are reachable only from this machine.
@@ -23,41 +24,30 @@ The rules, which ``protocol/transport.py`` applies to every socket it opens:
 - **A game** (``ClientKeys``) is a CURVE client with its own secret key and the learner's public
   key, so it also authenticates the learner: a peer without the learner's secret key cannot
   complete the handshake. Traffic is encrypted both ways.
-- **A refused game fails at once with a clear message** (``HandshakeRefused``), not after its
-  handshake timeout: until its first handshake succeeds, the game's socket is watched with a
-  ZeroMQ socket monitor (``HandshakeWatch``). ``ZMQ_EVENT_HANDSHAKE_FAILED_AUTH`` means the
-  learner refused this game's key; ``..._FAILED_PROTOCOL`` or ``..._FAILED_NO_DETAIL`` mean the
-  two sides disagree on CURVE (one has keys, the other not) or the game has the wrong learner
-  public key. The monitor stays on for the connection's life: ``lost`` turns True when an
-  established connection breaks (``ZMQ_EVENT_DISCONNECTED``: the learner died or restarted), and
-  the game reconnects (``PeerLost`` in ``protocol/transport.py``).
+- **A refused game fails at once with a clear message**, not after its handshake timeout: the
+  connection monitor (``protocol/monitor.py``) watches the game's socket from the start.
 
 Nothing here pickles anything; key files are plain text.
 """
 
 from __future__ import annotations
 
-import errno
+import ipaddress
 import os
 import re
 import stat
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Union
+from urllib.parse import urlsplit
 
 import zmq
 import zmq.auth
 import zmq.utils.z85
-from zmq.utils.monitor import recv_monitor_message
 
 ZAP_DOMAIN = "trl"  # the learner's ZAP domain; libzmq asks the authenticator only if one is set
 _NAME = re.compile(r"[A-Za-z0-9_.-]{1,64}")
-
-
-class HandshakeRefused(RuntimeError):
-    """The security handshake with the learner failed: this game is not let in."""
 
 
 @dataclass(frozen=True)
@@ -174,12 +164,34 @@ def _load(path: Path) -> tuple[bytes, bytes | None]:
 
 
 # ------------------------------------------------------------------------------- exposure
+def check_endpoint(endpoint: str) -> str:
+    """``endpoint`` if it is a ZeroMQ tcp:// or ipc:// address, else a ValueError saying why."""
+    parts = urlsplit(endpoint)
+    if parts.scheme == "ipc" and len(endpoint) > len("ipc://"):
+        return endpoint
+    if parts.scheme != "tcp" or not parts.hostname or parts.port is None:
+        raise ValueError(f"endpoint {endpoint!r} must look like tcp://HOST:PORT or ipc://PATH")
+    return endpoint
+
+
+def is_loopback(endpoint: str) -> bool:
+    """True for ipc:// and tcp:// on a loopback address or ``localhost``."""
+    parts = urlsplit(endpoint)
+    if parts.scheme == "ipc":
+        return True
+    host = parts.hostname or ""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 def check_exposure(endpoint: str, security: Security | None, role: str) -> str | None:
     """ValueError if ``endpoint`` is beyond loopback with neither keys nor ``insecure``; the
     warning to print if it is beyond loopback with ``insecure`` only; else None.
     ``role`` is "bind" (the learner) or "connect" (a game)."""
-    from protocol.transport import is_loopback  # transport imports this module
-
     security = security or Security()
     if security.keys is not None or is_loopback(endpoint):
         return None
@@ -254,10 +266,11 @@ def secure_server(sock: zmq.Socket, endpoint: str, security: Security | None):  
     return auth
 
 
-def secure_client(sock: zmq.Socket, endpoint: str, security: Security | None) -> HandshakeWatch:
+def secure_client(sock: zmq.Socket, endpoint: str,
+                  security: Security | None) -> ClientKeys | None:
     """Apply ``security`` to a game's DEALER before it connects to ``endpoint``: the exposure rule,
-    then with keys CURVE client options. Returns the watch that turns a refused handshake into
-    ``HandshakeRefused``."""
+    then with keys CURVE client options. Returns the keys applied (None without), which the
+    connection monitor (``protocol.monitor.HandshakeWatch``) needs to explain a refusal."""
     warning = check_exposure(endpoint, security, "connect")
     if warning:
         print(warning, file=sys.stderr, flush=True)
@@ -269,121 +282,4 @@ def secure_client(sock: zmq.Socket, endpoint: str, security: Security | None) ->
         _warn_if_readable(keys.secret_file)
         sock.curve_serverkey = load_public(keys.server_public_file)
         sock.curve_publickey, sock.curve_secretkey = public, secret
-    return HandshakeWatch(sock, endpoint, keys)
-
-
-LOST_GRACE_S = 0.5  # [s] once a connection is seen broken, how long messages under way may take
-
-
-_FAILED = {zmq.EVENT_HANDSHAKE_FAILED_AUTH: "refused by the learner's authenticator",
-           zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL: "protocol error",
-           zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL: "no detail"}
-
-
-# A connection reset or broken mid-handshake (a learner starting or dying) is not a refusal:
-# ZeroMQ retries it.
-_TRANSIENT = {errno.ECONNRESET, errno.EPIPE, errno.ECONNABORTED, errno.ETIMEDOUT}
-_RESETS_REFUSED = 3
-
-
-class HandshakeWatch:
-    """A socket monitor on a game's DEALER: handshake failures and, later, a broken connection.
-
-    ``poll(timeout_s)`` stands in for the socket's own poll: True when a message is waiting,
-    False after the timeout, or once ``lost`` (an established connection broke) and the socket
-    has had nothing left to read for up to LOST_GRACE_S after the break was seen,
-    HandshakeRefused as soon as a handshake fails. ``done``: a handshake has succeeded.
-    """
-
-    def __init__(self, sock: zmq.Socket, endpoint: str, keys: ClientKeys | None) -> None:
-        self.sock, self.endpoint, self.keys = sock, endpoint, keys
-        self.monitor = sock.get_monitor_socket(
-            zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_HANDSHAKE_FAILED_AUTH
-            | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
-            | zmq.EVENT_DISCONNECTED)
-        self.poller = zmq.Poller()
-        self.poller.register(sock, zmq.POLLIN)
-        self.poller.register(self.monitor, zmq.POLLIN)
-        self.done = False  # a handshake has succeeded
-        self.lost = False  # an established connection has broken since
-        self.resets = 0  # handshakes reset by the peer
-        self.lost_at = 0.0  # [s, monotonic] when ``lost`` was first seen
-        # ZeroMQ reconnected this socket by itself after the break (a learner back on the same
-        # endpoint): what arrives now may come from that new learner, which has had no Hello.
-        self.rejoined = False
-        self.closed = False
-
-    def poll(self, timeout_s: float) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while not self.lost:
-            left = max(deadline - time.monotonic(), 0.0)
-            events = dict(self.poller.poll(int(left * 1000)))
-            if self.monitor in events:
-                self.read_events()
-                if self.lost:
-                    break
-            if self.sock in events:
-                return True
-            if not events:
-                return False
-        return not self.broken()
-
-    def broken(self) -> bool:
-        """True once an established connection has broken and nothing it carried is left to read.
-
-        Easy to miss: what the peer sent just before the break (a final Ack) travels on the
-        socket's own pipe, not the monitor's. A poll that found neither can be followed by a
-        read of the monitor that finds the event, with the message already waiting behind it;
-        so a break counts only once the socket has nothing left, up to LOST_GRACE_S after the
-        event was seen. Unless ZeroMQ has meanwhile reconnected the socket by itself: then what
-        waits may be a new learner's reply (an Error to a message sent in the gap), and the break
-        counts at once. The monitor is read again after the socket: a message's connection
-        reports its handshake before the message can be read."""
-        self.read_events()
-        if not self.lost:
-            return False
-        if self.sock.poll(self._grace_left_ms(), zmq.POLLIN):
-            self.read_events()
-            return self.rejoined
-        return True
-
-    def _grace_left_ms(self) -> int:
-        return max(0, int((self.lost_at + LOST_GRACE_S - time.monotonic()) * 1000))
-
-    def read_events(self) -> None:
-        """Take in the monitor's events so far, without waiting."""
-        while not self.closed and self.monitor.poll(0):
-            event = recv_monitor_message(self.monitor)
-            if event["event"] == zmq.EVENT_HANDSHAKE_SUCCEEDED:
-                self.done, self.rejoined = True, self.lost
-            elif event["event"] == zmq.EVENT_DISCONNECTED and self.done and not self.lost:
-                self.lost, self.lost_at = True, time.monotonic()
-            elif event["event"] in _FAILED and not self.done:
-                if event["event"] == zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL and \
-                        event["value"] in _TRANSIENT:
-                    # With keys, a learner that keeps resetting the handshake rejects the key
-                    # we hold for it; once may be a learner starting or dying.
-                    self.resets += 1
-                    if self.keys is None or self.resets < _RESETS_REFUSED:
-                        continue
-                raise HandshakeRefused(self._explain(event["event"], event["value"]))
-
-    def _explain(self, event: int, value: int) -> str:
-        what = f"the security handshake with the learner at {self.endpoint} failed " \
-               f"({_FAILED[event]}, {value})"
-        if self.keys is None:
-            return (f"{what}: the learner probably requires CURVE keys; pass --keys "
-                    f"GAME.key_secret --server-key LEARNER.key (`python launch.py keys` makes a "
-                    f"pair)")
-        if event == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
-            public = Path(self.keys.secret_file).with_suffix(".key")
-            return (f"{what}: this game's key is not allowed; add its public key ({public}) to "
-                    f"the learner's --allow-keys and restart the learner")
-        return (f"{what}: check that --server-key {self.keys.server_public_file} is the "
-                f"learner's public key and that the learner was started with --keys")
-
-    def close(self) -> None:
-        if not self.closed:
-            self.closed = True
-            self.sock.disable_monitor()
-            self.monitor.close(linger=0)
+    return keys

@@ -7,15 +7,13 @@ move bytes and decode them; what a message means is the business of ``learner/se
 
 from __future__ import annotations
 
-import ipaddress
-from urllib.parse import urlsplit
-
 import zmq
 
 from protocol.codec import decode, encode
 from protocol.fields import DEFAULT_MAX_MESSAGE_BYTES, ProtocolError, printable
 from protocol.messages import Error, Message
-from protocol.security import Security, secure_client, secure_server
+from protocol.monitor import HandshakeWatch
+from protocol.security import Security, check_endpoint, secure_client, secure_server
 
 DEFAULT_ENDPOINT = "tcp://127.0.0.1:5555"
 CLOSE_LINGER_MS = 1000  # [ms] the learner's socket, closing, waits this long at most for its sends
@@ -35,30 +33,6 @@ class RemoteError(RuntimeError):
     def __init__(self, error: Error) -> None:
         super().__init__(f"peer replied with error {error.code}: {printable(error.message)}")
         self.error = error
-
-
-def check_endpoint(endpoint: str) -> str:
-    """``endpoint`` if it is a ZeroMQ tcp:// or ipc:// address, else a ValueError saying why."""
-    parts = urlsplit(endpoint)
-    if parts.scheme == "ipc" and len(endpoint) > len("ipc://"):
-        return endpoint
-    if parts.scheme != "tcp" or not parts.hostname or parts.port is None:
-        raise ValueError(f"endpoint {endpoint!r} must look like tcp://HOST:PORT or ipc://PATH")
-    return endpoint
-
-
-def is_loopback(endpoint: str) -> bool:
-    """True for ipc:// and tcp:// on a loopback address or ``localhost``."""
-    parts = urlsplit(endpoint)
-    if parts.scheme == "ipc":
-        return True
-    host = parts.hostname or ""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def _socket(kind: int, max_bytes: int, context: zmq.Context | None = None) -> zmq.Socket:
@@ -145,8 +119,9 @@ class LearnerChannel:
 class GameChannel:
     """A game's DEALER socket, connected to the learner's endpoint with ``game_id`` as routing id;
     beyond loopback it needs ``security`` (``protocol/security.py``). A refused handshake raises
-    HandshakeRefused from ``poll``/``recv`` at once; a connection that breaks once established
-    raises PeerLost from ``send``/``poll``/``recv`` (open a new channel to reconnect)."""
+    HandshakeRefused (``protocol/monitor.py``) from ``poll``/``recv`` at once; a connection that
+    breaks once established raises PeerLost from ``send``/``poll``/``recv`` (open a new channel
+    to reconnect)."""
 
     def __init__(self, endpoint: str, game_id: str,
                  max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
@@ -156,9 +131,10 @@ class GameChannel:
         self.sock = _socket(zmq.DEALER, max_bytes)
         self.sock.setsockopt(zmq.ROUTING_ID, game_id.encode())
         self.endpoint = endpoint
-        self._handshake = None
+        self._handshake: HandshakeWatch | None = None
         try:
-            self._handshake = secure_client(self.sock, endpoint, security)
+            keys = secure_client(self.sock, endpoint, security)
+            self._handshake = HandshakeWatch(self.sock, endpoint, keys)  # before it connects
             self.sock.connect(endpoint)
         except BaseException:
             self.close()
@@ -175,7 +151,7 @@ class GameChannel:
     def poll(self, timeout_s: float) -> bool:
         if self._handshake is None:
             return bool(self.sock.poll(int(timeout_s * 1000), zmq.POLLIN))
-        if self._handshake.poll(timeout_s):  # the socket and its monitor (security.py)
+        if self._handshake.poll(timeout_s):  # the socket and its monitor (monitor.py)
             return True
         self._check_lost()
         return bool(self.sock.poll(0, zmq.POLLIN))  # what came in since, ahead of a break

@@ -16,8 +16,9 @@ from experiment.run import free_endpoint
 from launch import cli
 from protocol.messages import GetWeights, Weights, WeightsMsg
 from protocol.models import ArchSpec, init_params
+from protocol.monitor import HandshakeRefused
 from protocol.security import (
-    ClientKeys, HandshakeRefused, Security, ServerKeys, load_public, write_key_pair,
+    ClientKeys, Security, ServerKeys, load_public, write_key_pair,
 )
 from protocol.transport import GameChannel, LearnerChannel
 
