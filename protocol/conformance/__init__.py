@@ -1,0 +1,43 @@
+"""A conformance kit: a scripted game that checks a learner endpoint, and a scripted learner that
+checks a game. Anyone writing a backend or a game, in any language, can run it against theirs:
+
+    python launch.py conformance learner --endpoint tcp://127.0.0.1:5555 --config run/config.json
+    python launch.py conformance game --endpoint tcp://127.0.0.1:5556 --config run/config.json
+
+Each returns a list of :class:`Check` (name, passed, detail) and prints them; each name starts
+with the PROTOCOL.md section it tests. What is checked:
+
+* learner (46 checks for one game, 49 for two): every invalid golden vector
+  (``protocol/vectors/invalid.json``) gets its error code; a frame over the size limit gets
+  Error(too_large); a message in two ZeroMQ frames, garbage, a wrong version and a message
+  before Hello get theirs; the Welcome's architecture fits the EnvSpec and its weights have the
+  protocol's layout, version 0; with one place, a second game_id is refused; with several
+  (``games``), the lockstep rounds: version K is not served before every game has sent K
+  transitions, and all get the same version K; transitions up to the credit are all acked and
+  credits only grow; out-of-order, foreign-id and past-credit batches and a Bye with the wrong
+  count get their codes; GetWeights: the latest multiple of K, the order of its checks
+  (multiple of K first, then "past what was sent"), ``-1`` answered at once with the current
+  weights; section 11: a Hello that would lose transitions is refused, a reconnect gets
+  resume_seq = what the learner holds and the current weights, a new process (next_seq 0) goes
+  on from there with a new episode; Bye gets the final Ack.
+* game (11 checks): its Hello is valid, its EnvSpec and mode the expected ones; it never sends
+  past its credit (checked while the credit is held back); its transitions are contiguous; its
+  weight requests follow one of the two deterministic schedules of section 6 (at frame m·K it
+  asks for version m·K - lag when needed, or for m·K early), or in async mode ``GetWeights(-1)``
+  at every multiple of K; halfway, the scripted learner goes away as a crash would and comes
+  back on the same endpoint from its last durable_seq: the game must come back with a Hello
+  that holds from there and send the very same messages again; it acts on the weights it is
+  served (every action marked argmax, branch 0, is the argmax of the version in effect; the kit's
+  weights differ for every version); it ends with a Bye whose frame count matches.
+
+The package: ``report`` (``Check``, ``Report``, ``format_checks``), ``learner_kit``
+(``check_learner``, ``random_transitions``) and ``game_kit`` (``check_game``, ``kit_params``);
+the kits share only the report. Every name is importable from ``protocol.conformance``.
+"""
+
+from protocol.conformance.game_kit import check_game, kit_params
+from protocol.conformance.learner_kit import check_learner, random_transitions
+from protocol.conformance.report import Check, Report, format_checks
+
+__all__ = ["Check", "Report", "check_game", "check_learner", "format_checks", "kit_params",
+           "random_transitions"]
