@@ -87,8 +87,8 @@ def learner_alone(config: RunConfig, frames: int, warmup: int) -> float:
 
     from game.client import env_spec
     from learner.backends import make_backend
-    from learner.resume import Stream
-    from learner.server import LearnerServer, _Session
+    from learner.server import LearnerServer
+    from learner.sessions import Session, Stream
     from protocol.models import arch_for
 
     torch.set_num_threads(1)
@@ -102,12 +102,12 @@ def learner_alone(config: RunConfig, frames: int, warmup: int) -> float:
                                weight_period=config.acting.weight_period,
                                weight_lag=config.acting.weight_lag, progress=False)
         stream = server.streams.setdefault("g", Stream())
-        session = _Session(b"g", "g", server.replay.shard("g"), stream)
+        session = Session(b"g", "g", server.replay.shard("g"), stream)
         start = None
         for batch in batches:
             if start is None and batch.seq >= warmup:
                 start = time.perf_counter()
-            server._ingest(session, batch)
+            server.ingest(session, batch)
         elapsed = time.perf_counter() - (start or time.perf_counter())
         server.channel.close()
         server.episodes.close()

@@ -26,7 +26,7 @@ BROKEN_LEARNERS = {
                  "S.Welcome = lambda **kw: W(**{**kw, 'resume_seq': 0})",
     # Answers GetWeights(-1) with the initial weights rather than the current ones.
     "stale-latest": "g = S.LearnerServer._get_weights; S.LearnerServer._get_weights = "
-                    "lambda self, s, v: self._send_weights(s.identity, self.snapshots[0]) "
+                    "lambda self, s, v: self._send_weights(s.identity, self.book.snapshots[0]) "
                     "if v == -1 else g(self, s, v)",
 }
 

@@ -214,21 +214,19 @@ def test_evaluator_command_by_hand(tmp_path):
 
 
 def test_the_progress_line_shows_the_latest_point(tmp_path):
-    from types import SimpleNamespace
+    from learner.output import EvalPoint
 
-    from learner.server import LearnerServer
-
-    server = SimpleNamespace(run_dir=tmp_path, _eval_seen=(0.0, None))
-    assert LearnerServer._eval_progress(server) == ""
+    latest = EvalPoint(tmp_path)
+    assert latest.line() == ""
     write_snapshot(tmp_path, 2_500, 1)
     point = evaluator(tmp_path).run(follow=False)[-1]
-    shown = LearnerServer._eval_progress(server)
+    shown = latest.line()
     assert shown == f" | eval {point['success_rate']:.0%} at 2,500"
     with (tmp_path / EVAL_LOG).open("a") as f:
         f.write('{"frame": 5000, "succ')  # being written: the last whole point stays shown
     import os
     os.utime(tmp_path / EVAL_LOG, (1, 1))
-    assert LearnerServer._eval_progress(server) == shown
+    assert latest.line() == shown
 
 
 def test_plot_draws_one_run_or_several(with_and_without, tmp_path):
