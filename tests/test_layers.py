@@ -78,9 +78,6 @@ PROTOCOL_LAYERS = (
 """protocol's modules, lowest first: each imports only modules before it."""
 
 KNOWN_CIRCLES: tuple[frozenset[str], ...] = (
-    # Being removed by the learner part of issue 14 (resume captures explicit parts, not the
-    # server object); empty this at that merge.
-    frozenset({"learner.resume", "learner.server"}),
     # To be removed, with no part of issue 14 yet named for it: experiment.run starts a game
     # through experiment.cluster.start_game (inside a function), and experiment.cluster imports
     # ROOT and launch_child from experiment.run; those two want a module below both.
