@@ -32,6 +32,9 @@ from protocol.messages import DEFAULT_MAX_MESSAGE_BYTES
 from protocol.models import ARCH_NAMES
 
 DEVICES = ("auto", "cpu", "cuda")
+# Where a learner trains unless told: "auto" is cuda when torch sees a GPU, else cpu (the numpy
+# backend takes it as cpu). Every command's --device defaults to it.
+DEFAULT_DEVICE = "auto"
 MIN_MESSAGE_BYTES, MAX_MESSAGE_BYTES = 64 * 2**10, 2**30
 LOSSES = ("huber", "squared")
 NETWORKS = ("auto", *ARCH_NAMES)

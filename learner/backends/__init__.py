@@ -63,9 +63,10 @@ class Backend(Protocol):
 
 #: name -> "module:class"; the class is called as cls(arch, config, seed=..., device=...).
 BACKENDS = {
-    "torch-dqn": "learner.backends.torch_dqn:TorchDQN",  # the default; pixels and rays, CPU or GPU
+    "torch-dqn": "learner.backends.torch_dqn:TorchDQN",  # pixels and rays, CPU or GPU
     "numpy-dqn": "learner.backends.numpy_dqn:NumpyDQN",  # rays only, no torch: its own backward pass
 }
+DEFAULT_BACKEND = "torch-dqn"  # a run's backend unless told (a resumed run: its state's)
 
 
 def make_backend(name: str, arch: ArchSpec, config: DQNConfig, seed: int, device: str) -> Backend:
