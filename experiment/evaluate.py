@@ -1,24 +1,100 @@
-"""Greedy evaluation of a network, with numpy only (no learner, no torch).
+"""Playing episodes outside training, with numpy only (no learner, no torch): the one episode
+loop, and greedy evaluation of a network.
+
+:func:`play_episodes` is the loop that ``demo``, a task's levels (a uniform-random and a
+straight-ahead policy, ``experiment/experiment.py``), greedy evaluation (:func:`play`) and a fresh
+greedy replay (``experiment/replay.py``) all run: reset with ``seed`` once, then a plain reset
+before each further episode, and step a policy until the episode is terminated or truncated.
+Layouts are drawn from ``seed``: the same seed gives the same layouts, whatever the policy does
+(the environment draws a layout only at a reset). A policy that draws random actions takes its
+own generator, so the layouts and the actions are separate streams.
 
 The checkpoint's architecture must fit the environment: a pixels network on a pixels game, a
 rays network on a rays game with the same number of rays; anything else is a clear error.
-Layouts are drawn from ``seed``: the same seed gives the same layouts, whatever the network does
-(the environment draws a layout only at a reset).
 """
 
 from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from game.env import CollisionAvoidanceEnv, observation_shape
 from game.policy import greedy
+from game.world import N_ACTIONS, Layout
 from protocol.checkpoint import CheckpointError, load_weights
 from protocol.models import CNNS, ArchSpec, q_values
+
+#: A policy: the observation -> (the action, its Q value, or None for a policy without values).
+Policy = Callable[[np.ndarray], tuple[int, float | None]]
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One finished episode of :func:`play_episodes`."""
+
+    index: int  # 0, 1, ... in the order played
+    layout: Layout  # the obstacles it was played on
+    actions: tuple[int, ...]  # one per step
+    rewards: tuple[float, ...]  # one per step
+    values: tuple[float | None, ...]  # the Q value of each action taken (None: no values)
+    episode_return: float  # the rewards summed in order from 0.0
+    info: dict[str, Any]  # the last step's info: outcome, collided_with, steps, ...
+
+    @property
+    def outcome(self) -> str:
+        """The outcome, with what was hit: "goal", "collision_wall", ..."""
+        return self.info["outcome"] + (f"_{self.info['collided_with']}"
+                                       if self.info["collided_with"] else "")
+
+
+def play_episodes(env: CollisionAvoidanceEnv, policy: Policy, episodes: int,
+                  seed: int) -> Iterator[Episode]:
+    """``episodes`` episodes of ``policy`` on ``env``, layouts drawn from ``seed``, each yielded
+    as it ends."""
+    observation, _ = env.reset(seed=seed)
+    for index in range(episodes):
+        if index:
+            observation, _ = env.reset()  # the layout stream goes on: no new seed
+        layout = env.layout
+        actions: list[int] = []
+        rewards: list[float] = []
+        values: list[float | None] = []
+        total, done, info = 0.0, False, {}
+        while not done:
+            action, value = policy(observation)
+            observation, reward, terminated, truncated, info = env.step(action)
+            actions.append(action)
+            rewards.append(reward)
+            values.append(value)
+            total += reward
+            done = terminated or truncated  # a truncated episode ends here too
+        yield Episode(index, layout, tuple(actions), tuple(rewards), tuple(values), total, info)
+
+
+def random_policy(rng: np.random.Generator) -> Policy:
+    """Uniformly random actions, one draw of ``rng`` per step."""
+    return lambda _: (int(rng.integers(N_ACTIONS)), None)
+
+
+def constant_policy(action: int) -> Policy:
+    """Always ``action``."""
+    return lambda _: (action, None)
+
+
+def greedy_policy(arch: ArchSpec, params: Mapping[str, np.ndarray]) -> Policy:
+    """The greedy action of the network ``(arch, params)`` and its Q value."""
+    def act(observation: np.ndarray) -> tuple[int, float | None]:
+        q = q_values(arch, params, observation[None])[0]
+        action = greedy(q)
+        return action, float(q[action])
+
+    return act
 
 
 def obs_mode_of(arch_name: str) -> str:
@@ -49,29 +125,19 @@ def play(arch: ArchSpec, params: Mapping[str, np.ndarray], task: str = "source",
     """Success rate, returns, lengths and outcome counts of ``episodes`` greedy episodes of the
     network ``(arch, params)`` on layouts drawn from ``seed``; each episode goes to
     ``recorder`` (a ``game.recording.EpisodeRecorder``) if one is given."""
-    obs_mode = obs_mode_of(arch.name)
-    env = CollisionAvoidanceEnv(task, obs_mode, n_rays=n_rays)
+    env = CollisionAvoidanceEnv(task, obs_mode_of(arch.name), n_rays=n_rays)
     outcomes: Counter[str] = Counter()
     returns, lengths = [], []
-    obs, _ = env.reset(seed=seed)
-    for episode in range(episodes):
-        if episode:
-            obs, _ = env.reset()
-        if recorder:
-            recorder.start(episode, 0, "eval", env.layout)
-        total, done, info = 0.0, False, {}
-        while not done:
-            action = greedy(q_values(arch, params, obs[None])[0])
-            obs, reward, terminated, truncated, info = env.step(action)
-            total += reward
-            done = terminated or truncated
-            if recorder:
+    for episode in play_episodes(env, greedy_policy(arch, params), episodes, seed):
+        if recorder:  # as an evaluation episode: ε 0, every step exploiting, no Q values kept
+            recorder.start(episode.index, 0, "eval", episode.layout)
+            for action, reward in zip(episode.actions, episode.rewards):
                 recorder.step(action, reward, 0.0, 0)
-        if recorder:
-            recorder.end(info["outcome"], info["collided_with"], total)
-        outcomes[info["outcome"] + (f"_{info['collided_with']}" if info["collided_with"] else "")] += 1
-        returns.append(total)
-        lengths.append(info["steps"])
+            recorder.end(episode.info["outcome"], episode.info["collided_with"],
+                         episode.episode_return)
+        outcomes[episode.outcome] += 1
+        returns.append(episode.episode_return)
+        lengths.append(episode.info["steps"])
     return {"task": task, "episodes": episodes, "seed": seed,
             "success_rate": outcomes["goal"] / episodes if episodes else float("nan"),
             "mean_return": float(np.mean(returns)) if returns else float("nan"),

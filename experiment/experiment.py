@@ -66,6 +66,7 @@ from experiment.config import (
 from experiment.load import Configuration
 from experiment.run import DONE, ROOT
 from game.policy import EpsilonSchedule, TransferSchedule
+from learner.backends import DEFAULT_BACKEND
 from protocol.checkpoint import CheckpointError, foreign_entries
 from protocol.progress import ProgressLine
 
@@ -91,7 +92,7 @@ class ExperimentProfile:
     frame_scale: float  # every schedule's frame count is the paper's times this
     seeds: int  # runs per configuration on the main target task
     base: RunConfig  # the source-task (expert) run's config; target runs derive from it
-    backend: str = "torch-dqn"  # the learner backend of every run
+    backend: str = DEFAULT_BACKEND  # the learner backend of every run
     experts: int = 1  # independently trained source-task experts
     sensitivity: tuple[TargetTask, ...] = ()  # further target tasks
     eval_points: int = 50  # greedy evaluation points per target run (evenly spaced in frames)
@@ -201,7 +202,7 @@ class Run:
     name: str  # "configuration/seed_s"
     config: RunConfig
     run_dir: Path
-    backend: str = "torch-dqn"
+    backend: str = DEFAULT_BACKEND
 
     @property
     def done(self) -> bool:
@@ -254,23 +255,17 @@ def scripted(task: str, n_rays: int, action: int | None, episodes: int = 300,
              seed: int = HELD_OUT_LAYOUT_SEED) -> dict[str, float]:
     """Success rate and mean return on ``task`` of a policy that always takes ``action``, or of a
     uniform-random one for ``None``."""
+    from experiment.evaluate import constant_policy, play_episodes, random_policy
     from game.env import CollisionAvoidanceEnv
 
     env = CollisionAvoidanceEnv(task, "rays", n_rays=n_rays)
-    rng = np.random.default_rng(seed)
-    env.reset(seed=seed)
+    # The actions' stream is seeded as the layouts' is, but is a generator of its own.
+    policy = random_policy(np.random.default_rng(seed)) if action is None \
+        else constant_policy(action)
     returns, wins = [], 0
-    for episode in range(episodes):
-        if episode:
-            env.reset()
-        total, done, info = 0.0, False, {}
-        while not done:
-            chosen = int(rng.integers(paper.ACTIONS)) if action is None else action
-            _, reward, terminated, truncated, info = env.step(chosen)
-            total += reward
-            done = terminated or truncated
-        returns.append(total)
-        wins += info["outcome"] == "goal"
+    for episode in play_episodes(env, policy, episodes, seed):
+        returns.append(episode.episode_return)
+        wins += episode.info["outcome"] == "goal"
     return {"success_rate": wins / episodes, "mean_return": float(np.mean(returns))}
 
 

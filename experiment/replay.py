@@ -18,16 +18,15 @@ from pathlib import Path
 
 import click
 
-from experiment.evaluate import check_fits, obs_mode_of
+from experiment.evaluate import check_fits, greedy_policy, obs_mode_of, play_episodes
 from game.env import CollisionAvoidanceEnv
-from game.policy import EXPLOIT, greedy
+from game.policy import EXPLOIT
 from game.rays import DEFAULT_N_RAYS
 from game.recording import (
     Recording, RecordingError, find_recording, load_recordings, resimulate,
 )
 from game.world import N_ACTIONS, TASKS, Task
 from protocol.checkpoint import CheckpointError, load_weights
-from protocol.models import q_values
 
 
 def rollout(checkpoint: Path, task: str | Task, seed: int, n_rays: int = DEFAULT_N_RAYS,
@@ -50,25 +49,17 @@ def rollout(checkpoint: Path, task: str | Task, seed: int, n_rays: int = DEFAULT
         raise CheckpointError(f"checkpoint {path} has {arch.n_actions} actions, the game "
                               f"{N_ACTIONS}")
     env = CollisionAvoidanceEnv(task, mode, n_rays=n_rays)
-    observation, _ = env.reset(seed=seed)
-    actions, q_max, rewards = [], [], []
-    info: dict = {}
-    done = False
-    while not done:
-        q = q_values(arch, params, observation[None])[0]
-        action = greedy(q)
-        observation, reward, terminated, truncated, info = env.step(action)
-        actions.append(action)
-        q_max.append(float(q[action]))
-        rewards.append(reward)
-        done = terminated or truncated
+    episode = next(play_episodes(env, greedy_policy(arch, params), 1, seed))
+    steps = len(episode.actions)
     version = meta.get("version", "0")
     return Recording(
         task=env.task, obs=mode, n_rays=n_rays, episode=0,
-        frames=int(version) if version.isdigit() else 0, kind="eval", layout=env.layout,
-        actions=tuple(actions), epsilon=(0.0,) * len(actions), branch=(EXPLOIT,) * len(actions),
-        q_max=tuple(q_max), outcome=info["outcome"], collided_with=info["collided_with"],
-        episode_return=sum(rewards, 0.0))
+        frames=int(version) if version.isdigit() else 0, kind="eval", layout=episode.layout,
+        actions=episode.actions, epsilon=(0.0,) * steps, branch=(EXPLOIT,) * steps,
+        q_max=episode.values, outcome=episode.info["outcome"],
+        collided_with=episode.info["collided_with"],
+        # The recording's own sum, not the loop's running total: Python 3.12's sum compensates.
+        episode_return=sum(episode.rewards, 0.0))
 
 
 def _table(recordings: list[Recording]) -> str:
