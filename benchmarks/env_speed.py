@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from benchmarks.common import median_rate, pin_to_one_core
-from game.env import CollisionAvoidanceEnv
+from game.env import OBS_MODES, CollisionAvoidanceEnv
 
 TARGETS = {"pixels": 10_000, "rays": 20_000}
 
@@ -34,7 +34,7 @@ def main(steps: int = 20_000, repeats: int = 5) -> list[dict[str, object]]:
     cpu = pin_to_one_core()
     print(f"env steps/s on one core (cpu {cpu}), median of {repeats} runs of {steps} steps")
     rows = []
-    for obs in ("pixels", "rays"):
+    for obs in OBS_MODES:
         for task in ("source", "target"):
             median, rates = env_rate(task, obs, steps, repeats)
             verdict = "meets" if median >= TARGETS[obs] else "MISSES"

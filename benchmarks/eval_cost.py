@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 from experiment.config import RunConfig, quick_profile, with_overrides
+from learner.backends import DEFAULT_BACKEND
 
 
 def one_run(config: RunConfig, warmup: int, backend: str) -> tuple[float, float, int]:
@@ -36,7 +37,7 @@ def one_run(config: RunConfig, warmup: int, backend: str) -> tuple[float, float,
     return (last["frames"] - first["frames"]) / (last["seconds"] - first["seconds"]), wall, points
 
 
-def main(frames: int = 30_000, repeats: int = 3, backend: str = "torch-dqn") -> dict[str, float]:
+def main(frames: int = 30_000, repeats: int = 3, backend: str = DEFAULT_BACKEND) -> dict[str, float]:
     base = with_overrides(quick_profile(), total_frames=frames, **{"eval.final_episodes": 0})
     period, episodes = base.eval.period, base.eval.episodes
     off = with_overrides(base, **{"eval.period": 0})

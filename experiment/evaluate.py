@@ -26,9 +26,13 @@ import numpy as np
 
 from game.env import CollisionAvoidanceEnv, observation_shape
 from game.policy import greedy
+from game.rays import DEFAULT_N_RAYS
 from game.world import N_ACTIONS, Layout
 from protocol.checkpoint import CheckpointError, load_weights
 from protocol.models import CNNS, ArchSpec, q_values
+
+# Layouts of a greedy evaluation unless told; a run's final one plays on its seed plus this.
+EVAL_SEED = 1_000_003
 
 #: A policy: the observation -> (the action, its Q value, or None for a policy without values).
 Policy = Callable[[np.ndarray], tuple[int, float | None]]
@@ -120,7 +124,7 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 
 
 def play(arch: ArchSpec, params: Mapping[str, np.ndarray], task: str = "source",
-         episodes: int = 100, seed: int = 1_000_003, n_rays: int = 24,
+         episodes: int = 100, seed: int = EVAL_SEED, n_rays: int = DEFAULT_N_RAYS,
          recorder=None) -> dict[str, object]:  # type: ignore[no-untyped-def]
     """Success rate, returns, lengths and outcome counts of ``episodes`` greedy episodes of the
     network ``(arch, params)`` on layouts drawn from ``seed``; each episode goes to
@@ -145,8 +149,8 @@ def play(arch: ArchSpec, params: Mapping[str, np.ndarray], task: str = "source",
             "outcomes": dict(sorted(outcomes.items()))}
 
 
-def evaluate(checkpoint: Path, task: str = "source", episodes: int = 100, seed: int = 1_000_003,
-             n_rays: int = 24, record_dir: Path | None = None) -> dict[str, object]:
+def evaluate(checkpoint: Path, task: str = "source", episodes: int = 100, seed: int = EVAL_SEED,
+             n_rays: int = DEFAULT_N_RAYS, record_dir: Path | None = None) -> dict[str, object]:
     """:func:`play` of a checkpoint file. With ``record_dir`` (a run directory) every episode is
     recorded there as an "eval" replay."""
     from game.recording import EpisodeRecorder

@@ -67,6 +67,7 @@ from experiment.load import Configuration
 from experiment.run import DONE, ROOT
 from game.policy import EpsilonSchedule, TransferSchedule
 from learner.backends import DEFAULT_BACKEND
+from learner.config import DEFAULT_DEVICE
 from protocol.checkpoint import CheckpointError, foreign_entries
 from protocol.progress import ProgressLine
 
@@ -564,7 +565,7 @@ def run_experiment(exp_dir: Path, profile_name: str | ExperimentProfile = "quick
             for run in todo:
                 run.run_dir.mkdir(parents=True, exist_ok=True)
                 save_config(run.config, run.run_dir / "config.json")
-                print(" ".join(shlex.quote(arg) for arg in run.command("python", "auto")))
+                print(" ".join(shlex.quote(arg) for arg in run.command("python", DEFAULT_DEVICE)))
         print(f"# then: python launch.py report {shlex.quote(str(exp_dir))}")
         return []
     if own:

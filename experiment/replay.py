@@ -19,7 +19,7 @@ from pathlib import Path
 import click
 
 from experiment.evaluate import check_fits, greedy_policy, obs_mode_of, play_episodes
-from game.env import CollisionAvoidanceEnv
+from game.env import OBS_MODES, CollisionAvoidanceEnv
 from game.policy import EXPLOIT
 from game.rays import DEFAULT_N_RAYS
 from game.recording import (
@@ -87,7 +87,7 @@ def _table(recordings: list[Recording]) -> str:
               show_default=True, help="Task of the fresh episode (with --checkpoint).")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Seed of the fresh episode's layout (with --checkpoint).")
-@click.option("--obs", type=click.Choice(["pixels", "rays"]),
+@click.option("--obs", type=click.Choice(OBS_MODES),
               help="Observation mode the network must take (default: the checkpoint's own).")
 @click.option("--n-rays", type=click.IntRange(min=4), default=DEFAULT_N_RAYS, show_default=True,
               help="Rays, for a rays network (with --checkpoint).")

@@ -19,12 +19,16 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from experiment.config import RunConfig, config_hash, save_config
+from experiment.settings import ProcessSettings
+from learner.backends import DEFAULT_BACKEND
+from learner.config import DEFAULT_DEVICE
 from protocol.checkpoint import CheckpointError, clear_evaluation
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -58,7 +62,8 @@ def free_endpoint() -> str:
 
 
 # ------------------------------------------------------------------------------- the processes
-def build_backend(config: RunConfig, arch, backend: str = "torch-dqn", device: str = "cpu"):  # type: ignore[no-untyped-def]
+def build_backend(config: RunConfig, arch, backend: str = DEFAULT_BACKEND,  # type: ignore[no-untyped-def]
+                  device: str = DEFAULT_DEVICE):
     """The run's backend, its network initialised from the seed or from ``learner.init_from``."""
     from learner.backends import make_backend
 
@@ -74,33 +79,38 @@ def build_backend(config: RunConfig, arch, backend: str = "torch-dqn", device: s
     return model
 
 
-def run_learner(config: RunConfig, run_dir: Path, endpoint: str, device: str = "auto",
-                backend: str = "torch-dqn", threads: int = 1, progress: bool = True,
-                resume: bool = False, security=None,
-                listening: Callable[[str], None] | None = None) -> dict:
-    """The learner process: serve the games until they say Bye; returns the learner's summary.
-    ``resume``: go on from the newest state in ``run_dir`` (``learner/state.py``).
-    ``listening`` is called with the endpoint once it is bound; the run's config.json is written
-    only then, so a busy port or a refused run directory leaves nothing behind."""
+def run_learner(config: RunConfig, run_dir: Path, settings: ProcessSettings | None = None, *,
+                resume: bool = False, listening: Callable[[str], None] | None = None,
+                **options: Any) -> dict:
+    """The learner process: bind ``settings.endpoint`` and serve the games until they say Bye;
+    returns the learner's summary. ``options`` replace fields of ``settings``
+    (:meth:`ProcessSettings.of`). ``resume``: go on from the newest state in ``run_dir``
+    (``learner/state.py``). ``listening`` is called with the endpoint once it is bound; the run's
+    config.json is written only then, so a busy port or a refused run directory leaves nothing
+    behind."""
     from game.client import env_spec  # pure: builds the EnvSpec, imports no pygame
     from learner.backends import BACKENDS
     from learner.server import LearnerServer
     from protocol.models import arch_for
+    from protocol.transport import DEFAULT_ENDPOINT
 
-    if "torch" in BACKENDS.get(backend, ""):  # a numpy backend's process never loads torch
+    settings = ProcessSettings.of(settings, **options)
+    if "torch" in BACKENDS.get(settings.backend, ""):  # a numpy backend's process never loads torch
         import torch
 
-        torch.set_num_threads(threads)
+        torch.set_num_threads(settings.threads)
     spec = env_spec(config.env)
     arch = arch_for(spec, config.learner.dqn.hidden, config.learner.dqn.network)
-    model = build_backend(config, arch, backend, device)
+    model = build_backend(config, arch, settings.backend, settings.device)
     server = LearnerServer(config.learner, spec, arch, model, seed=config.seed,
-                           config_hash=config_hash(config), run_dir=run_dir, endpoint=endpoint,
+                           config_hash=config_hash(config), run_dir=run_dir,
+                           endpoint=settings.endpoint or DEFAULT_ENDPOINT,
                            weight_period=config.acting.weight_period,
                            weight_lag=config.acting.weight_lag, mode=config.acting.mode,
                            total_frames=config.total_frames * config.learner.games,
-                           progress=progress, backend_name=backend, resume=resume,
-                           security=security, eval_period=config.eval.period)
+                           progress=settings.progress, backend_name=settings.backend,
+                           resume=resume, security=settings.security,
+                           eval_period=config.eval.period)
     if not resume:
         save_config(config, run_dir / "config.json")
     if listening:
@@ -127,23 +137,29 @@ def game_seed(seed: int, index: int) -> int:
     return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
 
 
-def run_game(config: RunConfig, endpoint: str, index: int = 0, progress: bool = True,
-             record_dir: Path | None = None, record_every: int = 100, security=None) -> dict:
+def run_game(config: RunConfig, endpoint: str | None = None, index: int = 0,
+             settings: ProcessSettings | None = None, **options: Any) -> dict:
     """Game ``index`` of the run (id ``game-INDEX``): play the run's frames against the learner
-    at ``endpoint``; with ``record_dir``, every ``record_every``-th training episode is recorded
-    there for replays."""
+    at ``endpoint`` (else ``settings.endpoint``); ``options`` replace fields of ``settings``
+    (:meth:`ProcessSettings.of`). With ``settings.record_dir``, every ``record_every``-th
+    training episode is recorded there for replays."""
     from game.client import GameClient
     from game.recording import EpisodeRecorder
+    from protocol.transport import DEFAULT_ENDPOINT
 
-    recorder = EpisodeRecorder(record_dir, record_every, task=config.env.task, obs=config.env.obs,
-                               n_rays=config.env.n_rays) if record_dir else None
+    settings = ProcessSettings.of(settings, **options)
+    endpoint = endpoint or settings.endpoint or DEFAULT_ENDPOINT
+    recorder = EpisodeRecorder(settings.record_dir, settings.record_every, task=config.env.task,
+                               obs=config.env.obs, n_rays=config.env.n_rays) \
+        if settings.record_dir else None
     client = GameClient(config.env, config.acting, seed=game_seed(config.seed, index),
                         config_hash=config_hash(config), endpoint=endpoint,
                         game_id=f"game-{index}",
                         # Longer than the learner's idle timeout: with several games, the
                         # learner must drop a dead one before the others give up on it.
-                        reply_timeout=2 * config.learner.idle_timeout, progress=progress,
-                        recorder=recorder, security=security)
+                        reply_timeout=2 * config.learner.idle_timeout,
+                        progress=settings.progress, recorder=recorder,
+                        security=settings.security)
     return client.run(config.total_frames)
 
 
@@ -225,19 +241,25 @@ def _collect_games(procs: dict, run_dir: Path, failure: str) -> str:  # type: ig
     return failure
 
 
-def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str | None = None,
-          backend: str = "torch-dqn", progress: bool = True, evaluate_after: bool = True,
-          record_every: int = 100, resume: bool = False,
-          ray=None) -> dict:  # type: ignore[no-untyped-def]
+def train(config: RunConfig, run_dir: Path, settings: ProcessSettings | None = None, *,
+          evaluate_after: bool = True, resume: bool = False,
+          start_game: Callable[..., Any] | None = None,
+          **options: Any) -> dict:
     """Train through two child processes; returns the learner summary plus the evaluation.
+    ``settings`` (with ``options`` replacing its fields, :meth:`ProcessSettings.of`) go to the
+    children: the endpoint (None: a free loopback port), device, backend, progress line, and
+    how often game 0 records an episode.
 
     ``resume``: the learner goes on from the newest state in ``run_dir`` and the games start
     as new processes that go on from the learner's count (``learner/server.py``, "Faults"):
     nothing is lost or counted twice, but the rest of the run differs from an uninterrupted one.
 
-    ``ray`` (the connected module, ``experiment/cluster.py``): the games are Ray tasks placed by
-    the cluster; the learner binds ``endpoint``, which they must reach.
+    ``start_game`` (``experiment.cluster.start_game`` with the connected Ray module bound): the
+    games are Ray tasks placed by the cluster; the learner binds ``endpoint``, which they must
+    reach. Given by the caller, so that this module does not import the cluster's, which
+    starts its children through this one.
     """
+    settings = ProcessSettings.of(settings, **options)
     if not resume:
         refuse_to_overwrite(run_dir)
     else:
@@ -251,24 +273,21 @@ def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str 
     config_path = run_dir / "config.json"
     if not resume:
         save_config(config, config_path)
-    endpoint = endpoint or free_endpoint()
+    settings = replace(settings, endpoint=settings.endpoint or free_endpoint())
+    endpoint, record_every = settings.endpoint, settings.record_every
     # Before any child starts: the evaluator must not read an earlier run's files.
     clear_evaluation(run_dir, fresh=not resume)
     where = ["--resume", str(run_dir)] if resume else ["--config", str(config_path), "--run-dir",
                                                          str(run_dir)]
     learner_keys, game_keys = run_keys(run_dir, config.learner.games)
     procs = {
-        "learner": launch_child(["learner", *where, "--endpoint", endpoint, "--device", device,
-                           "--backend", backend, "--progress" if progress else "--no-progress",
-                           *learner_keys]),
+        "learner": launch_child(["learner", *where, *settings.learner_args(), *learner_keys]),
     }
     for index in range(config.learner.games):
         name = f"game-{index}" if index else "game"
-        if ray is not None:
-            from experiment.cluster import start_game
-
+        if start_game is not None:
             keys = run_dir / KEYS_DIR
-            procs[name] = start_game(ray, config_path.read_text(), endpoint, index,
+            procs[name] = start_game(config_path.read_text(), endpoint, index,
                                      (keys / f"game-{index}.key_secret").read_text(),
                                      (keys / "learner.key").read_text(), record_every)
             continue
@@ -302,20 +321,20 @@ def train(config: RunConfig, run_dir: Path, device: str = "auto", endpoint: str 
         failure = "interrupted; the processes were stopped"
     finally:
         _stop(procs)  # a learner stopped by SIGTERM writes its state first
-        if ray is not None:
+        if start_game is not None:
             failure = _collect_games(procs, run_dir, failure)
     if failure:
-        raise RunFailed(f"{failure}. Run directory: {run_dir}{_resume_hint(run_dir, backend)}")
+        raise RunFailed(f"{failure}. Run directory: {run_dir}{_resume_hint(run_dir, settings.backend)}")
     summary = json.loads((run_dir / "learner_summary.json").read_text())
     if evaluate_after and config.eval.final_episodes:
-        from experiment.evaluate import evaluate
+        from experiment.evaluate import EVAL_SEED, evaluate
 
         result = evaluate(run_dir / summary["final_checkpoint"], task=config.env.task,
-                          episodes=config.eval.final_episodes, seed=config.seed + 1_000_003,
+                          episodes=config.eval.final_episodes, seed=config.seed + EVAL_SEED,
                           n_rays=config.env.n_rays, record_dir=run_dir)
         (run_dir / "eval.json").write_text(json.dumps(result, indent=2) + "\n")
         summary["eval"] = result
     # Written last: a run directory with DONE is complete (experiments skip it when resumed).
     (run_dir / DONE).write_text(json.dumps({"config_hash": config_hash(config),
-                                            "backend": backend}) + "\n")
+                                            "backend": settings.backend}) + "\n")
     return summary

@@ -1,0 +1,214 @@
+"""``launch.py experiment``, ``report`` and ``conformance``: the commands beside a run's own
+processes. ``experiment`` runs the paper's experiment (``experiment/experiment.py``) and writes
+its report; ``report`` writes the report again from what an experiment directory holds
+(``experiment/report.py``); ``conformance`` checks another implementation's learner or game
+against the protocol (``protocol/conformance.py``). Each imports its work only when it runs."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import click
+
+from experiment.options import check_backend, fail, progress_option
+from protocol.transport import DEFAULT_ENDPOINT
+
+
+@click.command()
+@click.option("--profile", type=click.Choice(["quick", "smoke", "pixels", "paper"]),
+              default="quick", show_default=True,
+              help="quick: rays, frame counts scaled by 0.015, 3 experts, 10 seeds on the target "
+                   "task and 10 on the clutter task (numpy-dqn), about 66 min on 2 cores; smoke: "
+                   "the same schedules, 1 expert, 2 seeds, target task only, 7 min; pixels: the "
+                   "quick schedules on pixels with the paper's network, 1 expert, 3 seeds "
+                   "(torch-dqn), about 3 h on 2 cores; paper: the paper's table, for a GPU and "
+                   "days. Each is a spec file, experiment/specs/PROFILE.toml.")
+@click.option("--spec", "spec_path", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="Run the experiment of this spec file (TOML: copy one of experiment/specs/ and "
+                   "edit it) instead of --profile's.")
+@click.option("--out", "exp_dir", type=click.Path(file_okay=False, path_type=Path),
+              help="Experiment directory (default: runs/experiment-PROFILE).")
+@click.option("--seeds", type=click.IntRange(min=1), help="Seeds per configuration "
+                                                          "(default: the profile's).")
+@click.option("--parallel", type=click.IntRange(min=1), default=None,
+              help="Runs at once (each is a game and a learner process)  [default: 2; with "
+                   "--ray, as many as the cluster holds]")
+@click.option("--ray", "ray_address", is_flag=False, flag_value="local", default=None,
+              metavar="[ADDRESS]", help="Run every incomplete run as a Ray task: on the cluster "
+              "at ADDRESS (e.g. ray://head:10001 or auto), or alone, a local instance. The "
+              "experiment directory and the repository must be at the same paths on every node.")
+@click.option("--cpus-per-run", type=click.FloatRange(min=0.1), default=1.0, show_default=True,
+              help="With --ray: the CPUs Ray reserves for each run.")
+@click.option("--gpus-per-run", type=click.FloatRange(min=0), default=None,
+              help="With --ray: the GPUs Ray reserves for each run (then it trains on cuda) "
+                   "[default: 1 for the paper profile, else 0]")
+@click.option("--expert", type=click.Path(dir_okay=False, path_type=Path),
+              help="Reuse this source-task network instead of training one.")
+@click.option("--student-init", type=click.Choice(["expert", "random"]), default=None,
+              help="ε_T-greedy students start from the expert's weights (the paper) or from "
+                   "random ones (separates the two effects)  [default: the spec's "
+                   "student_start, expert in the shipped ones]")
+@click.option("--print-commands", is_flag=True,
+              help="Write every run's config and print one command per run not yet complete, "
+                   "for a scheduler; train nothing.")
+@click.option("--backend", default=None, callback=check_backend,
+              help="Learner backend of every run (default: the profile's: numpy-dqn for quick "
+                   "and smoke, torch-dqn for pixels and paper).")
+@click.option("--set", "settings", multiple=True, metavar="SECTION.FIELD=VALUE",
+              help="Set a field of every run's config (the experts' and, under the experiment's "
+                   "own schedules of ε, T_tran, budget and evaluation, the target runs'), e.g. "
+                   "--set learner.dqn.lr=0.0005; repeatable.")
+@progress_option
+def experiment(profile, spec_path, exp_dir, seeds, parallel, ray_address, cpus_per_run,
+               gpus_per_run, expert, student_init, print_commands, backend, settings,
+               progress) -> None:  # type: ignore[no-untyped-def]
+    """The paper's experiment: the source-task experts, then bootstrap, copy expert and ε_T-greedy
+    with four transfer periods on the target task (and the profile's sensitivity tasks), then
+    the report. Rerun to resume."""
+    from dataclasses import replace
+
+    from experiment.config import apply_settings
+    from experiment.experiment import PROFILES, ExperimentRefused, run_experiment
+    from protocol.checkpoint import CheckpointError
+
+    if spec_path is not None:
+        from experiment.experiment import profile_from_spec
+        from experiment.spec import SpecError
+
+        try:
+            chosen = profile_from_spec(spec_path)
+        except SpecError as exc:
+            fail(str(exc))
+        profile = spec_path.stem  # runs/experiment-STEM: never a shipped profile's directory
+    else:
+        chosen = PROFILES[profile]
+    exp_dir = exp_dir or Path("runs") / f"experiment-{profile}"
+    if settings:
+        try:
+            chosen = replace(chosen, base=apply_settings(chosen.base, settings))
+        except ValueError as exc:
+            raise click.BadParameter(str(exc), param_hint="--set") from None
+    on_ray = None
+    if ray_address and not print_commands:
+        from experiment.cluster import (
+            ClusterError, check_fits, check_resources, cluster_slots, connect,
+        )
+        from experiment.experiment import OnRay
+
+        gpus = gpus_per_run if gpus_per_run is not None else \
+            1.0 if chosen.base_name == "paper" else 0.0
+        try:
+            check_resources(cpus_per_run, gpus)
+            ray = connect(ray_address)
+            check_fits(ray, cpus_per_run, gpus)
+        except (ClusterError, ValueError) as exc:
+            fail(str(exc))
+        on_ray = OnRay(ray, cpus_per_run, gpus)
+        parallel = parallel or cluster_slots(ray, cpus_per_run, gpus)
+        click.echo(f"experiment: on Ray ({ray_address}), {parallel} run(s) at once, each "
+                   f"{cpus_per_run:g} CPU(s)" + (f" and {gpus:g} GPU(s)" if gpus else ""))
+    started = time.monotonic()
+    try:
+        failed = run_experiment(exp_dir, chosen, seeds, backend, parallel or 2, expert,
+                                student_init, print_commands, progress,
+                                command=" ".join(["python", "launch.py", *sys.argv[1:]]),
+                                on_ray=on_ray)
+    except KeyboardInterrupt:
+        fail(f"interrupted; rerun the same command to resume ({exp_dir})")
+    except (FileNotFoundError, ExperimentRefused, CheckpointError, ValueError) as exc:
+        fail(str(exc))
+    if print_commands:
+        return
+    if failed:
+        fail(f"{len(failed)} run(s) failed: {', '.join(failed)}; rerun the same command to "
+             f"retry them ({exp_dir})")
+    click.echo(f"experiment complete in {(time.monotonic() - started) / 60:.1f} min: {exp_dir}")
+    _write_report(exp_dir)
+
+
+def _write_report(exp_dir: Path, resamples: int = 2000, out: Path | None = None,
+                  force: bool = False) -> None:
+    from experiment.report import ReportRefused, write_report
+
+    click.echo("report: analysing the runs and simulating the decision rules' error rates "
+               "(about a minute) ...")
+    try:
+        path = write_report(exp_dir, resamples=resamples, out_dir=out, force=force)
+    except (FileNotFoundError, ReportRefused) as exc:
+        fail(str(exc))
+    click.echo(f"report: {path}")
+
+
+@click.command()
+@click.argument("exp_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--resamples", type=click.IntRange(min=100), default=2000, show_default=True,
+              help="Bootstrap resamples (and permutations of the variance test) per interval.")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path),
+              help="Write REPORT.md, metrics.json and the figures here (default: EXP_DIR).")
+@click.option("--force", is_flag=True,
+              help="Replace a report even if it was made from more complete runs than EXP_DIR "
+                   "has now.")
+def report(exp_dir, resamples, out, force) -> None:  # type: ignore[no-untyped-def]
+    """Figs. 6 to 8 per task, the claims table with paired tests, Holm-adjusted verdicts and
+    sizes, and the decision rules' simulated error rates, from whatever run directories EXP_DIR
+    holds (REPORT.md, metrics.json). A report is never replaced by one of fewer runs (a kept
+    result directory holds no runs) unless --force."""
+    _write_report(exp_dir, resamples, out, force)
+
+
+@click.group()
+def conformance() -> None:
+    """Check a learner or a game endpoint (yours, in any language) against the protocol."""
+
+
+@conformance.command("learner")
+@click.option("--endpoint", default=DEFAULT_ENDPOINT, show_default=True,
+              help="The learner's endpoint.")
+@click.option("--config", "config_path", required=True,
+              type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="The config.json the learner was started with.")
+def conformance_learner(endpoint: str, config_path: Path) -> None:
+    """Drive the learner at ENDPOINT as a scripted game and print each check."""
+    from experiment.config import config_hash, load_config
+    from game.client import env_spec
+    from protocol.conformance import check_learner
+
+    config = load_config(config_path)
+    try:
+        checks = check_learner(endpoint, env_spec(config.env), config_hash(config),
+                               mode=config.acting.mode, games=config.learner.games)
+    except ValueError as exc:  # e.g. a non-loopback endpoint (protocol/security.py)
+        fail(f"conformance: {exc}")
+    _print_checks(checks)
+
+
+@conformance.command("game")
+@click.option("--endpoint", default=DEFAULT_ENDPOINT, show_default=True,
+              help="The endpoint to bind; start the game with --connect to it.")
+@click.option("--config", "config_path", required=True,
+              type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="The config.json the game is started with.")
+def conformance_game(endpoint: str, config_path: Path) -> None:
+    """Act as a scripted learner on ENDPOINT and check the game that connects."""
+    from experiment.config import load_config
+    from game.client import env_spec
+    from protocol.conformance import check_game
+
+    config = load_config(config_path)
+    try:
+        checks = check_game(endpoint, env_spec(config.env), config.acting.weight_period,
+                            config.acting.weight_lag, config.total_frames,
+                            mode=config.acting.mode)
+    except ValueError as exc:
+        fail(f"conformance: {exc}")
+    _print_checks(checks)
+
+
+def _print_checks(checks) -> None:  # type: ignore[no-untyped-def]
+    from protocol.conformance import format_checks
+
+    click.echo(format_checks(checks))
+    if not all(c.passed for c in checks):
+        sys.exit(1)
