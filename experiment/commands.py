@@ -12,12 +12,13 @@ from pathlib import Path
 
 import click
 
+from experiment.experiment import PROFILE_NAMES
 from experiment.options import check_backend, fail, progress_option
 from protocol.transport import DEFAULT_ENDPOINT
 
 
 @click.command()
-@click.option("--profile", type=click.Choice(["quick", "smoke", "pixels", "paper"]),
+@click.option("--profile", type=click.Choice(PROFILE_NAMES),
               default="quick", show_default=True,
               help="quick: rays, frame counts scaled by 0.015, 3 experts, 10 seeds on the target "
                    "task and 10 on the clutter task (numpy-dqn), about 66 min on 2 cores; smoke: "
