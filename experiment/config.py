@@ -4,8 +4,9 @@ A :class:`RunConfig` gathers the per-concern dataclasses (environment, acting, l
 seed and the frame budget. Both processes of a run are started from the same config; the game
 announces ``config_hash(config)`` in its Hello and the learner refuses a different one, so a
 split run cannot silently mix two configurations. Process-local settings (endpoints, device, run
-directory, progress display) are not part of the config: they do not change the results
-(except ``--device``, whose floating-point results may differ between CPU and GPU).
+directory, progress display; ``experiment.settings.ProcessSettings``) are not part of the config:
+they do not change the results (except ``--device``, whose floating-point results may differ
+between CPU and GPU). What the command line's options resolve to is ``experiment/settings.py``.
 """
 
 from __future__ import annotations

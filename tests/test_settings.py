@@ -1,19 +1,15 @@
 """What the command line resolves, without click or sockets: the config a choice of options names,
-the refusals of contradictory options, the process settings and the options a child gets; and
-the one episode loop that demo, a task's levels, evaluation and a greedy replay share."""
+the refusals of contradictory options, the process settings and the options a child gets."""
 
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from experiment.config import load_config, quick_profile, save_config, with_overrides
-from experiment.evaluate import constant_policy, play_episodes, random_policy
 from experiment.settings import (
     ConfigChoice, OptionConflict, ProcessSettings, resolve_config, resumed,
 )
-from game.env import CollisionAvoidanceEnv
 from learner.backends import BACKENDS, DEFAULT_BACKEND
 from learner.config import DEFAULT_DEVICE, DEVICES
 
@@ -111,47 +107,3 @@ def test_settings_of_replaces_fields_and_names_an_unknown_one():
 def test_impossible_settings_are_refused_by_name(field, value):
     with pytest.raises(ValueError, match=f"ProcessSettings.{field}"):
         ProcessSettings(**{field: value})
-
-
-# ------------------------------------------------------------------------------- episodes
-def _by_hand(env, choose, episodes, seed):
-    """The loop as demo and the task levels wrote it before they shared one."""
-    results = []
-    observation, _ = env.reset(seed=seed)
-    for episode in range(episodes):
-        if episode:
-            observation, _ = env.reset()
-        total, done, actions, info = 0.0, False, [], {}
-        while not done:
-            action = choose(observation)
-            observation, reward, terminated, truncated, info = env.step(action)
-            actions.append(action)
-            total += reward
-            done = terminated or truncated
-        results.append((tuple(actions), total, info["outcome"], info["steps"]))
-    return results
-
-
-@pytest.mark.parametrize("policy, choose", [
-    (lambda: random_policy(np.random.default_rng(5)),
-     lambda: (lambda rng: lambda _: int(rng.integers(7)))(np.random.default_rng(5))),
-    (lambda: constant_policy(3), lambda: lambda _: 3),
-])
-def test_the_episode_loop_plays_as_the_loops_it_replaced(policy, choose):
-    played = [(e.actions, e.episode_return, e.info["outcome"], e.info["steps"])
-              for e in play_episodes(CollisionAvoidanceEnv("target", "rays"), policy(), 4, 5)]
-    assert played == _by_hand(CollisionAvoidanceEnv("target", "rays"), choose(), 4, 5)
-
-
-def test_an_episode_keeps_its_layout_steps_and_values():
-    env = CollisionAvoidanceEnv("source", "rays")
-    episodes = list(play_episodes(env, constant_policy(3), 3, seed=1))
-    assert [e.index for e in episodes] == [0, 1, 2]
-    first = CollisionAvoidanceEnv("source", "rays")
-    first.reset(seed=1)
-    assert episodes[0].layout == first.layout  # the seed's layout, then the stream's next ones
-    for e in episodes:
-        assert len(e.actions) == len(e.rewards) == len(e.values) == e.info["steps"]
-        assert set(e.values) == {None} and e.episode_return == sum(e.rewards, 0.0)
-        assert e.outcome == e.info["outcome"] + (f"_{e.info['collided_with']}"
-                                                 if e.info["collided_with"] else "")
