@@ -77,12 +77,7 @@ PROTOCOL_LAYERS = (
 )
 """protocol's modules, lowest first: each imports only modules before it."""
 
-KNOWN_CIRCLES: tuple[frozenset[str], ...] = (
-    # To be removed, with no part of issue 14 yet named for it: experiment.run starts a game
-    # through experiment.cluster.start_game (inside a function), and experiment.cluster imports
-    # ROOT and launch_child from experiment.run; those two want a module below both.
-    frozenset({"experiment.cluster", "experiment.run"}),
-)
+KNOWN_CIRCLES: tuple[frozenset[str], ...] = ()
 """Import circles that exist now and are being removed; any other circle fails the test, and
 so does an entry here that no longer exists."""
 
