@@ -12,7 +12,7 @@ from pathlib import Path
 
 import click
 
-from experiment.experiment import PROFILE_NAMES
+from experiment.design import PROFILE_NAMES
 from experiment.options import check_backend, fail, progress_option
 from protocol.transport import DEFAULT_ENDPOINT
 
@@ -71,11 +71,13 @@ def experiment(profile, spec_path, exp_dir, seeds, parallel, ray_address, cpus_p
     from dataclasses import replace
 
     from experiment.config import apply_settings
-    from experiment.experiment import PROFILES, ExperimentRefused, run_experiment
+    from experiment.design import PROFILES
+    from experiment.execute import ExperimentRefused
+    from experiment.experiment import run_experiment
     from protocol.checkpoint import CheckpointError
 
     if spec_path is not None:
-        from experiment.experiment import profile_from_spec
+        from experiment.design import profile_from_spec
         from experiment.spec import SpecError
 
         try:
@@ -96,7 +98,7 @@ def experiment(profile, spec_path, exp_dir, seeds, parallel, ray_address, cpus_p
         from experiment.cluster import (
             ClusterError, check_fits, check_resources, cluster_slots, connect,
         )
-        from experiment.experiment import OnRay
+        from experiment.execute import OnRay
 
         gpus = gpus_per_run if gpus_per_run is not None else \
             1.0 if chosen.base_name == "paper" else 0.0

@@ -28,7 +28,7 @@ import numpy as np
 @dataclass(frozen=True)
 class Configuration:
     """One configuration of a target task: what ``experiment/experiment.py`` runs (from
-    :func:`experiment.experiment.configurations`) and experiment.json records."""
+    :func:`experiment.design.configurations`) and experiment.json records."""
 
     name: str  # directory name under runs/<task>/
     label: str  # legend label

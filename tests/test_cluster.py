@@ -55,7 +55,7 @@ TINY = """
 import functools
 import experiment.experiment as E
 from experiment.config import quick_profile, with_overrides
-from experiment.experiment import ExperimentProfile, TargetTask
+from experiment.design import ExperimentProfile, TargetTask
 # The expert's and the tasks' reference levels from 10 episodes, not 300: the runs are the test.
 E.expert_summary = functools.partial(E.expert_summary, episodes=10)
 E.task_levels = functools.partial(E.task_levels, episodes=10)
@@ -73,7 +73,8 @@ def test_a_tiny_experiment_on_ray_is_the_same_as_without(tmp_path: Path) -> None
         import sys
         from pathlib import Path
         from experiment.cluster import cluster_slots, connect
-        from experiment.experiment import OnRay, run_experiment
+        from experiment.execute import OnRay
+        from experiment.experiment import run_experiment
         on_ray = None
         if sys.argv[2] == "ray":
             ray = connect(None)
@@ -116,7 +117,8 @@ def test_a_failed_run_on_ray_is_reported_and_the_others_go_on(tmp_path: Path) ->
         from pathlib import Path
         from experiment.cluster import connect
         from experiment.config import with_overrides
-        from experiment.experiment import OnRay, Run, execute
+        from experiment.design import Run
+        from experiment.execute import OnRay, execute
         from protocol.progress import ProgressLine
         from tests.test_split_training import short_config
         out = Path(sys.argv[1])

@@ -11,7 +11,8 @@ from pathlib import Path
 import pytest
 
 from experiment.config import quick_profile, with_overrides
-from experiment.experiment import ExperimentProfile, TargetTask, run_experiment
+from experiment.design import ExperimentProfile, TargetTask
+from experiment.experiment import run_experiment
 
 TINY = ExperimentProfile("tiny", 0.001, 2, with_overrides(quick_profile(), **{
     "total_frames": 1_500, "learner.learning_starts": 300, "acting.weight_period": 100,
@@ -172,7 +173,8 @@ def test_a_run_whose_learner_dies_is_reported_the_others_go_on_and_a_rerun_redoe
 
 
 def test_the_quick_profile_plans_three_experts_ten_seeds_and_the_clutter_task(tmp_path):
-    from experiment.experiment import PROFILES, expert_runs, plan
+    from experiment.design import PROFILES, plan
+    from experiment.experiment import expert_runs
 
     profile = PROFILES["quick"]
     experts = [r.run_dir / "checkpoints" / "best.safetensors"
@@ -192,7 +194,8 @@ def test_the_quick_profile_plans_three_experts_ten_seeds_and_the_clutter_task(tm
 
 
 def test_the_pixels_profile_is_the_quick_question_on_pixels_with_the_papers_network(tmp_path):
-    from experiment.experiment import PROFILES, expert_runs, plan
+    from experiment.design import PROFILES, plan
+    from experiment.experiment import expert_runs
 
     pixels, quick = PROFILES["pixels"], PROFILES["quick"]
     assert pixels.frame_scale == quick.frame_scale and pixels.backend == "torch-dqn"
@@ -215,7 +218,11 @@ def test_the_pixels_profile_is_the_quick_question_on_pixels_with_the_papers_netw
 def test_nothing_that_is_not_an_incomplete_runs_is_destroyed(tmp_path):
     from click.testing import CliRunner
 
-    from experiment.experiment import ExperimentRefused, check_safe, expert_runs, plan
+    from experiment.design import plan
+
+    from experiment.execute import ExperimentRefused, check_safe
+
+    from experiment.experiment import expert_runs
     from launch import cli
 
     exp = tmp_path / "exp"
@@ -252,7 +259,8 @@ def test_nothing_that_is_not_an_incomplete_runs_is_destroyed(tmp_path):
 
 def test_the_time_left_is_projected_before_the_first_run_ends(tmp_path):
     """Before any run has ended, a running run's share of its frames gives the estimate."""
-    from experiment.experiment import Run, _projected
+    from experiment.design import Run
+    from experiment.execute import _projected
 
     config = with_overrides(TINY.base, total_frames=1_000)
     run = Run("a/seed_0", config, tmp_path / "a")

@@ -11,7 +11,7 @@ from click.testing import CliRunner
 
 from experiment import paper
 from experiment.config import config_hash
-from experiment.experiment import PROFILES, configurations, plan, profile_from_spec
+from experiment.design import PROFILES, configurations, plan, profile_from_spec
 from experiment.spec import SPECS, SpecError, read_spec, shipped
 
 EXPERTS = [Path(f"/x/e{k}.safetensors") for k in range(3)]

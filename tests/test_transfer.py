@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from experiment.config import quick_profile, with_overrides
-from experiment.experiment import PROFILES, configurations, target_config
+from experiment.design import PROFILES, configurations, target_config
 from experiment.run import build_backend
 from game.client import env_spec
 from protocol.checkpoint import CheckpointError, save_weights
