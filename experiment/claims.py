@@ -26,9 +26,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from experiment import paper
-from experiment.analysis import (
-    BLOCKS, NAN_TEST, VARIANCE_BLOCKS, PairedTest, TaskAnalysis, auc, group_difference, holm,
-    mean_difference, paired_bootstrap, speedup_test, spread, variance_test,
+from experiment.analysis import BLOCKS, VARIANCE_BLOCKS, TaskAnalysis, auc
+from experiment.paired import (
+    NAN_TEST, PairedTest, group_difference, holm, mean_difference, paired_bootstrap, speedup_test,
+    spread, variance_test,
 )
 from experiment.stats import Interval
 

@@ -29,9 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from experiment.analysis import (
-    ALPHA_SIM, deviations, group_difference, interval_percentiles, sign_patterns,
-)
+from experiment.analysis import ALPHA_SIM
+from experiment.paired import deviations, group_difference, interval_percentiles, sign_patterns
 
 
 def _p_values(d: np.ndarray, patterns: np.ndarray) -> np.ndarray:

@@ -1,7 +1,8 @@
 """The small statistics shared by the analysis and the figures (numpy only, pure functions).
 
-The report's measures, paired tests and decision rules live in ``experiment/analysis.py`` and
-``experiment/claims.py``; their error rates are simulated in ``experiment/simulate.py``.
+The report's measures, paired tests and decision rules live in ``experiment/analysis.py``,
+``experiment/paired.py`` and ``experiment/claims.py``; their error rates are simulated in
+``experiment/simulate.py``.
 """
 
 from __future__ import annotations

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from experiment.analysis import (
-    auc, episode_time, fill, grid_means, group_difference, holm, mean_difference, on_grid,
-    sign_flip_p, speedup_test, variance_test,
-)
+from experiment.analysis import auc, episode_time, fill, grid_means, on_grid
 from experiment.claims import PairedTest, size_against
+from experiment.paired import (
+    group_difference, holm, mean_difference, sign_flip_p, speedup_test, variance_test,
+)
 from experiment.simulate import error_rates, holm_fwer, sign_flip_rates, variance_rates
 from experiment.stats import Interval
 
@@ -127,7 +127,7 @@ def test_the_mean_of_several_against_one_permutes_labels_within_seeds() -> None:
 
 
 def test_the_expanded_percentile_interval_keeps_its_coverage_at_ten_seeds() -> None:
-    from experiment.analysis import interval_percentiles
+    from experiment.paired import interval_percentiles
     from experiment.simulate import bootstrap_coverage
 
     low, high = interval_percentiles(10)  # z = sqrt(10/9) * t(0.975, 9) = 2.384
