@@ -116,32 +116,29 @@ def learner_alone(config: RunConfig, frames: int, warmup: int) -> float:
 
 def record_batches(config: RunConfig, frames: int) -> list:  # type: ignore[type-arg]
     """The Transitions messages a game sends in ``frames`` frames of random play."""
-    from game.client import GameClient
-
-    client = GameClient(config.env, config.acting, seed=0, config_hash="x",
-                        endpoint=free_endpoint(), progress=False)
-    sent: list = []  # type: ignore[type-arg]
-    client.channel.send = sent.append  # type: ignore[method-assign]
-    client.credit = 1 << 40
-    obs, _ = client.env.reset(seed=0)
-    start_frame = client._frame(obs)
-    rng = np.random.default_rng(0)
+    from game.config import env_spec
+    from game.env import CollisionAvoidanceEnv
+    from game.outbox import Outbox
     from protocol.messages import OUTCOME_CODE
 
+    env = CollisionAvoidanceEnv(config.env.task, config.env.obs, n_rays=config.env.n_rays)
+    outbox = Outbox(env_spec(config.env), "game-0")  # GameClient's default game id
+    sent: list = []  # type: ignore[type-arg]
+    obs, _ = env.reset(seed=0)
+    outbox.start_episode(obs)
+    rng = np.random.default_rng(0)
     for t in range(frames):
         action = int(rng.integers(7))
-        obs, reward, terminated, truncated, info = client.env.step(action)
-        client._record(start_frame, action, reward, terminated, truncated, 1, 1.0,
-                       OUTCOME_CODE[(info["outcome"], info["collided_with"])], client._frame(obs))
-        start_frame = None
-        client.frames += 1
+        obs, reward, terminated, truncated, info = env.step(action)
+        outbox.record(action, reward, terminated, truncated, 1, 1.0,
+                      OUTCOME_CODE[(info["outcome"], info["collided_with"])], obs)
         if terminated or truncated:
-            obs, _ = client.env.reset()
-            start_frame = client._frame(obs)
-        if len(client._outbox) >= config.acting.send_batch:
-            client._flush()
-    client._flush()
-    client.channel.close()
+            obs, _ = env.reset()
+            outbox.start_episode(obs)
+        if len(outbox) >= config.acting.send_batch:
+            sent.append(outbox.take(t + 1 - len(outbox)))
+    if len(outbox):
+        sent.append(outbox.take(frames - len(outbox)))
     return sent
 
 

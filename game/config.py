@@ -1,13 +1,15 @@
-"""The game process's configuration: what it plays and how it acts. Pure dataclasses."""
+"""The game process's configuration: what it plays and how it acts. Pure dataclasses, and the
+EnvSpec a game announces for its environment (``env_spec``)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from game.env import OBS_MODES
+from game.env import OBS_MODES, observation_shape
 from game.policy import EpsilonSchedule, TransferSchedule
 from game.rays import DEFAULT_N_RAYS
 from game.world import TASKS
+from protocol.messages import EnvSpec
 
 MODES = ("deterministic", "async")
 
@@ -55,3 +57,13 @@ class ActingConfig:
         if not 1 <= self.send_batch <= self.weight_period:
             raise ValueError(f"ActingConfig.send_batch must be in 1..weight_period "
                              f"({self.weight_period}), got {self.send_batch}")
+
+
+def env_spec(env_config: EnvConfig) -> EnvSpec:
+    """The EnvSpec a game announces for ``env_config``."""
+    shape = observation_shape(env_config.obs, env_config.n_rays)
+    pixels = env_config.obs == "pixels"
+    return EnvSpec(task=env_config.task, obs_mode=env_config.obs, obs_shape=shape,
+                   frame_shape=shape[1:] if pixels else shape,
+                   obs_dtype="uint8" if pixels else "float32", n_actions=7,
+                   stack=shape[0] if pixels else 1)

@@ -721,14 +721,14 @@ def test_learner_survives_fuzzing_and_keeps_training_a_good_game(tmp_path):
                 client = GameClient(CONFIG.env, CONFIG.acting, seed=CONFIG.seed,
                                     config_hash=HASH, endpoint=endpoint, game_id=GOOD,
                                     reply_timeout=30.0, progress=False)
-                send = client.channel.send
+                send = client.uplink.channel.send
 
                 def recording(msg: Message) -> None:
                     if isinstance(msg, Transitions):
                         good_batches.append(msg)
                     send(msg)
 
-                client.channel.send = recording  # type: ignore[method-assign]
+                client.uplink.channel.send = recording  # type: ignore[method-assign]
                 good["summary"] = client.run(GOOD_FRAMES)
             except BaseException as exc:  # reported to the test thread
                 good["error"] = exc
@@ -1017,7 +1017,7 @@ class FuzzedGame:
 
     @property
     def taken_in(self) -> int:
-        return self.client.channel.bytes_in if self.client else 0
+        return self.client.uplink.channel.bytes_in if self.client else 0
 
     def send(self, parts: tuple[bytes, ...]) -> None:
         try:
@@ -1131,8 +1131,8 @@ class FuzzedGame:
     def check_weights_finite(self) -> None:
         if self.client is None:
             return
-        held = [*self.client.params.values(),
-                *(a for w in self.client.received.values() for a in w.params.values())]
+        held = [*(self.client.network.params.values() if self.client.network else ()),
+                *(a for w in self.client.uplink.received.values() for a in w.params.values())]
         assert all(np.isfinite(a).all() for a in held), \
             f"game {self.game_id} holds non-finite weights"
 

@@ -454,11 +454,12 @@ def test_a_game_whose_final_ack_came_does_not_wait_for_a_learner_that_closed():
     config = short_config()
     client = GameClient(config.env, config.acting, seed=0, config_hash="x",
                         endpoint=free_endpoint(), reply_timeout=3.0, progress=False)
-    client.channel.close()
-    client.channel = ClosingLearner()
-    client.frames = client.sent = 50
-    client._bye = Bye(game_id="game-0", frames=50, episodes=0)
+    uplink = client.uplink
+    uplink.channel.close()
+    uplink.channel = ClosingLearner()
+    client.frames = uplink.sent = 50
+    uplink.bye = Bye(game_id="game-0", frames=50, episodes=0)
     started = time.monotonic()
-    client._wait(lambda: client._finished, "the final ack")
-    assert client._finished and client.reconnects == 0
+    uplink._wait(lambda: uplink.finished, "the final ack")
+    assert uplink.finished and uplink.reconnects == 0
     assert time.monotonic() - started < 2

@@ -141,11 +141,11 @@ def test_a_game_without_a_learner_times_out_clearly():
 
 
 def test_a_game_waiting_for_its_learner_says_so(monkeypatch, capsys):
-    import game.client
+    import game.uplink
     from game.client import GameClient
     from protocol.transport import PeerTimeout
 
-    monkeypatch.setattr(game.client, "WAIT_NOTICE", 0.3)
+    monkeypatch.setattr(game.uplink, "WAIT_NOTICE", 0.3)
     config = short_config()
     endpoint = free_endpoint()
     client = GameClient(config.env, config.acting, seed=0, config_hash="x", endpoint=endpoint,
