@@ -85,15 +85,20 @@ class GameClient:
             self.outbox.start_episode(obs)
             self._start_recording()
             episode_return = 0.0
-            expert_q = (lambda: self.expert.q_values(obs)) if self.expert else None
+
+            def student_q() -> np.ndarray:  # Q-values are computed only on the branch using them
+                assert self.network is not None  # open() gave the first weights
+                return self.network.q_values(obs)
+
+            expert = self.expert
+            expert_q = (lambda: expert.q_values(obs)) if expert else None
             while self.frames < total_frames:
                 t = self.frames
                 if self.schedule.refreshes_at(t):
                     self._refresh_weights(t)
                 epsilon = acting.epsilon(t)
-                action, branch = epsilon_t_greedy(epsilon, acting.transfer(t),
-                                                  lambda: self.network.q_values(obs), expert_q,
-                                                  self.rng, acting.transfer.top_k)
+                action, branch = epsilon_t_greedy(epsilon, acting.transfer(t), student_q,
+                                                  expert_q, self.rng, acting.transfer.top_k)
                 obs, reward, terminated, truncated, info = self.env.step(action)
                 self.outbox.record(action, reward, terminated, truncated, branch, epsilon,
                                    OUTCOME_CODE[(info["outcome"], info["collided_with"])], obs)
