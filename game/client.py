@@ -71,7 +71,11 @@ class GameClient:
         self.episodes = 0
         self.goals: list[bool] = []
         self.network: Network | None = None  # the student's weights acting now
-        self.expert = Expert.load(acting.expert, self.spec) if acting.transfer.enabled else None
+        try:
+            self.expert = Expert.load(acting.expert, self.spec) if acting.transfer.enabled else None
+        except BaseException:
+            self.uplink.close()  # the socket is open already: a refused expert leaks none
+            raise
         self.recorder = recorder  # keeps every N-th episode for replays (game/recording.py)
 
     def run(self, total_frames: int) -> dict[str, float]:

@@ -14,11 +14,19 @@ for; everything about the connection lives here:
 ==================  ==========================================================================
 
 Credits: a transition with seq >= credit is never sent; the uplink waits for the Acks that raise
-it (``blocked_seconds`` counts that time). Every wait has a timeout (``reply_timeout``; the first
-Welcome ``open``'s deadline): a silent learner is a dead one, and the wait raises PeerTimeout.
+it (``blocked_seconds`` counts that time). Every wait has a timeout (``reply_timeout``, from the
+start of each wait; the first Welcome: ``open``'s deadline; a Welcome after a loss:
+``reply_timeout`` from the loss): a silent learner is a dead one, and the wait raises PeerTimeout.
 
 Held messages: every message sent whose transitions are not yet all below the learner's
-``durable_seq`` is held, exactly as it was sent.
+``durable_seq`` is held, exactly as it was sent. A game that has neither sent nor held anything
+is new: it goes on from the Welcome's resume_seq (0, or what the learner holds of its id) with
+the Welcome's weights and, in deterministic mode, asks for the versions a game that had played
+up to there would be waiting for (``WeightSchedule.asked_before``).
+
+A connection lost during a handshake (before its Welcome, or while asking again at the end of
+RESUMING) is tried again on a new connection until that handshake's deadline; a connection lost
+at any other time is a reconnect (``reconnects``).
 
 The link's states, and the one loop (``_settle``) that moves between them:
 
@@ -242,7 +250,8 @@ class Uplink:
         self._deadline = deadline
         while True:
             try:
-                return self._handshake(max(deadline - time.monotonic(), 0.0))
+                self._handshake(max(deadline - time.monotonic(), 0.0))
+                return
             except PeerLost as lost:
                 self._retry(lost)
 
