@@ -12,7 +12,8 @@ from game.network import Expert, Network
 from game.outbox import Outbox
 from protocol.checkpoint import CheckpointError, save_weights
 from protocol.messages import ProtocolError, Weights
-from protocol.models import ArchSpec, arch_for, init_params, q_values
+from protocol import arch_for
+from protocol.models import ArchSpec, init_params, q_values
 
 RAYS, PIXELS = env_spec(EnvConfig()), env_spec(EnvConfig(obs="pixels"))
 

@@ -22,7 +22,8 @@ from protocol.messages import (
     Ack, Bye, Error, GetWeights, Hello, Message, ProtocolError, Transitions, Weights, WeightsMsg,
     Welcome,
 )
-from protocol.models import ArchSpec, arch_for, init_params
+from protocol import arch_for
+from protocol.models import ArchSpec, init_params
 from protocol.progress import ProgressLine
 from protocol.schedule import LATEST, WeightSchedule
 from protocol.transport import PeerLost, PeerTimeout
