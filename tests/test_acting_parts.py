@@ -10,9 +10,9 @@ import pytest
 from game.config import EnvConfig, env_spec
 from game.network import Expert, Network
 from game.outbox import Outbox
+from protocol import arch_for
 from protocol.checkpoint import CheckpointError, save_weights
 from protocol.messages import ProtocolError, Weights
-from protocol import arch_for
 from protocol.models import ArchSpec, init_params, q_values
 
 RAYS, PIXELS = env_spec(EnvConfig()), env_spec(EnvConfig(obs="pixels"))

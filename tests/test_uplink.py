@@ -18,11 +18,11 @@ import pytest
 from game.config import EnvConfig, env_spec
 from game.network import Network
 from game.uplink import Link, Uplink
+from protocol import arch_for
 from protocol.messages import (
     Ack, Bye, Error, GetWeights, Hello, Message, ProtocolError, Transitions, Weights, WeightsMsg,
     Welcome,
 )
-from protocol import arch_for
 from protocol.models import ArchSpec, init_params
 from protocol.progress import ProgressLine
 from protocol.schedule import LATEST, WeightSchedule
