@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from game.client import _Outbox, env_spec
-from game.config import EnvConfig
+from game.config import EnvConfig, env_spec
+from game.outbox import Columns
 from protocol.messages import Ack, Transitions
 from protocol.transport import GameChannel, LearnerChannel
 
@@ -57,8 +57,8 @@ def receiver(endpoint: str, total: int, keys: str = "") -> None:
     channel.close()
 
 
-def _batch(rng: np.random.Generator, n: int, seq: int) -> _Outbox:
-    box = _Outbox()
+def _batch(rng: np.random.Generator, n: int, seq: int) -> Columns:
+    box = Columns()
     frames = rng.integers(0, 256, size=(n, 84, 84), dtype=np.uint8)
     for i in range(n):
         box.frames.append(frames[i])
