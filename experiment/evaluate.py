@@ -29,7 +29,7 @@ from game.policy import greedy
 from game.rays import DEFAULT_N_RAYS
 from game.world import N_ACTIONS, Layout
 from protocol.checkpoint import CheckpointError, load_weights
-from protocol.models import CNNS, ArchSpec, q_values
+from protocol.models import CNNS, ArchSpec, check_params, forward
 
 # Layouts of a greedy evaluation unless told; a run's final one plays on its seed plus this.
 EVAL_SEED = 1_000_003
@@ -92,9 +92,13 @@ def constant_policy(action: int) -> Policy:
 
 
 def greedy_policy(arch: ArchSpec, params: Mapping[str, np.ndarray]) -> Policy:
-    """The greedy action of the network ``(arch, params)`` and its Q value."""
+    """The greedy action of the network ``(arch, params)`` and its Q value. The params are
+    checked here, once; each step's forward pass is unchecked (the env's observations are the
+    network's, which ``check_fits`` saw to)."""
+    check_params(arch, params)
+
     def act(observation: np.ndarray) -> tuple[int, float | None]:
-        q = q_values(arch, params, observation[None])[0]
+        q = forward(arch, params, observation[None])[0]
         action = greedy(q)
         return action, float(q[action])
 
