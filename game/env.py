@@ -38,8 +38,8 @@ from gymnasium import spaces
 
 from game.rays import DEFAULT_N_RAYS, RayCaster, ray_dim
 from game.world import N_ACTIONS, Layout, Task, World, check_action, get_task
+from protocol.messages import OBS_MODES
 
-OBS_MODES = ("pixels", "rays")
 FRAME_STACK = 4
 
 

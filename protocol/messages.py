@@ -65,6 +65,7 @@ __all__ = [
     "Welcome", "arch_for", "check_weights",
 ]
 
+OBS_MODES = ("pixels", "rays")  # what a game may observe: the paper's frames, or ray distances
 GAME_ID_PATTERN = r"[A-Za-z0-9_.\-]{1,64}"
 """game_id doubles as the DEALER socket's routing id, so keep it short and printable."""
 REWARD_BOUND = 1_000.0
@@ -125,7 +126,7 @@ class EnvSpec(Struct):
     """
 
     task: str = rule(nonempty=True)
-    obs_mode: str = rule(choices=("pixels", "rays"))
+    obs_mode: str = rule(choices=OBS_MODES)
     obs_shape: tuple[int, ...] = rule(min=1, nonempty=True)   # one network input
     frame_shape: tuple[int, ...] = rule(min=1, nonempty=True)  # what one transition carries
     obs_dtype: str = rule(choices=("uint8", "float32"))
@@ -179,7 +180,7 @@ def check_weights(w: Weights, arch: ArchSpec) -> None:
 def arch_for(env: EnvSpec, hidden: Shape = (256, 256), network: str = "auto") -> ArchSpec:
     """The network for an env: ``network`` by name, or with "auto" the paper's dueling CNN
     (``mnih2013_dueling_cnn``) for pixels and the dueling MLP for rays."""
-    if env.obs_mode not in ("pixels", "rays"):
+    if env.obs_mode not in OBS_MODES:
         raise ValueError(f"EnvSpec.obs_mode: expected 'pixels' or 'rays', got {env.obs_mode!r}")
     if network == "auto":
         network = PAPER_CNN if env.obs_mode == "pixels" else "dueling_mlp"
