@@ -34,7 +34,7 @@ from experiment.replay import replay  # noqa: E402
 from experiment.settings import ConfigChoice, ProcessSettings  # noqa: E402
 from game.env import OBS_MODES  # noqa: E402
 from game.rays import DEFAULT_N_RAYS  # noqa: E402
-from protocol.transport import DEFAULT_ENDPOINT  # noqa: E402
+from protocol.fields import DEFAULT_ENDPOINT  # noqa: E402
 
 
 @click.group(cls=Commands, context_settings={"help_option_names": ["-h", "--help"]})

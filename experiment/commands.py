@@ -2,7 +2,7 @@
 processes. ``experiment`` runs the paper's experiment (``experiment/experiment.py``) and writes
 its report; ``report`` writes the report again from what an experiment directory holds
 (``experiment/report.py``); ``conformance`` checks another implementation's learner or game
-against the protocol (``protocol/conformance.py``). Each imports its work only when it runs."""
+against the protocol (``protocol/conformance/``). Each imports its work only when it runs."""
 
 from __future__ import annotations
 
@@ -12,9 +12,9 @@ from pathlib import Path
 
 import click
 
-from experiment.design import PROFILE_NAMES
 from experiment.options import check_backend, fail, progress_option
-from protocol.transport import DEFAULT_ENDPOINT
+from experiment.spec import PROFILE_NAMES
+from protocol.fields import DEFAULT_ENDPOINT
 
 
 @click.command()

@@ -123,7 +123,7 @@ def pixels_profile() -> RunConfig:
     update costs ~15x a rays one), the paper's replay of 50,000 frames, the first update at 5,000
     frames, acting weights refreshed every 1,000 frames, and a state every 20,000 frames (a pixel
     state holds the ~354 MB replay). The target runs take the quick profile's schedules
-    (``experiment/experiment.py``)."""
+    (``experiment/design.py``)."""
     quick = quick_profile()
     return replace(
         quick, env=EnvConfig(obs="pixels"),

@@ -224,14 +224,8 @@ def plan(exp_dir: Path, profile: ExperimentProfile, tasks: list[TargetTask],
                                 run_dir, profile.backend))
     return runs
 
-# The shipped experiments: each is its spec file, experiment/specs/NAME.toml. numpy-dqn (quick,
-# smoke): the same dueling double DQN (a parity test holds it to torch's), about twice as many
-# updates/s as torch for the rays MLP on one CPU thread.
-PROFILE_NAMES = ("quick", "smoke", "pixels", "paper")
-
-
 def _shipped() -> dict[str, ExperimentProfile]:
-    from experiment.spec import shipped
+    from experiment.spec import PROFILE_NAMES, shipped
 
     return {name: profile_from_spec(shipped(name)) for name in PROFILE_NAMES}
 

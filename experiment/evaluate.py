@@ -2,7 +2,7 @@
 loop, and greedy evaluation of a network.
 
 :func:`play_episodes` is the loop that ``demo``, a task's levels (a uniform-random and a
-straight-ahead policy, ``experiment/experiment.py``), greedy evaluation (:func:`play`) and a fresh
+straight-ahead policy, ``experiment/levels.py``), greedy evaluation (:func:`play`) and a fresh
 greedy replay (``experiment/replay.py``) all run: reset with ``seed`` once, then a plain reset
 before each further episode, and step a policy until the episode is terminated or truncated.
 Layouts are drawn from ``seed``: the same seed gives the same layouts, whatever the policy does

@@ -27,7 +27,7 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Configuration:
-    """One configuration of a target task: what ``experiment/experiment.py`` runs (from
+    """One configuration of a target task: what an experiment runs (from
     :func:`experiment.design.configurations`) and experiment.json records."""
 
     name: str  # directory name under runs/<task>/

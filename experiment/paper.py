@@ -1,6 +1,6 @@
 """The paper's constants, defined once (Liu and Jin, sections 3.2 and 5, Table 1).
 
-The experiment (``experiment/experiment.py``) scales its frame counts from these and the report
+The experiment (``experiment/design.py``) scales its frame counts from these and the report
 (``experiment/analysis.py``, ``experiment/claims.py``) reads its curves and claims against them;
 nothing else spells them.
 """

@@ -92,7 +92,7 @@ def run_learner(config: RunConfig, run_dir: Path, settings: ProcessSettings | No
     from learner.backends import BACKENDS
     from learner.server import LearnerServer
     from protocol.messages import arch_for
-    from protocol.transport import DEFAULT_ENDPOINT
+    from protocol.fields import DEFAULT_ENDPOINT
 
     settings = ProcessSettings.of(settings, **options)
     if "torch" in BACKENDS.get(settings.backend, ""):  # a numpy backend's process never loads torch
@@ -145,7 +145,7 @@ def run_game(config: RunConfig, endpoint: str | None = None, index: int = 0,
     training episode is recorded there for replays."""
     from game.client import GameClient
     from game.recording import EpisodeRecorder
-    from protocol.transport import DEFAULT_ENDPOINT
+    from protocol.fields import DEFAULT_ENDPOINT
 
     settings = ProcessSettings.of(settings, **options)
     endpoint = endpoint or settings.endpoint or DEFAULT_ENDPOINT

@@ -121,6 +121,13 @@ def _keys(path: Path, where: str, table: Any, schema: dict, required: tuple) -> 
             raise SpecError(f"spec {path}: {where}{key} must be a {want}, got {value!r}")
 
 
+# The shipped experiments: each is its spec file, experiment/specs/NAME.toml (named here, so that
+# the CLI offers them without parsing any). numpy-dqn (quick, smoke): the same dueling double DQN
+# (a parity test holds it to torch's), about twice as many updates/s as torch for the rays MLP on
+# one CPU thread.
+PROFILE_NAMES = ("quick", "smoke", "pixels", "paper")
+
+
 def shipped(name: str) -> Path:
     """The shipped spec file of profile ``name``."""
     return SPECS / f"{name}.toml"

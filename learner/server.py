@@ -1,9 +1,10 @@
 """The learner process's service: handshakes, ingest at a fixed update ratio, weights out.
 
 One loop, one thread, in a fixed order, which is what makes a run reproducible. Each turn of
-the serve loop receives one message (or, when none comes, sweeps for silent games), which only
-admits a game or marks state: a batch queued, a Bye noted, a session ended; then it calls the
-work once, in one place (``_work``): ingest what may be ingested in the mode's order, update,
+the serve loop receives one message (or, when none comes, sweeps for silent games), which never
+ingests or updates: it admits a game, answers what needs no training (a Welcome, an Error, the
+weights a request can have now, a probe Ack) or marks state (a batch queued, a Bye noted, a
+session ended); then it calls the work once, in one place (``_work``): ingest what may be ingested in the mode's order, update,
 snapshot, write states, finish the sessions that said Bye. Nothing calls the work but the loop.
 The pieces it decides with are pure: who may join and who is gone (``learner/sessions.py``),
 which weights a game is sent (``learner/weights.py``), what a state holds
@@ -379,8 +380,8 @@ class LearnerServer:
 
     # ------------------------------------------------------------------------------- endings
     def _end(self, identity: bytes, finished: bool) -> None:
-        """Close a session: the game finished, or it is gone (dropped; it may come back). Only
-        marks: the serve loop's work goes on with the others."""
+        """Close a session: the game finished, or it is gone (dropped; it may come back). Never
+        ingests or updates: the serve loop's work goes on with the others."""
         session = self.sessions.pop(identity)
         if not finished and session.stream.status == "active":
             session.stream.status, session.stream.since = "dropped", time.monotonic()
@@ -392,7 +393,7 @@ class LearnerServer:
     def _sweep(self) -> None:
         """End the sessions of dead games (``learner/sessions.py``'s liveness): gone, which a
         repeated Ack reveals at once, or hung. Drop the games expected back that have not come.
-        Only marks: the serve loop processes what this lets go on."""
+        Never ingests or updates: the serve loop processes what this lets go on."""
         now, limit = time.monotonic(), self.config.idle_timeout
         for identity, session in list(self.sessions.items()):
             if not due_probe(session, now):

@@ -44,6 +44,7 @@ import numpy as np
 
 PROTOCOL_VERSION = 2  # 2: resume fields in Hello, Welcome and Ack
 DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024  # [bytes] checked before unpacking
+DEFAULT_ENDPOINT = "tcp://127.0.0.1:5555"  # where a learner binds and a game connects unless told
 ERROR_CODES = ("bad_encoding", "bad_version", "unknown_kind", "bad_field", "too_large",
                "mismatch", "out_of_order", "internal")
 DTYPES = {"uint8": "|u1", "bool": "|b1", "float32": "<f4", "int64": "<i8"}

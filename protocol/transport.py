@@ -1,8 +1,9 @@
 """The sockets: a ZeroMQ ROUTER for the learner, a DEALER per game (PROTOCOL.md, "Sockets").
 
 Every message is one frame (the ROUTER adds and strips the peer's routing id). These classes only
-move bytes and decode them; what a message means is the business of ``learner/server.py`` and
-``game/client.py``. Every wait has a timeout, so a dead peer is detected, never waited on forever.
+move bytes and decode them; what a message means is the business of the learner's sessions and
+weight book (``learner/sessions.py``, ``learner/weights.py``) and of the game's uplink
+(``game/uplink.py``). Every wait has a timeout, so a dead peer is detected, never waited on forever.
 """
 
 from __future__ import annotations
@@ -15,7 +16,6 @@ from protocol.messages import Error, Message
 from protocol.monitor import HandshakeWatch
 from protocol.security import Security, check_endpoint, secure_client, secure_server
 
-DEFAULT_ENDPOINT = "tcp://127.0.0.1:5555"
 CLOSE_LINGER_MS = 1000  # [ms] the learner's socket, closing, waits this long at most for its sends
 
 
