@@ -43,12 +43,17 @@ def test_printable_escapes_controls_and_caps_the_length() -> None:
     assert "\n" not in printable("\r\n\t\x00\x7f\x9b") and len(printable("\x00" * 10, 8)) < 40
 
 
-def _fake_learner(endpoint: str, answer: Error | None) -> None:
-    """Bind ``endpoint``, take one Hello, answer it with ``answer`` (None: die at once), close."""
+def _fake_learner(endpoint: str, answer: Error | None, game: subprocess.Popen) -> None:  # type: ignore[type-arg]
+    """Bind ``endpoint``, take one Hello from ``game``, answer it with ``answer`` (None: die at
+    once), close. Without a Hello, the failure says what the game process said and did."""
     router = zmq.Context.instance().socket(zmq.ROUTER)
     router.bind(endpoint)
     try:
-        assert router.poll(60_000), "no Hello within 60 s"
+        if not router.poll(60_000):
+            game.kill()
+            out, err = game.communicate(timeout=30)
+            raise AssertionError(f"no Hello within 60 s; the game exited with {game.returncode} "
+                                 f"and said: {printable(out + err, 3000)}")
         identity, data = router.recv_multipart()
         assert isinstance(decode(data), Hello)
         if answer is not None:
@@ -65,7 +70,7 @@ def test_a_learners_error_text_cannot_forge_or_flood_the_games_console(config_pa
                             stderr=subprocess.PIPE, text=True)
     try:
         _fake_learner(endpoint, Error(code="mismatch", message=FORGED + "A" * 1_000_000,
-                                      in_reply_to="hello"))
+                                      in_reply_to="hello"), game)
         out, err = game.communicate(timeout=60)
     finally:
         game.kill()
@@ -133,7 +138,7 @@ def test_the_game_retries_its_first_handshake_when_the_learner_dies_before_its_w
                             stderr=subprocess.PIPE, text=True)
     learner = None
     try:
-        _fake_learner(endpoint, None)  # takes the Hello and dies
+        _fake_learner(endpoint, None, game)  # takes the Hello and dies
         learner = _learner(config_path, tmp_path / "run", endpoint)
         out, err = game.communicate(timeout=240)
         assert game.returncode == 0, out + err
