@@ -17,8 +17,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from game.client import env_spec
-from game.config import EnvConfig
+from game.config import EnvConfig, env_spec
 from game.env import CollisionAvoidanceEnv
 from learner.backends.torch_dqn import TorchDQN, build_network, torch_device
 from learner.config import DQNConfig

@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def null_learner(endpoint: str, config_json: str) -> None:
     """Acks everything at once and answers every GetWeights with the initial weights."""
     from experiment.config import from_dict
-    from game.client import env_spec
+    from game.config import env_spec
     from protocol.messages import (
         Ack, Bye, GetWeights, Hello, Transitions, Weights, WeightsMsg, Welcome, arch_for,
     )
@@ -87,7 +87,7 @@ def learner_alone(config: RunConfig, frames: int, warmup: int) -> float:
     """Learner ingest rate [frames/s] after ``warmup`` frames, from recorded game messages."""
     import torch
 
-    from game.client import env_spec
+    from game.config import env_spec
     from learner.backends import make_backend
     from learner.server import LearnerServer
     from learner.sessions import Session, Stream

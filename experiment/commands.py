@@ -175,7 +175,7 @@ def conformance() -> None:
 def conformance_learner(endpoint: str, config_path: Path) -> None:
     """Drive the learner at ENDPOINT as a scripted game and print each check."""
     from experiment.config import config_hash, load_config
-    from game.client import env_spec
+    from game.config import env_spec
     from protocol.conformance import check_learner
 
     config = load_config(config_path)
@@ -196,7 +196,7 @@ def conformance_learner(endpoint: str, config_path: Path) -> None:
 def conformance_game(endpoint: str, config_path: Path) -> None:
     """Act as a scripted learner on ENDPOINT and check the game that connects."""
     from experiment.config import load_config
-    from game.client import env_spec
+    from game.config import env_spec
     from protocol.conformance import check_game
 
     config = load_config(config_path)

@@ -88,7 +88,7 @@ def run_learner(config: RunConfig, run_dir: Path, settings: ProcessSettings | No
     (``learner/state.py``). ``listening`` is called with the endpoint once it is bound; the run's
     config.json is written only then, so a busy port or a refused run directory leaves nothing
     behind."""
-    from game.client import env_spec  # pure: builds the EnvSpec, imports no pygame
+    from game.config import env_spec  # pure: builds the EnvSpec, imports no pygame
     from learner.backends import BACKENDS
     from learner.server import LearnerServer
     from protocol.messages import arch_for

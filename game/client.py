@@ -165,4 +165,4 @@ class GameClient:
             f"frames/s | weights v{version:,}", force)
 
 
-__all__ = ["GameClient", "env_spec"]
+__all__ = ["GameClient"]

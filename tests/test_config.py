@@ -100,7 +100,7 @@ def test_loss_and_network_are_checked(field: str, value: str, message: str) -> N
 
 def test_the_profiles_networks_and_losses() -> None:
     # The paper profile is the paper's network and loss; pixels is quick's DQN on that network.
-    from game.client import env_spec
+    from game.config import env_spec
     from protocol.messages import arch_for
 
     for profile, network, loss in (("paper", "mnih2013_dueling_cnn", "squared"),
@@ -117,7 +117,7 @@ def test_the_profiles_networks_and_losses() -> None:
 
 
 def test_protocol_md_worked_example_is_what_the_code_computes() -> None:
-    from game.client import env_spec
+    from game.config import env_spec
     from protocol.fields import PROTOCOL_VERSION
 
     text = (Path(__file__).resolve().parents[1] / "PROTOCOL.md").read_text()

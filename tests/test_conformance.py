@@ -10,7 +10,7 @@ import pytest
 
 from experiment.config import config_hash, save_config
 from experiment.run import free_endpoint, run_game
-from game.client import env_spec
+from game.config import env_spec
 from game.policy import EpsilonSchedule
 from learner.backends import BACKENDS
 from protocol.conformance import check_game, check_learner, format_checks

@@ -11,7 +11,8 @@ import zmq
 
 from experiment.config import config_hash, quick_profile, with_overrides
 from experiment.run import free_endpoint
-from game.client import GameClient, env_spec
+from game.client import GameClient
+from game.config import env_spec
 from protocol.codec import decode, encode
 from protocol.messages import (
     Ack, Bye, Error, GetWeights, Hello, Transitions, Weights, WeightsMsg, Welcome, arch_for,

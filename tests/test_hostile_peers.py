@@ -186,7 +186,7 @@ def test_strangers_on_loopback_can_neither_squat_a_game_id_nor_take_a_place(tmp_
 
     from experiment.run import train
     from protocol import EnvSpec
-    from game.client import env_spec
+    from game.config import env_spec
 
     config = with_overrides(quick_profile(), **{
         "total_frames": 4_000, "learner.learning_starts": 500, "acting.weight_period": 250,
@@ -234,7 +234,7 @@ def test_an_impostors_hello_is_answered_and_the_learner_goes_on(config_path: Pat
                                                                 tmp_path: Path) -> None:
     """Hand-started, without keys: a Hello whose game_id is not its routing id used to stop the
     learner (exit 1) before its game joined. Now it is answered and the real game trains."""
-    from game.client import env_spec
+    from game.config import env_spec
     from experiment.config import load_config
 
     endpoint = free_endpoint()

@@ -6,7 +6,7 @@ import pytest
 from experiment.config import quick_profile, with_overrides
 from experiment.design import PROFILES, configurations, target_config
 from experiment.run import build_backend
-from game.client import env_spec
+from game.config import env_spec
 from protocol.checkpoint import CheckpointError, save_weights
 from protocol.messages import arch_for
 from protocol.models import init_params
