@@ -112,6 +112,23 @@ def bench_stability(seeds: int, frames: int, backend: str, out: Path | None,
         fail(str(exc))
 
 
+@bench.command("snapshots")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Directory of bench stability runs kept with learner.checkpoint_period set "
+                   "to the evaluation period.")
+@click.option("--ensemble", "k", type=click.IntRange(min=1), default=4, show_default=True,
+              help="Snapshots in the mean-Q ensemble.")
+def bench_snapshots(out: Path, k: int) -> None:
+    """Act with snapshots: a mean-Q ensemble of the last K, and the best point so far scored on
+    held-out layouts, against the newest weights (after the fact, on kept runs)."""
+    from benchmarks.snapshot_policies import main
+
+    try:
+        main(out, k)
+    except (ValueError, FileNotFoundError) as exc:
+        fail(str(exc))
+
+
 @bench.command("replay")
 def bench_replay() -> None:
     """Bytes per stored pixel transition in replay at the paper's capacity."""

@@ -38,6 +38,7 @@ DEFAULT_DEVICE = "auto"
 MIN_MESSAGE_BYTES, MAX_MESSAGE_BYTES = 64 * 2**10, 2**30
 LOSSES = ("huber", "squared")
 NETWORKS = ("auto", *ARCH_NAMES)
+MAX_N_STEP = 100  # [steps] bound of DQNConfig.n_step
 MAX_LAYERS, MAX_UNITS = 64, 16_384  # bounds of DQNConfig.hidden (16,384² floats: 1 GB a layer)
 # Fields added after runs were kept: at their default they are left out of the config hash, so a
 # run written before them keeps its hash (``experiment.config.config_hash``).
@@ -75,6 +76,18 @@ class DQNConfig:
     # The network (protocol.models): "auto" (the MLP for rays, mnih2013_dueling_cnn for pixels)
     # or an architecture by name.
     network: str = field(default="auto", metadata=LATER)
+    # [steps] k-step returns (Sutton 1988; Rainbow's n = 3): the target sums up to n_step
+    # discounted rewards and bootstraps gamma^k from s_{t+k}, cut short at an episode's end.
+    n_step: int = field(default=1, metadata=LATER)
+    # Munchausen DQN (Vieillard et al. 2020), 0: off. The entropy temperature tau of the soft
+    # policy pi = softmax(Q_target / tau) [scaled reward units]; the target becomes
+    #   r + munchausen_alpha * clip(tau log pi(a|s), munchausen_clip, 0)
+    #     + gamma^k (1 - terminated) sum_a' pi(a'|s') (Q_target(s', a') - tau log pi(a'|s'))
+    # in place of the double-DQN max (it is a soft, KL-regularised relative of advantage
+    # learning, which it excludes).
+    munchausen_tau: float = field(default=0.0, metadata=LATER)
+    munchausen_alpha: float = field(default=0.9, metadata=LATER)
+    munchausen_clip: float = field(default=-1.0, metadata=LATER)  # [scaled reward] l_0 < 0
 
     def __post_init__(self) -> None:
         for name in ("lr", "huber_delta", "grad_clip_norm", "reward_scale", "adam_eps"):
@@ -94,6 +107,20 @@ class DQNConfig:
             value = getattr(self, name)
             if type(value) is not int or value < 1:
                 raise ValueError(f"DQNConfig.{name} must be an int >= 1, got {value!r}")
+        if type(self.n_step) is not int or not 1 <= self.n_step <= MAX_N_STEP:
+            raise ValueError(f"DQNConfig.n_step must be an int in [1, {MAX_N_STEP}], got "
+                             f"{self.n_step!r}")
+        for name, low, high in (("munchausen_tau", 0.0, 10.0), ("munchausen_alpha", 0.0, 1.0)):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not low <= value <= high:
+                raise ValueError(f"DQNConfig.{name} must be in [{low}, {high}], got {value!r}")
+        if not isinstance(self.munchausen_clip, (int, float)) or \
+                not -1e3 <= self.munchausen_clip < 0:
+            raise ValueError(f"DQNConfig.munchausen_clip must be in [-1000, 0), got "
+                             f"{self.munchausen_clip!r}")
+        if self.munchausen_tau and self.al_alpha:
+            raise ValueError("DQNConfig: munchausen_tau > 0 replaces advantage learning; set "
+                             "al_alpha to 0 with it")
         if self.loss not in LOSSES:
             raise ValueError(f"DQNConfig.loss must be one of {LOSSES}, got {self.loss!r}")
         if self.network not in NETWORKS:

@@ -34,7 +34,7 @@ or 2.8 GB for separate stacks).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -55,6 +55,9 @@ class Batch:
     next_obs: np.ndarray  # [frame units] (B, *obs_shape), frame dtype
     terminated: np.ndarray  # [0/1] (B,) float32; 1.0 only for true terminals (no bootstrap)
     truncated: np.ndarray  # [0/1] (B,) float32; time limit (still bootstraps)
+    # [1] (B,) float32, gamma^k for a k-step return (``rewards`` then holds the discounted sum
+    # of k rewards and ``next_obs`` is s_{t+k}); None: one step, the backend's gamma.
+    discount: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         b = self.actions.shape[0] if self.actions.ndim == 1 else -1
@@ -70,6 +73,10 @@ class Batch:
             value = getattr(self, name)
             if value.shape != (b,) or value.dtype != dtype:
                 raise ValueError(f"Batch.{name} must be ({b},) {np.dtype(dtype)}, got {value.shape} {value.dtype}")
+        if self.discount is not None and (self.discount.shape != (b,)
+                                          or self.discount.dtype != np.float32):
+            raise ValueError(f"Batch.discount must be None or ({b},) float32, got "
+                             f"{self.discount.shape} {self.discount.dtype}")
 
     @property
     def batch_size(self) -> int:
@@ -207,8 +214,10 @@ class FrameReplay:
         needed_from = np.maximum(self._episode_first[s], idx - self.stack + 1)
         return inside & (self._flags[s] & HAS_TRANSITION != 0) & (needed_from >= lo)
 
-    def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
-        """Draw `batch_size` transitions uniformly (with replacement) from the valid ones."""
+    def sample(self, batch_size: int, rng: np.random.Generator, n_step: int = 1,
+               gamma: float = 1.0) -> Batch:
+        """Draw `batch_size` transitions uniformly (with replacement) from the valid ones; with
+        ``n_step`` > 1, as k-step returns (see `n_step_returns`)."""
         if not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
         if self._count == 0:
@@ -218,38 +227,78 @@ class FrameReplay:
         if 4 * self._count < span:
             # Rare (mostly zero-step episodes): rejection would need many rounds; enumerate.
             valid = lo + np.flatnonzero(self.is_valid(np.arange(lo, hi - 1)))
-            return self._gather(valid[rng.integers(0, valid.size, size=batch_size)])
+            return self._gather(valid[rng.integers(0, valid.size, size=batch_size)], n_step, gamma)
         chunks, have = [], 0
         while have < batch_size:
             candidates = rng.integers(lo, hi - 1, size=batch_size)
             candidates = candidates[self.is_valid(candidates)]
             chunks.append(candidates)
             have += candidates.size
-        return self._gather(chunks[0] if len(chunks) == 1 else np.concatenate(chunks)[:batch_size])
+        return self._gather(chunks[0] if len(chunks) == 1 else np.concatenate(chunks)[:batch_size],
+                            n_step, gamma)
 
-    def batch_at(self, indices: np.ndarray) -> Batch:
-        """The transitions at absolute `indices` (all must be valid), stacks rebuilt."""
+    def batch_at(self, indices: np.ndarray, n_step: int = 1, gamma: float = 1.0) -> Batch:
+        """The transitions at absolute `indices` (all must be valid), stacks rebuilt; k-step
+        returns as `sample` makes them."""
         idx = np.asarray(indices, np.int64)
         if idx.ndim != 1 or idx.size == 0 or not self.is_valid(idx).all():
             raise ValueError("batch_at needs a non-empty 1-d array of valid absolute indices")
-        return self._gather(idx)
+        return self._gather(idx, n_step, gamma)
 
-    def _gather(self, idx: np.ndarray) -> Batch:
+    def _gather(self, idx: np.ndarray, n_step: int = 1, gamma: float = 1.0) -> Batch:
         """batch_at without the validity check (sample has just done it)."""
         s = idx % self.capacity
+        if n_step > 1:
+            rewards, flags, end, discount = self.n_step_returns(idx, n_step, gamma)
+        else:
+            rewards, flags, end, discount = self._rewards[s], self._flags[s], idx + 1, None
         # Frame indices for stack+1 frames serve both obs ([:-1]) and next_obs ([1:]); clamping
-        # to episode_first repeats f_0 instead of reaching into the previous episode.
-        offsets = np.arange(1 - self.stack, 2)
-        frame_idx = np.maximum(idx[:, None] + offsets, self._episode_first[s][:, None]) % self.capacity
+        # to episode_first repeats f_0 instead of reaching into the previous episode. A k-step
+        # next_obs ends at frame t+k instead of t+1 (same episode, so the same clamp).
+        first = self._episode_first[s][:, None]
+        offsets = np.arange(1 - self.stack, 1)
+        obs_idx = np.maximum(idx[:, None] + offsets, first) % self.capacity
+        next_idx = np.maximum(end[:, None] + offsets, first) % self.capacity
         if self.stack == 1:
-            obs, next_obs = self._frames[frame_idx[:, 0]], self._frames[frame_idx[:, 1]]
-        else:  # two gathers straight into contiguous arrays beat one gather plus two copies
-            obs, next_obs = self._frames[frame_idx[:, :-1]], self._frames[frame_idx[:, 1:]]
-        flags = self._flags[s]
+            obs, next_obs = self._frames[obs_idx[:, 0]], self._frames[next_idx[:, 0]]
+        else:
+            obs, next_obs = self._frames[obs_idx], self._frames[next_idx]
         return Batch(obs=obs, actions=self._actions[s].astype(np.int64),
-                     rewards=self._rewards[s], next_obs=next_obs,
+                     rewards=rewards, next_obs=next_obs,
                      terminated=((flags & TERMINATED) != 0).astype(np.float32),
-                     truncated=((flags & TRUNCATED) != 0).astype(np.float32))
+                     truncated=((flags & TRUNCATED) != 0).astype(np.float32), discount=discount)
+
+    def n_step_returns(self, idx: np.ndarray, n_step: int, gamma: float
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """k-step returns of the valid transitions at absolute ``idx``, k <= ``n_step``.
+
+        For each t, k grows while step t+k-1 neither terminated nor was truncated and frame t+k
+        has a transition of its own (so the episode goes on and frame t+k+1 is stored). It
+        stops early at an episode's end, at the newest stored frame, and where an episode was
+        cut off by the next reset. Returns (sum_{j<k} gamma^j r_{t+j} float32, the flags of
+        step t+k-1, the absolute index t+k of the bootstrap frame, gamma^k float32).
+
+        Easy to miss: a return cut at a truncated step still bootstraps from the frame after it
+        (gamma^k times its value); only a terminated one does not (the backend reads
+        ``terminated``).
+        """
+        s = idx % self.capacity
+        rewards = self._rewards[s].copy()
+        flags = self._flags[s].copy()
+        steps = np.ones(idx.shape, np.int64)
+        ended = TERMINATED | TRUNCATED
+        going = (flags & ended) == 0
+        for k in range(1, n_step):
+            # Inductively idx + k <= newest frame: step idx + k - 1 had a transition.
+            nxt = (idx + k) % self.capacity
+            going &= (self._flags[nxt] & HAS_TRANSITION) != 0
+            rewards = np.where(going, rewards + np.float32(gamma ** k) * self._rewards[nxt],
+                               rewards).astype(np.float32)
+            flags = np.where(going, self._flags[nxt], flags)
+            steps += going
+            going &= (self._flags[nxt] & ended) == 0
+        discount = (np.float64(gamma) ** steps).astype(np.float32)
+        return rewards, flags, idx + steps, discount
 
     # ----------------------------------------------------------------------------- checkpoint
     def state_dict(self) -> dict[str, np.ndarray | int]:
@@ -293,17 +342,44 @@ def bytes_per_transition(replay: FrameReplay) -> float:
 
 
 def td_target(rewards: np.ndarray, next_q_online: np.ndarray, next_q_target: np.ndarray,
-              terminated: np.ndarray, gamma: float) -> np.ndarray:
+              terminated: np.ndarray, gamma: float | np.ndarray) -> np.ndarray:
     """Double-DQN target y = r + gamma * (1 - terminated) * Q_target(s', argmax_a Q_online(s', a)).
 
     Numpy reference (the torch backend has its own for training). Shapes: rewards and terminated
-    (B,), next_q_* (B, A).
+    (B,), next_q_* (B, A); ``gamma`` a number, or (B,) gamma^k for k-step returns
+    (``Batch.discount``).
     """
     best = np.argmax(next_q_online, axis=1)  # the online net selects, the target net evaluates
     next_value = np.take_along_axis(next_q_target, best[:, None], axis=1)[:, 0]
     # Easy to miss: only a true terminal stops bootstrapping. A truncated (time-limit) step is
     # not an end of the MDP, so it still bootstraps; that is why `truncated` is not an argument.
     return rewards + gamma * (1.0 - terminated) * next_value
+
+
+def munchausen_target(rewards: np.ndarray, q_target_s: np.ndarray, next_q_target: np.ndarray,
+                      actions: np.ndarray, terminated: np.ndarray, gamma: float | np.ndarray,
+                      tau: float, alpha: float, clip: float) -> np.ndarray:
+    """Munchausen-DQN target (Vieillard et al. 2020), numpy reference; float32 throughout:
+
+        y = r + alpha clip(tau log pi(a|s), clip, 0)
+              + gamma (1 - terminated) sum_a' pi(a'|s') (Q(s', a') - tau log pi(a'|s'))
+
+    with pi = softmax(Q_target / tau) on s and s'. Shapes as `td_target`; actions (B,) int.
+    """
+    f32 = np.float32
+    log_pi_s = log_softmax(q_target_s, tau)
+    taken = log_pi_s[np.arange(len(actions)), actions]
+    bonus = f32(alpha) * np.clip(f32(tau) * taken, f32(clip), f32(0))
+    log_pi_next = log_softmax(next_q_target, tau)
+    soft_value = (np.exp(log_pi_next) * (next_q_target - f32(tau) * log_pi_next)).sum(axis=1)
+    return rewards + bonus + gamma * (1.0 - terminated) * soft_value
+
+
+def log_softmax(q: np.ndarray, tau: float) -> np.ndarray:
+    """log softmax(q / tau) along the actions (B, A), shifted by the row's max for stability."""
+    z = q / q.dtype.type(tau)
+    z = z - z.max(axis=1, keepdims=True)
+    return z - np.log(np.exp(z).sum(axis=1, keepdims=True))
 
 
 class ShardedReplay:
@@ -340,15 +416,18 @@ class ShardedReplay:
     def nbytes(self) -> int:
         return sum(shard.nbytes for shard in self.shards.values())
 
-    def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
+    def sample(self, batch_size: int, rng: np.random.Generator, n_step: int = 1,
+               gamma: float = 1.0) -> Batch:
         shards = [self.shards[game] for game in sorted(self.shards) if len(self.shards[game])]
         if len(shards) == 1:
-            return shards[0].sample(batch_size, rng)
+            return shards[0].sample(batch_size, rng, n_step, gamma)
         if not shards:
             raise ValueError("cannot sample from a replay with no valid transitions")
         sizes = np.array([len(shard) for shard in shards], dtype=np.float64)
         counts = rng.multinomial(batch_size, sizes / sizes.sum())
-        parts = [shard.sample(int(c), rng) for shard, c in zip(shards, counts) if c]
-        return Batch(*(np.concatenate([getattr(p, name) for p in parts])
-                       for name in ("obs", "actions", "rewards", "next_obs", "terminated",
-                                    "truncated")))
+        parts = [shard.sample(int(c), rng, n_step, gamma) for shard, c in zip(shards, counts)
+                 if c]
+        columns = {f.name: np.concatenate([getattr(p, f.name) for p in parts])
+                   for f in fields(Batch) if f.name != "discount"}
+        discount = None if n_step == 1 else np.concatenate([p.discount for p in parts])
+        return Batch(**columns, discount=discount)

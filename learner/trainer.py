@@ -86,8 +86,9 @@ class Trainer:
 
     def update(self) -> None:
         try:
+            dqn = self.config.dqn
             self.last_update = self.backend.update(
-                self.replay.sample(self.backend.batch_size, self.rng))
+                self.replay.sample(self.backend.batch_size, self.rng, dqn.n_step, dqn.gamma))
         except NonFiniteUpdate as exc:
             # Our own numbers, not the peer's: the run stops with the last good weights, which
             # are never published or saved as final; the states on disk are untouched.

@@ -17,6 +17,8 @@ top two Q(s', .) within 1e-5 of each other. Both trajectories are correct; only 
 
 from __future__ import annotations
 
+import dataclasses
+
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -152,21 +154,28 @@ def screened_batch(arch: ArchSpec, params: dict[str, np.ndarray], rng: np.random
     (10.0, 100, {"al_alpha": 0.9}),
     (10.0, 100, {"al_alpha": 0.9, "target_update_period": 1, "target_tau": 0.05,
                  "policy_net": "target"}),
-    (10.0, 100, {"loss": "squared"})],
+    (10.0, 100, {"loss": "squared"}),
+    (10.0, 100, {"munchausen_tau": 0.03, "target_update_period": 1, "target_tau": 0.05}),
+    (10.0, 100, {"al_alpha": 0.9, "k_step_discount": True})],
     ids=["clip-idle", "clip-binds", "polyak-eps", "advantage-learning", "policy-is-target",
-         "squared-loss"])
+         "squared-loss", "munchausen", "k-step-discount"])
 def test_matches_torch_dqn_after_1_10_100_updates(one_torch_thread: object, grad_clip_norm: float,
                                                    updates: int, polyak: dict) -> None:
     """Clipping binds at 0.25 on every step (norms 0.5..1); 10 updates check that branch.
     polyak-eps: a target averaged at every update, and another Adam epsilon."""
     from learner.backends.torch_dqn import TorchDQN
 
+    options = dict(polyak)
+    k_step = options.pop("k_step_discount", False)  # batches of k-step returns, k in 1..3
     config = DQNConfig(**{"target_update_period": 25,  # 4 syncs by 100
-                          "grad_clip_norm": grad_clip_norm, **polyak})
+                          "grad_clip_norm": grad_clip_norm, **options})
     ours, reference = NumpyDQN(RAYS, config, seed=0), TorchDQN(RAYS, config, seed=0)
     rng = np.random.default_rng(0)
     for n in range(1, updates + 1):
         batch = screened_batch(RAYS, ours.params(), rng)
+        if k_step:
+            batch = dataclasses.replace(batch, discount=(config.gamma ** rng.integers(
+                1, 4, batch.batch_size)).astype(np.float32))
         got, want = ours.update(batch), reference.update(batch)
         assert got.keys() == want.keys()
         for key in want:
@@ -423,3 +432,61 @@ def test_a_non_finite_update_changes_nothing_and_says_so(one_torch_thread: objec
     for key in before:
         assert np.array_equal(np.asarray(after[key]), np.asarray(before[key])), key
     assert agent.update(good[2]) == twin.update(good[2])  # it goes on as if nothing happened
+
+
+def test_munchausen_target_from_the_target_nets_soft_policy() -> None:
+    """r + alpha clip(tau log pi(a|s), l0, 0) + gamma sum pi(a'|s') (Q(s', a') - tau log pi),
+    pi = softmax(Q_target / tau), computed here from protocol q_values in float64."""
+    tau, alpha, clip = 0.5, 0.9, -1.0
+    config = DQNConfig(reward_scale=0.001, gamma=0.9, target_update_period=1000,
+                       munchausen_tau=tau, munchausen_alpha=alpha, munchausen_clip=clip)
+    agent = NumpyDQN(SMALL, config, seed=3)
+    other = init_params(SMALL, np.random.default_rng(4))
+    agent.load_state_dict({**agent.state_dict(), **{f"target.{k}": v for k, v in other.items()}})
+    online, target = agent.params(), target_params(agent)
+    batch = random_batch(SMALL, 64, np.random.default_rng(5))
+    rows = np.arange(64)
+
+    def log_pi(q: np.ndarray) -> np.ndarray:
+        z = q.astype(np.float64) / tau
+        return z - np.log(np.exp(z).sum(1, keepdims=True))
+
+    q_s, q_next = (q_values(SMALL, target, o) for o in (batch.obs, batch.next_obs))
+    bonus = alpha * np.clip(tau * log_pi(q_s)[rows, batch.actions], clip, 0)
+    soft = (np.exp(log_pi(q_next)) * (q_next - tau * log_pi(q_next))).sum(1)
+    y = 0.001 * batch.rewards + bonus + 0.9 * (1.0 - batch.terminated) * soft
+    assert (bonus < 0).all() and (bonus > clip * alpha).any()  # both sides of the clip matter
+    q_sa = q_values(SMALL, online, batch.obs)[rows, batch.actions]
+    expected = huber(q_sa - y, config.huber_delta)[0]
+    no_bonus = huber(q_sa - (y - bonus), config.huber_delta)[0]
+    assert agent.update(batch)["loss"] == pytest.approx(expected, rel=1e-5)
+    assert abs(no_bonus - expected) > 1e-3 * expected  # 100x the tolerance above
+
+
+def test_k_step_discount_replaces_gamma_per_transition() -> None:
+    """With Batch.discount, y = r + discount (1 - terminated) Q_target(s', argmax Q_online)."""
+    config = DQNConfig(reward_scale=0.001, gamma=0.9, target_update_period=1000)
+    agent = NumpyDQN(SMALL, config, seed=3)
+    online, target = agent.params(), target_params(agent)
+    batch = random_batch(SMALL, 64, np.random.default_rng(6))
+    discount = (0.9 ** np.random.default_rng(7).integers(1, 6, 64)).astype(np.float32)
+    rows = np.arange(64)
+    q_next_online, q_next_target = (q_values(SMALL, p, batch.next_obs) for p in (online, target))
+    double = np.take_along_axis(q_next_target, q_next_online.argmax(1)[:, None], 1)[:, 0]
+    q_sa = q_values(SMALL, online, batch.obs)[rows, batch.actions]
+    y = 0.001 * batch.rewards + discount * (1.0 - batch.terminated) * double
+    one_step = 0.001 * batch.rewards + 0.9 * (1.0 - batch.terminated) * double
+    expected = huber(q_sa - y, config.huber_delta)[0]
+    got = agent.update(dataclasses.replace(batch, discount=discount))["loss"]
+    assert got == pytest.approx(expected, rel=1e-5)
+    assert abs(huber(q_sa - one_step, config.huber_delta)[0] - expected) > 0.01 * expected
+
+
+@pytest.mark.parametrize("field, value", [("n_step", 0), ("n_step", 101), ("n_step", 2.0),
+                                          ("munchausen_tau", -0.1), ("munchausen_alpha", 1.5),
+                                          ("munchausen_clip", 0.0)])
+def test_new_target_options_are_validated(field: str, value: object) -> None:
+    with pytest.raises(ValueError, match=field):
+        DQNConfig(**{field: value})
+    with pytest.raises(ValueError, match="al_alpha"):
+        DQNConfig(munchausen_tau=0.03, al_alpha=0.9)

@@ -315,3 +315,78 @@ def test_bad_inputs_fail_loudly() -> None:
     with pytest.raises(ValueError, match="actions"):
         Batch(np.zeros((2, 3), np.float32), np.zeros(2, np.int32), np.zeros(2, np.float32),
               np.zeros((2, 3), np.float32), np.zeros(2, np.float32), np.zeros(2, np.float32))
+
+
+# --------------------------------------------------------------------------- k-step returns
+def expected_n_step(rec: Recorder, fid: int, n: int, gamma: float
+                    ) -> tuple[float, int, bool, bool, int]:
+    """Ground truth from the recorder alone: (return, bootstrap frame id, terminated, truncated,
+    k) of the k-step return at frame ``fid``, k <= n, cut at an episode's end or the last frame
+    stored with a transition of its own."""
+    episode, t = rec.frames[fid]
+    ids = rec.episodes[episode]
+    total, k = 0.0, 0
+    while k < n:
+        here = ids[t + k]
+        if here not in rec.steps:  # no transition at this frame: the return stops before it
+            break
+        _, reward, terminated, truncated = rec.steps[here]
+        total += gamma ** k * reward
+        k += 1
+        if terminated or truncated:
+            return total, ids[t + k], terminated, truncated, k
+    _, _, terminated, truncated = rec.steps[ids[t + k - 1]]
+    return total, ids[t + k], terminated, truncated, k
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 5])
+@pytest.mark.parametrize("stack", [1, 4])
+def test_n_step_returns_match_the_recorded_episodes(n: int, stack: int) -> None:
+    """Sums, bootstrap frames (stacked, never across episodes), flags and gamma^k, against the
+    ground truth, with terminated, truncated and cut-off episodes, the open last episode and a
+    wrapped buffer."""
+    gamma = 0.9
+    rec = Recorder(capacity=97, stack=stack)
+    rng = np.random.default_rng(n + 10 * stack)
+    for _ in range(45):
+        rec.first()
+        for t in range(int(rng.integers(0, 9))):
+            end = rng.random()
+            rec.step(int(rng.integers(0, 5)), float(rng.integers(-3, 4)),
+                     terminated=bool(end < 0.12), truncated=bool(0.12 <= end < 0.2))
+            if not rec.open:
+                break
+    lo, hi = rec.replay.window
+    idx = lo + np.flatnonzero(rec.replay.is_valid(np.arange(lo, hi - 1)))
+    batch = rec.replay.batch_at(idx, n_step=n, gamma=gamma)
+    assert (batch.discount is None) == (n == 1)
+    next_ids, next_eps = rec.decode(batch.next_obs)
+    obs_ids, _ = rec.decode(batch.obs)
+    seen_k = set()
+    for row, fid in enumerate(idx.tolist()):
+        total, boot, terminated, truncated, k = expected_n_step(rec, fid, n, gamma)
+        seen_k.add(k)
+        episode, t = rec.frames[fid]
+        assert obs_ids[row].tolist() == rec.stack_ids(episode, t)
+        assert next_ids[row].tolist() == rec.stack_ids(episode, t + k), (fid, k)
+        assert (next_eps[row] == episode).all()
+        assert batch.rewards[row] == pytest.approx(total, rel=1e-6, abs=1e-6)
+        assert (batch.terminated[row], batch.truncated[row]) == (float(terminated), float(truncated))
+        want = gamma ** k if n > 1 else None
+        assert want is None or batch.discount[row] == pytest.approx(want, rel=1e-6)
+    assert max(seen_k) == n and (n == 1 or 1 in seen_k)  # full and cut-short returns both met
+
+
+def test_one_step_sampling_is_unchanged_by_the_k_step_path() -> None:
+    """n_step 1 draws and builds exactly the batches it always did (no discount column)."""
+    rec = Recorder(capacity=200, stack=4)
+    for e in range(30):
+        rec.first()
+        for t in range(6):
+            rec.step(t % 5, float(t - e), terminated=t == 5)
+    a = rec.replay.sample(64, np.random.default_rng(3))
+    b = rec.replay.sample(64, np.random.default_rng(3), n_step=1, gamma=0.5)
+    for name in ("obs", "actions", "rewards", "next_obs", "terminated", "truncated"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    assert a.discount is None and b.discount is None
+    rec.check(a)

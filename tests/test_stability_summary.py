@@ -39,3 +39,26 @@ def test_set_values_are_json_or_strings():
         "learner.dqn.al_alpha": 0, "learner.dqn.policy_net": "online"}
     with pytest.raises(ValueError, match="KEY=VALUE"):
         parse_sets(("nonsense",))
+
+
+def test_collapses_and_the_lowest_point_after_the_first_90_are_counted(tmp_path, capsys):
+    frames = list(range(2_500, 60_001, 2_500))
+    # s0 climbs to 60%, falls to 10% (a collapse at 30k), then holds 100% late
+    write_run(tmp_path, 0, {f: (0.6 if f < 30_000 else 0.1 if f == 30_000 else 1.0)
+                            for f in frames})
+    # s1 never reaches 50%: its fall to 0 is no collapse
+    write_run(tmp_path, 1, {f: (0.4 if f % 5_000 else 0.0) for f in frames})
+    # s2 reaches 92% at 20k, dips to 0.2 (not <= 10%: no collapse) at 45k
+    write_run(tmp_path, 2, {f: (0.0 if f < 20_000 else 0.2 if f == 45_000 else 0.92)
+                            for f in frames})
+    got = summarise(tmp_path, hold_to=60_000)
+    assert [r["collapse_frame"] for r in got["rows"]] == [30_000, None, None]
+    assert got["collapses"] == 1 and got["runs"] == 3
+    assert got["rows"][0]["lowest_after_hold"] == 1.0  # first 90% at 32.5k, never lower after
+    assert got["rows"][1]["lowest_after_hold"] is None  # never reached 90%
+    assert got["rows"][2]["lowest_after_hold"] == 0.2
+    assert got["holding"] == 1 and got["late_points"] == 27 and got["late_points_held"] == 17
+    assert got["late_min_worst"] == 0.0
+    out = capsys.readouterr().out
+    assert "collapses (>= 50%, later <= 10%): 1 of 3 runs" in out
+    assert "late points >= 90%: 17 of 27" in out

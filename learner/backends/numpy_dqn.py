@@ -6,6 +6,8 @@ refused (use torch-dqn). One `NumpyDQN.update(batch)` is one Adam step:
 
     y    = reward_scale * r + gamma * (1 - terminated) * Q_target(s', argmax_a Q_online(s', a))
            - al_alpha * (max_b Q_target(s, b) - Q_target(s, a))      (advantage learning; 0: off)
+    (k-step returns: r is the batch's discounted k-step sum and gamma its gamma^k, Batch.discount;
+    Munchausen, munchausen_tau > 0: `learner.replay.munchausen_target` instead of the max term)
     loss = mean_B Huber_delta(Q_online(s, a) - y)
     clip the global gradient L2 norm to grad_clip_norm; Adam step (torch's, bias-corrected);
     every target_update_period updates: target <- target + tau (online - target)
@@ -45,7 +47,7 @@ import numpy as np
 
 from learner.backends import check_finite
 from learner.config import DQNConfig
-from learner.replay import Batch, td_target
+from learner.replay import Batch, munchausen_target, td_target
 from protocol.models import init_params, param_shapes
 
 
@@ -209,13 +211,19 @@ class NumpyDQN:
         both[:n], both[n:] = batch.obs, batch.next_obs
         q = dueling(forward(self._layers, both, acts))  # rows [:n] Q(s, .), rows [n:] Q(s', .)
         rows = np.arange(n)
-        if cfg.al_alpha:  # the target net on s too, for the advantage-learning term
+        if cfg.al_alpha or cfg.munchausen_tau:  # the target net on s too
             q_target = dueling(forward(self._target_layers, both, self._al_buffers(n)))
             next_q_target = q_target[n:]
         else:
             next_q_target = dueling(forward(self._target_layers, batch.next_obs, target_acts))
-        target = td_target(batch.rewards * np.float32(cfg.reward_scale), q[n:], next_q_target,
-                           batch.terminated, cfg.gamma)
+        rewards = batch.rewards * np.float32(cfg.reward_scale)
+        gamma = cfg.gamma if batch.discount is None else batch.discount  # gamma^k, k-step
+        if cfg.munchausen_tau:
+            target = munchausen_target(rewards, q_target[:n], next_q_target, batch.actions,
+                                       batch.terminated, gamma, cfg.munchausen_tau,
+                                       cfg.munchausen_alpha, cfg.munchausen_clip)
+        else:
+            target = td_target(rewards, q[n:], next_q_target, batch.terminated, gamma)
         if cfg.al_alpha:
             gap = q_target[:n].max(axis=1) - q_target[rows, batch.actions]
             target -= np.float32(cfg.al_alpha) * gap

@@ -13,6 +13,8 @@ One `TorchDQN.update(batch)` is one Adam step:
 
     y    = reward_scale * r + gamma * (1 - terminated) * Q_target(s', argmax_a Q_online(s', a))
            - al_alpha * (max_b Q_target(s, b) - Q_target(s, a))      (advantage learning; 0: off)
+    (k-step returns: r is the batch's discounted k-step sum and gamma its gamma^k, Batch.discount;
+    Munchausen, munchausen_tau > 0: `learner.replay.munchausen_target` instead of the max term)
     loss = mean_B Huber_delta(Q_online(s, a) - y)      (config.loss "huber")
          or mean_B (Q_online(s, a) - y)^2             (config.loss "squared", the paper's)
     clip the global gradient L2 norm to grad_clip_norm; Adam step;
@@ -187,12 +189,24 @@ def import_params(net: nn.Module, params: Mapping[str, np.ndarray]) -> None:
 
 
 def td_target(rewards: torch.Tensor, next_q_online: torch.Tensor, next_q_target: torch.Tensor,
-              terminated: torch.Tensor, gamma: float) -> torch.Tensor:
+              terminated: torch.Tensor, gamma: float | torch.Tensor) -> torch.Tensor:
     """Double-DQN target (torch twin of `learner.replay.td_target`): rewards (B,), next_q_* (B, A)."""
     best = next_q_online.argmax(dim=1, keepdim=True)  # online selects, target evaluates
     next_value = next_q_target.gather(1, best).squeeze(1)
     # Easy to miss: only a true terminal stops bootstrapping; a truncated step still bootstraps.
     return rewards + gamma * (1.0 - terminated) * next_value
+
+
+def munchausen_target(rewards: torch.Tensor, q_target_s: torch.Tensor,
+                      next_q_target: torch.Tensor, actions: torch.Tensor,
+                      terminated: torch.Tensor, gamma: float | torch.Tensor, tau: float,
+                      alpha: float, clip: float) -> torch.Tensor:
+    """Munchausen-DQN target (torch twin of `learner.replay.munchausen_target`)."""
+    log_pi_s = torch.log_softmax(q_target_s / tau, dim=1)
+    bonus = alpha * (tau * log_pi_s.gather(1, actions[:, None])[:, 0]).clamp(clip, 0.0)
+    log_pi_next = torch.log_softmax(next_q_target / tau, dim=1)
+    soft_value = (log_pi_next.exp() * (next_q_target - tau * log_pi_next)).sum(dim=1)
+    return rewards + bonus + gamma * (1.0 - terminated) * soft_value
 
 
 def torch_device(device: str) -> torch.device:
@@ -245,13 +259,20 @@ class TorchDQN:
         next_obs = online.prepare(self._tensor(batch.next_obs))
         actions = self._tensor(batch.actions)
         with torch.no_grad():
-            if cfg.al_alpha:  # the target net on s too, for the advantage-learning term
+            if cfg.al_alpha or cfg.munchausen_tau:  # the target net on s too
                 q_target_s, next_q_target = target_net.body(obs), target_net.body(next_obs)
             else:
                 next_q_target = target_net.body(next_obs)
-            target = td_target(self._tensor(batch.rewards) * cfg.reward_scale,
-                               online.body(next_obs), next_q_target,
-                               self._tensor(batch.terminated), cfg.gamma)
+            rewards = self._tensor(batch.rewards) * cfg.reward_scale
+            terminated = self._tensor(batch.terminated)
+            gamma = cfg.gamma if batch.discount is None else self._tensor(batch.discount)
+            if cfg.munchausen_tau:
+                target = munchausen_target(rewards, q_target_s, next_q_target, actions,
+                                           terminated, gamma, cfg.munchausen_tau,
+                                           cfg.munchausen_alpha, cfg.munchausen_clip)
+            else:
+                target = td_target(rewards, online.body(next_obs), next_q_target, terminated,
+                                   gamma)
             if cfg.al_alpha:
                 gap = q_target_s.max(dim=1).values - q_target_s.gather(1, actions[:, None])[:, 0]
                 target = target - cfg.al_alpha * gap
