@@ -88,6 +88,10 @@ class DQNConfig:
     munchausen_tau: float = field(default=0.0, metadata=LATER)
     munchausen_alpha: float = field(default=0.9, metadata=LATER)
     munchausen_clip: float = field(default=-1.0, metadata=LATER)  # [scaled reward] l_0 < 0
+    # Prioritised replay (Schaul et al. 2016, proportional), 0: uniform. Transitions are drawn
+    # with probability ~ (|TD error| + 1e-6)^alpha and their losses weighted by (N P)^-alpha over
+    # the batch's largest (beta = alpha, Dopamine's Rainbow uses 0.5 for both); one game only.
+    priority_alpha: float = field(default=0.0, metadata=LATER)
 
     def __post_init__(self) -> None:
         for name in ("lr", "huber_delta", "grad_clip_norm", "reward_scale", "adam_eps"):
@@ -118,6 +122,9 @@ class DQNConfig:
                 not -1e3 <= self.munchausen_clip < 0:
             raise ValueError(f"DQNConfig.munchausen_clip must be in [-1000, 0), got "
                              f"{self.munchausen_clip!r}")
+        if not isinstance(self.priority_alpha, (int, float)) or not 0 <= self.priority_alpha <= 1:
+            raise ValueError(f"DQNConfig.priority_alpha must be in [0, 1], got "
+                             f"{self.priority_alpha!r}")
         if self.munchausen_tau and self.al_alpha:
             raise ValueError("DQNConfig: munchausen_tau > 0 replaces advantage learning; set "
                              "al_alpha to 0 with it")
@@ -180,3 +187,6 @@ class LearnerConfig:
         if self.replay_capacity < self.dqn.batch_size + 8:
             raise ValueError(f"LearnerConfig.replay_capacity {self.replay_capacity} is too small "
                              f"for batches of {self.dqn.batch_size}")
+        if self.dqn.priority_alpha and self.games != 1:
+            raise ValueError(f"LearnerConfig.games: prioritised replay (dqn.priority_alpha) "
+                             f"serves one game, got {self.games}")

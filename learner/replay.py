@@ -34,6 +34,7 @@ or 2.8 GB for separate stacks).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -43,6 +44,7 @@ TERMINATED = 2
 TRUNCATED = 4
 _ARRAY_KEYS = ("frames", "actions", "rewards", "flags", "episode_first")
 _INT_KEYS = ("capacity", "stack", "next_index", "open_episode_first")
+_PRIORITY_KEYS = ("priority", "max_priority")  # arrays, prioritised replay only
 
 
 @dataclass(frozen=True)
@@ -58,6 +60,10 @@ class Batch:
     # [1] (B,) float32, gamma^k for a k-step return (``rewards`` then holds the discounted sum
     # of k rewards and ``next_obs`` is s_{t+k}); None: one step, the backend's gamma.
     discount: np.ndarray | None = None
+    # Prioritised replay only (None otherwise): [1] (B,) float32 importance weights
+    # (N P(i))^-beta / max over the batch, and (B,) int64 absolute indices for the new priorities.
+    weights: np.ndarray | None = None
+    indices: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         b = self.actions.shape[0] if self.actions.ndim == 1 else -1
@@ -73,10 +79,12 @@ class Batch:
             value = getattr(self, name)
             if value.shape != (b,) or value.dtype != dtype:
                 raise ValueError(f"Batch.{name} must be ({b},) {np.dtype(dtype)}, got {value.shape} {value.dtype}")
-        if self.discount is not None and (self.discount.shape != (b,)
-                                          or self.discount.dtype != np.float32):
-            raise ValueError(f"Batch.discount must be None or ({b},) float32, got "
-                             f"{self.discount.shape} {self.discount.dtype}")
+        for name, dtype in (("discount", np.float32), ("weights", np.float32),
+                            ("indices", np.int64)):
+            value = getattr(self, name)
+            if value is not None and (value.shape != (b,) or value.dtype != dtype):
+                raise ValueError(f"Batch.{name} must be None or ({b},) {np.dtype(dtype)}, got "
+                                 f"{value.shape} {value.dtype}")
 
     @property
     def batch_size(self) -> int:
@@ -105,7 +113,7 @@ class FrameReplay:
     """
 
     def __init__(self, capacity: int, frame_shape: tuple[int, ...], frame_dtype: np.dtype | type,
-                 stack: int) -> None:
+                 stack: int, priority_alpha: float = 0.0) -> None:
         if not isinstance(stack, int) or stack < 1:
             raise ValueError(f"stack must be an int >= 1, got {stack!r}")
         if not isinstance(capacity, int) or capacity < max(2, stack + 1):
@@ -127,6 +135,12 @@ class FrameReplay:
         self._next = 0  # [frames] absolute index of the next frame to write
         self._open_first = -1  # absolute index of the open episode's f_0; -1: add_first is due
         self._count = 0  # [transitions] sampleable now
+        # Prioritised replay (Schaul et al. 2016, proportional) when priority_alpha > 0: slot s
+        # holds p^alpha of its transition, and 0 exactly when that transition is not
+        # sampleable (no transition yet, or a frame it needs was evicted).
+        self.priority_alpha = float(priority_alpha)
+        self._priority = np.zeros(capacity if priority_alpha else 0, np.float64)
+        self._max_priority = 1.0  # [|TD error|] the largest seen; new transitions get it
 
     # ----------------------------------------------------------------------------- writing
     def add_first(self, frame: np.ndarray) -> None:
@@ -157,6 +171,8 @@ class FrameReplay:
         # Always valid when made: its oldest frame, >= i - stack + 1, is within the newest
         # capacity > stack frames. It loses validity only later, in _write_frame's eviction.
         self._count += 1
+        if self.priority_alpha:
+            self._priority[s] = self._max_priority ** self.priority_alpha
         if terminated or truncated:
             self._open_first = -1
 
@@ -181,7 +197,11 @@ class FrameReplay:
                 if self._flags[s] & HAS_TRANSITION and \
                         max(int(self._episode_first[s]), i - self.stack + 1) == evicted:
                     self._count -= 1
+                    if self.priority_alpha:
+                        self._priority[s] = 0.0
         s = n % self.capacity
+        if self.priority_alpha:
+            self._priority[s] = 0.0
         self._frames[s] = frame
         self._actions[s] = 0
         self._rewards[s] = 0.0
@@ -222,6 +242,8 @@ class FrameReplay:
             raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
         if self._count == 0:
             raise ValueError("cannot sample from a replay with no valid transitions")
+        if self.priority_alpha:
+            return self._sample_prioritised(batch_size, rng, n_step, gamma)
         lo, hi = self.window
         span = hi - 1 - lo  # candidates are lo .. hi-2: the newest frame has no transition yet
         if 4 * self._count < span:
@@ -236,6 +258,32 @@ class FrameReplay:
             have += candidates.size
         return self._gather(chunks[0] if len(chunks) == 1 else np.concatenate(chunks)[:batch_size],
                             n_step, gamma)
+
+    def _sample_prioritised(self, batch_size: int, rng: np.random.Generator, n_step: int,
+                            gamma: float) -> Batch:
+        """P(i) = p_i^alpha / sum_j p_j^alpha over the sampleable transitions, with importance
+        weights (N P(i))^-beta, beta = alpha (Dopamine's Rainbow: both 0.5), over the batch's
+        largest; the batch names its absolute indices for `update_priorities`."""
+        cumulative = np.cumsum(self._priority)
+        total = cumulative[-1]
+        slots = np.searchsorted(cumulative, rng.random(batch_size) * total, side="right")
+        slots = np.minimum(slots, self.capacity - 1)
+        lo, _ = self.window
+        idx = lo + (slots - lo) % self.capacity  # the absolute index in the window of each slot
+        weights = (self._count * self._priority[slots] / total) ** -self.priority_alpha
+        batch = self._gather(idx, n_step, gamma)
+        return dataclasses.replace(batch, weights=(weights / weights.max()).astype(np.float32),
+                                   indices=idx)
+
+    def update_priorities(self, indices: np.ndarray, td_errors: np.ndarray) -> None:
+        """New priorities |TD error| + 1e-6 for the transitions at absolute ``indices``, which
+        must still be sampleable (an update happens between a sample and the next insert)."""
+        raw = np.abs(np.asarray(td_errors, np.float64)) + 1e-6
+        if not (self.priority_alpha and self.is_valid(indices).all() and np.isfinite(raw).all()):
+            raise ValueError("update_priorities: a prioritised replay, sampleable indices and "
+                             "finite errors are needed")
+        self._priority[np.asarray(indices) % self.capacity] = raw ** self.priority_alpha
+        self._max_priority = max(self._max_priority, float(raw.max()))
 
     def batch_at(self, indices: np.ndarray, n_step: int = 1, gamma: float = 1.0) -> Batch:
         """The transitions at absolute `indices` (all must be valid), stacks rebuilt; k-step
@@ -310,12 +358,16 @@ class FrameReplay:
             state[key] = view
         state.update(capacity=self.capacity, stack=self.stack, next_index=self._next,
                      open_episode_first=self._open_first)
+        if self.priority_alpha:
+            state["priority"] = self._priority.copy()
+            state["max_priority"] = np.array([self._max_priority])
         return state
 
     def load_state_dict(self, state: dict[str, np.ndarray | int]) -> None:
         """Restore from `state_dict()` output (arrays are copied in; shapes/dtypes must match)."""
-        if set(state) != set(_ARRAY_KEYS) | set(_INT_KEYS):
-            raise ValueError(f"replay state keys must be {sorted(_ARRAY_KEYS + _INT_KEYS)}, got {sorted(state)}")
+        keys = _ARRAY_KEYS + _INT_KEYS + (_PRIORITY_KEYS if self.priority_alpha else ())
+        if set(state) != set(keys):
+            raise ValueError(f"replay state keys must be {sorted(keys)}, got {sorted(state)}")
         ints = {k: int(state[k]) for k in _INT_KEYS}
         if (ints["capacity"], ints["stack"]) != (self.capacity, self.stack):
             raise ValueError(f"state is for capacity={ints['capacity']}, stack={ints['stack']}; "
@@ -328,6 +380,12 @@ class FrameReplay:
                 raise ValueError(f"state[{key!r}] must be {mine.shape} {mine.dtype}, got {theirs.shape} {theirs.dtype}")
         for key in _ARRAY_KEYS:
             getattr(self, f"_{key}")[...] = state[key]
+        if self.priority_alpha:
+            priority = np.asarray(state["priority"], np.float64)
+            if priority.shape != self._priority.shape or not np.isfinite(priority).all():
+                raise ValueError(f"state['priority'] must be ({self.capacity},) finite")
+            self._priority[...] = priority
+            self._max_priority = float(np.asarray(state["max_priority"])[0])
         self._next = ints["next_index"]
         self._open_first = ints["open_episode_first"]
         lo, hi = self.window
@@ -393,12 +451,14 @@ class ShardedReplay:
     """
 
     def __init__(self, capacity: int, shards: int, frame_shape: tuple[int, ...],
-                 frame_dtype: np.dtype | type, stack: int) -> None:
+                 frame_dtype: np.dtype | type, stack: int, priority_alpha: float = 0.0) -> None:
         if shards < 1 or capacity // shards < 2:
             raise ValueError(f"ShardedReplay: capacity {capacity} cannot be split {shards} ways")
+        if priority_alpha and shards > 1:
+            raise ValueError("ShardedReplay: prioritised replay serves one game only")
         self.shard_capacity = capacity // shards
         self.max_shards = shards
-        self._args = (frame_shape, frame_dtype, stack)
+        self._args = (frame_shape, frame_dtype, stack, priority_alpha)
         self.shards: dict[str, FrameReplay] = {}
 
     def shard(self, game: str) -> FrameReplay:
@@ -416,6 +476,11 @@ class ShardedReplay:
     def nbytes(self) -> int:
         return sum(shard.nbytes for shard in self.shards.values())
 
+    def update_priorities(self, indices: np.ndarray, td_errors: np.ndarray) -> None:
+        """Prioritised replay's new priorities (its one shard: see __init__)."""
+        (shard,) = self.shards.values()
+        shard.update_priorities(indices, td_errors)
+
     def sample(self, batch_size: int, rng: np.random.Generator, n_step: int = 1,
                gamma: float = 1.0) -> Batch:
         shards = [self.shards[game] for game in sorted(self.shards) if len(self.shards[game])]
@@ -428,6 +493,6 @@ class ShardedReplay:
         parts = [shard.sample(int(c), rng, n_step, gamma) for shard, c in zip(shards, counts)
                  if c]
         columns = {f.name: np.concatenate([getattr(p, f.name) for p in parts])
-                   for f in fields(Batch) if f.name != "discount"}
+                   for f in fields(Batch) if f.name not in ("discount", "weights", "indices")}
         discount = None if n_step == 1 else np.concatenate([p.discount for p in parts])
         return Batch(**columns, discount=discount)

@@ -51,7 +51,8 @@ class Trainer:
         self.run_id = run_id  # named in every checkpoint
         self.eval_period = eval_period  # [frames] an evaluation snapshot every this many
         self.replay = ShardedReplay(config.replay_capacity, config.games, spec.frame_shape,
-                                    np.dtype(spec.obs_dtype), spec.stack)
+                                    np.dtype(spec.obs_dtype), spec.stack,
+                                    config.dqn.priority_alpha)
         # Sampling randomness is separate from the network's initialisation stream.
         self.rng = np.random.default_rng(np.random.SeedSequence([seed, 1]))
         self.frames = 0  # transitions processed, all games together
@@ -87,8 +88,10 @@ class Trainer:
     def update(self) -> None:
         try:
             dqn = self.config.dqn
-            self.last_update = self.backend.update(
-                self.replay.sample(self.backend.batch_size, self.rng, dqn.n_step, dqn.gamma))
+            batch = self.replay.sample(self.backend.batch_size, self.rng, dqn.n_step, dqn.gamma)
+            self.last_update = self.backend.update(batch)
+            if batch.indices is not None:  # prioritised replay: the new |TD errors|
+                self.replay.update_priorities(batch.indices, self.backend.td_errors)
         except NonFiniteUpdate as exc:
             # Our own numbers, not the peer's: the run stops with the last good weights, which
             # are never published or saved as final; the states on disk are untouched.

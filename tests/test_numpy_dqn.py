@@ -156,9 +156,12 @@ def screened_batch(arch: ArchSpec, params: dict[str, np.ndarray], rng: np.random
                  "policy_net": "target"}),
     (10.0, 100, {"loss": "squared"}),
     (10.0, 100, {"munchausen_tau": 0.03, "target_update_period": 1, "target_tau": 0.05}),
-    (10.0, 100, {"al_alpha": 0.9, "k_step_discount": True})],
+    (10.0, 100, {"al_alpha": 0.9, "k_step_discount": True}),
+    (10.0, 100, {"al_alpha": 0.9, "importance_weights": True}),
+    (10.0, 100, {"loss": "squared", "importance_weights": True})],
     ids=["clip-idle", "clip-binds", "polyak-eps", "advantage-learning", "policy-is-target",
-         "squared-loss", "munchausen", "k-step-discount"])
+         "squared-loss", "munchausen", "k-step-discount", "prioritised-huber",
+         "prioritised-squared"])
 def test_matches_torch_dqn_after_1_10_100_updates(one_torch_thread: object, grad_clip_norm: float,
                                                    updates: int, polyak: dict) -> None:
     """Clipping binds at 0.25 on every step (norms 0.5..1); 10 updates check that branch.
@@ -167,6 +170,7 @@ def test_matches_torch_dqn_after_1_10_100_updates(one_torch_thread: object, grad
 
     options = dict(polyak)
     k_step = options.pop("k_step_discount", False)  # batches of k-step returns, k in 1..3
+    weighted = options.pop("importance_weights", False)  # prioritised replay's loss weights
     config = DQNConfig(**{"target_update_period": 25,  # 4 syncs by 100
                           "grad_clip_norm": grad_clip_norm, **options})
     ours, reference = NumpyDQN(RAYS, config, seed=0), TorchDQN(RAYS, config, seed=0)
@@ -176,6 +180,9 @@ def test_matches_torch_dqn_after_1_10_100_updates(one_torch_thread: object, grad
         if k_step:
             batch = dataclasses.replace(batch, discount=(config.gamma ** rng.integers(
                 1, 4, batch.batch_size)).astype(np.float32))
+        if weighted:
+            batch = dataclasses.replace(batch, weights=rng.uniform(
+                0.1, 1.0, batch.batch_size).astype(np.float32))
         got, want = ours.update(batch), reference.update(batch)
         assert got.keys() == want.keys()
         for key in want:
@@ -183,6 +190,7 @@ def test_matches_torch_dqn_after_1_10_100_updates(one_torch_thread: object, grad
             assert got[key] == pytest.approx(want[key], rel=1e-5, abs=1e-3 * (key == "q_mean")), key
         if grad_clip_norm < 1:
             assert want["grad_norm"] > grad_clip_norm  # the clipped branch is what is compared
+        np.testing.assert_allclose(ours.td_errors, reference.td_errors, rtol=1e-4, atol=1e-5)
         if n in (1, 10, 100):
             atol = 5e-5 if n == 100 else 3e-5
             mine, theirs = ours.params(), reference.params()
@@ -490,3 +498,24 @@ def test_new_target_options_are_validated(field: str, value: object) -> None:
         DQNConfig(**{field: value})
     with pytest.raises(ValueError, match="al_alpha"):
         DQNConfig(munchausen_tau=0.03, al_alpha=0.9)
+
+
+@pytest.mark.parametrize("loss", ["huber", "squared"])
+def test_importance_weights_weigh_each_samples_loss(loss: str) -> None:
+    """loss = mean_B w_i l_i, and td_errors = |Q(s, a) - y| of the batch."""
+    config = DQNConfig(reward_scale=0.001, gamma=0.9, target_update_period=1000, loss=loss)
+    agent = NumpyDQN(SMALL, config, seed=3)
+    online, target = agent.params(), target_params(agent)
+    batch = random_batch(SMALL, 64, np.random.default_rng(8))
+    weights = np.random.default_rng(9).uniform(0.0, 1.0, 64).astype(np.float32)
+    rows = np.arange(64)
+    q_next_online, q_next_target = (q_values(SMALL, p, batch.next_obs) for p in (online, target))
+    double = np.take_along_axis(q_next_target, q_next_online.argmax(1)[:, None], 1)[:, 0]
+    y = 0.001 * batch.rewards + 0.9 * (1.0 - batch.terminated) * double
+    diff = q_values(SMALL, online, batch.obs)[rows, batch.actions] - y
+    each = diff ** 2 if loss == "squared" else np.where(np.abs(diff) < 1, 0.5 * diff ** 2,
+                                                        np.abs(diff) - 0.5)
+    got = agent.update(dataclasses.replace(batch, weights=weights))["loss"]
+    assert got == pytest.approx(float((weights * each).mean()), rel=1e-5)
+    assert abs(got - float(each.mean())) > 0.05 * got
+    np.testing.assert_allclose(agent.td_errors, np.abs(diff), rtol=1e-5, atol=1e-7)

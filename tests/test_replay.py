@@ -8,6 +8,7 @@ replay's bookkeeping.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 
 import numpy as np
@@ -15,7 +16,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from learner.replay import Batch, FrameReplay, bytes_per_transition, td_target
+from learner.replay import Batch, FrameReplay, ShardedReplay, bytes_per_transition, td_target
 
 PIXEL_BYTES = 84 * 84
 
@@ -390,3 +391,69 @@ def test_one_step_sampling_is_unchanged_by_the_k_step_path() -> None:
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
     assert a.discount is None and b.discount is None
     rec.check(a)
+
+
+# --------------------------------------------------------------------------- prioritised
+def prioritised(capacity: int = 60, stack: int = 2, alpha: float = 0.5) -> Recorder:
+    rec = Recorder(capacity=capacity, stack=stack)
+    rec.replay = FrameReplay(capacity, (2, 4), np.uint8, stack, priority_alpha=alpha)
+    rng = np.random.default_rng(4)
+    for _ in range(40):  # wraps the buffer: evictions must zero their priorities
+        rec.first()
+        for t in range(int(rng.integers(0, 6))):
+            rec.step(int(rng.integers(0, 5)), float(t), terminated=bool(rng.random() < 0.2))
+            if not rec.open:
+                break
+    return rec
+
+
+def test_priorities_are_zero_exactly_where_nothing_can_be_sampled() -> None:
+    rec = prioritised()
+    replay = rec.replay
+    lo, hi = replay.window
+    idx = np.arange(lo, hi)
+    np.testing.assert_array_equal(replay._priority[idx % replay.capacity] > 0,
+                                  replay.is_valid(idx))
+    assert (replay._priority > 0).sum() == len(replay) == rec.n_valid()
+
+
+def test_prioritised_draws_follow_the_priorities_and_weigh_them_back() -> None:
+    rec = prioritised(alpha=1.0)
+    replay = rec.replay
+    lo, hi = replay.window
+    idx = lo + np.flatnonzero(replay.is_valid(np.arange(lo, hi - 1)))
+    errors = np.linspace(0.0, 3.0, idx.size)
+    replay.update_priorities(idx, errors)
+    batch = replay.sample(20_000, np.random.default_rng(5))
+    rec.check(dataclasses.replace(batch, weights=None, indices=None))
+    p = errors + 1e-6
+    want = p / p.sum()
+    counts = np.bincount(np.searchsorted(idx, batch.indices), minlength=idx.size) / 20_000
+    assert np.abs(counts - want).max() < 0.01  # 20,000 draws: a few standard errors
+    drawn = want[np.searchsorted(idx, batch.indices)]
+    w = (len(replay) * drawn) ** -1.0
+    np.testing.assert_allclose(batch.weights, w / w.max(), rtol=1e-6)
+    assert replay._max_priority == pytest.approx(3.0 + 1e-6)
+    replay.add_first(rec.frame(len(rec.frames), 99))
+    replay.add_step(0, 0.0, False, False, rec.frame(len(rec.frames) + 1, 99))
+    new = replay.window[1] - 2
+    assert replay._priority[new % replay.capacity] == pytest.approx(3.0 + 1e-6)  # the max
+
+
+def test_prioritised_state_round_trip_samples_the_same() -> None:
+    rec = prioritised()
+    replay = rec.replay
+    lo, hi = replay.window
+    idx = lo + np.flatnonzero(replay.is_valid(np.arange(lo, hi - 1)))
+    replay.update_priorities(idx, np.random.default_rng(6).random(idx.size))
+    copy = FrameReplay(60, (2, 4), np.uint8, 2, priority_alpha=0.5)
+    copy.load_state_dict(replay.state_dict())
+    a, b = replay.sample(64, np.random.default_rng(7)), copy.sample(64, np.random.default_rng(7))
+    for name in ("obs", "actions", "weights", "indices"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    with pytest.raises(ValueError, match="keys"):
+        FrameReplay(60, (2, 4), np.uint8, 2).load_state_dict(replay.state_dict())
+    with pytest.raises(ValueError, match="sampleable"):
+        replay.update_priorities(np.array([hi + 5]), np.array([1.0]))
+    with pytest.raises(ValueError, match="one game"):
+        ShardedReplay(100, 2, (3,), np.float32, 1, priority_alpha=0.5)

@@ -463,3 +463,18 @@ def test_a_game_whose_final_ack_came_does_not_wait_for_a_learner_that_closed():
     uplink._wait(lambda: uplink.finished, "the final ack")
     assert uplink.finished and uplink.reconnects == 0
     assert time.monotonic() - started < 2
+
+
+def test_a_prioritised_k_step_run_killed_and_resumed_is_the_same_run(tmp_path):
+    """The priorities are part of the state: with prioritised replay and 3-step returns a
+    SIGKILLed learner resumes to the same episodes and the same final weights, bit for bit."""
+    config = resume_config(**{"learner.dqn.priority_alpha": 0.5, "learner.dqn.n_step": 3,
+                              "total_frames": 3_000})
+    reference = tmp_path / "reference"
+    train(config, reference, device="cpu", backend=BACKEND, progress=False, evaluate_after=False)
+    run_dir, _, resumed_out, _ = interrupted_run(
+        tmp_path / "killed", lambda p: p.send_signal(signal.SIGKILL), config)
+    assert "resumed from" in resumed_out
+    assert episode_rows(run_dir) == episode_rows(reference)
+    final = "checkpoints/final.safetensors"
+    assert params_bytes(run_dir / final) == params_bytes(reference / final)

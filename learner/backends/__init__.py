@@ -38,6 +38,9 @@ class Backend(Protocol):
 
     batch_size: int  # [transitions] per update, which the server samples
     n_updates: int  # updates done so far
+    # |y - Q(s, a)| (B,) of the last update's batch [scaled reward units]; prioritised replay
+    # reads it, and weighs each sample's loss by Batch.weights when the batch has them.
+    td_errors: np.ndarray
 
     def update(self, batch: Batch) -> dict[str, float]:
         """One step; raises NonFiniteUpdate, having changed nothing, when its loss or gradient

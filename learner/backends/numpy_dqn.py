@@ -94,17 +94,25 @@ def dueling(head: np.ndarray) -> np.ndarray:
     return head[:, :1] + advantage - advantage.mean(axis=1, keepdims=True)
 
 
-def huber(diff: np.ndarray, delta: float) -> tuple[float, np.ndarray]:
-    """Mean Huber loss of `diff` (B,) and its gradient with respect to diff (B,)."""
+def huber(diff: np.ndarray, delta: float, weights: np.ndarray | None = None
+          ) -> tuple[float, np.ndarray]:
+    """Mean Huber loss of `diff` (B,) and its gradient with respect to diff (B,); with
+    ``weights`` (B,), the mean of the weighted losses."""
     delta_ = diff.dtype.type(delta)
     size = np.abs(diff)
     losses = np.where(size < delta_, 0.5 * size * size, delta_ * (size - 0.5 * delta_))
-    return float(losses.mean()), np.clip(diff, -delta_, delta_) * diff.dtype.type(1.0 / diff.size)
+    grad = np.clip(diff, -delta_, delta_) * diff.dtype.type(1.0 / diff.size)
+    if weights is None:
+        return float(losses.mean()), grad
+    return float((weights * losses).mean()), weights * grad
 
 
-def squared(diff: np.ndarray) -> tuple[float, np.ndarray]:
-    """Mean squared error of `diff` (B,) (the paper's loss) and its gradient 2 diff / B."""
-    return float((diff * diff).mean()), diff * diff.dtype.type(2.0 / diff.size)
+def squared(diff: np.ndarray, weights: np.ndarray | None = None) -> tuple[float, np.ndarray]:
+    """Mean squared error of `diff` (B,) (the paper's loss) and its gradient 2 diff / B; with
+    ``weights``, of the weighted errors."""
+    if weights is None:
+        return float((diff * diff).mean()), diff * diff.dtype.type(2.0 / diff.size)
+    return float((weights * diff * diff).mean()), weights * diff * diff.dtype.type(2.0 / diff.size)
 
 
 def backward(layers: Layers, grads: Layers, x: np.ndarray, acts: Sequence[np.ndarray],
@@ -201,6 +209,7 @@ class NumpyDQN:
         self._scratch: dict[int, tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]] = {}
         self.load_params(init_params(arch, np.random.default_rng(seed)))
         self.n_updates = 0  # [updates] Adam steps taken
+        self.td_errors = np.zeros(0, np.float32)  # [scaled] |y - Q(s, a)| of the last update
 
     def update(self, batch: Batch) -> dict[str, float]:
         """One Adam step on the batch; returns loss [scaled], q_mean [reward units], grad_norm."""
@@ -228,10 +237,12 @@ class NumpyDQN:
             gap = q_target[:n].max(axis=1) - q_target[rows, batch.actions]
             target -= np.float32(cfg.al_alpha) * gap
         q_sa = q[rows, batch.actions]
+        diff = q_sa - target
         if cfg.loss == "squared":
-            loss, dq_sa = squared(q_sa - target)
+            loss, dq_sa = squared(diff, batch.weights)
         else:
-            loss, dq_sa = huber(q_sa - target, cfg.huber_delta)
+            loss, dq_sa = huber(diff, cfg.huber_delta, batch.weights)
+        self.td_errors = np.abs(diff)
         backward(self._layers, self._grad_layers, both, acts, dq_sa, batch.actions)
         grad_norm = self._clip_grad_norm()
         check_finite(self.n_updates, loss, grad_norm)  # raises before anything is changed

@@ -248,6 +248,7 @@ class TorchDQN:
                                        fused=True)
         self._obs_dtype = np.uint8 if arch.name in CNNS else np.float32
         self.n_updates = 0  # [updates] Adam steps taken
+        self.td_errors = np.zeros(0, np.float32)  # [scaled] |y - Q(s, a)| of the last update
 
     def update(self, batch: Batch) -> dict[str, float]:
         """One Adam step on the batch; returns loss [scaled], q_mean [reward units], grad_norm."""
@@ -277,10 +278,16 @@ class TorchDQN:
                 gap = q_target_s.max(dim=1).values - q_target_s.gather(1, actions[:, None])[:, 0]
                 target = target - cfg.al_alpha * gap
         q = online.body(obs).gather(1, actions[:, None]).squeeze(1)
-        if cfg.loss == "squared":
+        if batch.weights is not None:  # prioritised replay: each sample's loss weighted
+            weights = self._tensor(batch.weights)
+            losses = F.mse_loss(q, target, reduction="none") if cfg.loss == "squared" else \
+                F.huber_loss(q, target, delta=cfg.huber_delta, reduction="none")
+            loss = (weights * losses).mean()
+        elif cfg.loss == "squared":
             loss = F.mse_loss(q, target)
         else:
             loss = F.huber_loss(q, target, delta=cfg.huber_delta)
+        self.td_errors = (q.detach() - target).abs().cpu().numpy()
         self._optim.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = nn.utils.clip_grad_norm_(self.online.parameters(), cfg.grad_clip_norm,
