@@ -129,6 +129,24 @@ def bench_snapshots(out: Path, k: int) -> None:
         fail(str(exc))
 
 
+@bench.command("gaps")
+@click.argument("dirs", nargs=-1, required=True,
+                type=click.Path(file_okay=False, exists=True, path_type=Path))
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="A PNG of the gaps' distributions, one line a directory.")
+@click.option("--episodes", type=click.IntRange(min=1), default=None,
+              help="Greedy episodes per run (default: the config's eval.episodes).")
+def bench_gaps(dirs: tuple[Path, ...], out: Path | None, episodes: int | None) -> None:
+    """The action gap along greedy paths of the final weights of bench stability runs (why a
+    learner holds or swings)."""
+    from benchmarks.action_gaps import main
+
+    try:
+        main(list(dirs), out, episodes)
+    except (ValueError, FileNotFoundError) as exc:
+        fail(str(exc))
+
+
 @bench.command("replay")
 def bench_replay() -> None:
     """Bytes per stored pixel transition in replay at the paper's capacity."""

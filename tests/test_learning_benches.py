@@ -1,5 +1,6 @@
-"""bench snapshots: the ensemble of one snapshot is the newest weights, the best-so-far curve
-plays the evaluator's best point on held-out layouts, and a missing snapshot is named."""
+"""The learning benches that read kept runs. bench snapshots: the ensemble of one snapshot is
+the newest weights, the best-so-far curve plays the evaluator's best point on held-out layouts,
+and a missing snapshot is named. bench gaps: the gaps of the greedy paths, checked by hand."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import json
 import numpy as np
 import pytest
 
+from benchmarks.action_gaps import run_gaps
 from benchmarks.snapshot_policies import main, run_curves
 from experiment.config import quick_profile, save_config, with_overrides
 from experiment.evaluate import play
@@ -53,3 +55,24 @@ def test_a_run_without_snapshots_is_named(tmp_path) -> None:
     (run / "checkpoints" / "frames_000005000.safetensors").unlink()
     with pytest.raises(FileNotFoundError, match="checkpoint_period"):
         run_curves(run, k=2)
+
+
+def test_gaps_are_the_best_two_q_values_apart_along_the_greedy_path(tmp_path) -> None:
+    run, arch, config = fake_run(tmp_path, 2, frames=(2_500,), episodes=3)
+    final = run / "checkpoints" / "final.safetensors"
+    (run / "checkpoints" / "frames_000002500.safetensors").rename(final)
+    gaps, starts = run_gaps(run)
+    from experiment.evaluate import play_episodes
+    from game.env import CollisionAvoidanceEnv
+    from protocol.checkpoint import load_weights
+    from protocol.models import forward
+
+    _, params, _ = load_weights(final)
+    env = CollisionAvoidanceEnv(config.env.task, "rays", n_rays=config.env.n_rays)
+    lengths = [len(e.actions) for e in play_episodes(
+        env, lambda o: (int(np.argmax(forward(arch, params, o[None])[0])), None), 3,
+        config.eval.layout_seed)]
+    assert gaps.size == sum(lengths) and starts.size == 3 and (gaps >= 0).all()
+    env.reset(seed=config.eval.layout_seed)
+    q = np.sort(forward(arch, params, env.reset(seed=config.eval.layout_seed)[0][None])[0])
+    assert starts[0] == pytest.approx(q[-1] - q[-2]) == pytest.approx(gaps[0])
