@@ -26,10 +26,23 @@ def load(name: str):  # type: ignore[no-untyped-def]
 
 
 def test_the_files_are_what_the_reference_code_writes() -> None:
+    """Byte for byte, except forward.json's Q values: they come from BLAS and SIMD code, whose
+    last digits differ between CPUs (AVX2 and AVX-512 differ), so they are compared within the
+    file's own stated rtol (PROTOCOL.md, section 7); everything else in that file exactly."""
     built = build()
     for name in FILES:
-        assert load(name) == json.loads(json.dumps(built[name])), \
-            f"{name} is stale: run python -m protocol.vectors"
+        kept, fresh = load(name), json.loads(json.dumps(built[name]))
+        if name == "forward.json":
+            assert len(kept) == len(fresh), f"{name} is stale: run python -m protocol.vectors"
+            for old, new in zip(kept, fresh):
+                np.testing.assert_allclose(np.array(new["q"]), np.array(old["q"]),
+                                           rtol=old["rtol"], atol=0,
+                                           err_msg=f"{name} is stale: run python -m protocol.vectors")
+                kept, fresh = {k: v for k, v in old.items() if k != "q"}, \
+                    {k: v for k, v in new.items() if k != "q"}
+                assert kept == fresh, f"{name} is stale: run python -m protocol.vectors"
+            continue
+        assert kept == fresh, f"{name} is stale: run python -m protocol.vectors"
     assert {m["kind"] for m in load("messages.json")} == {
         "hello", "welcome", "transitions", "ack", "get_weights", "weights", "bye", "error"}
 
