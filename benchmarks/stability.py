@@ -140,4 +140,9 @@ def main(out: Path, seeds: int, frames: int, backend: str, sets: tuple[str, ...]
         print(f"stability: {seeds} seeds x {frames:,} frames, {backend}, into {out}"
               + (f", with {overrides}" if overrides else ""), flush=True)
         train_seeds(out, list(range(seeds)), frames, backend, overrides)
-    return summarise(out, hold_to=60_000 if frames <= 60_000 else None)
+    result = summarise(out, hold_to=60_000 if frames <= 60_000 else None)
+    # Beside the runs: the figures and what made them (kept results copy this file)
+    (out / "summary.json").write_text(json.dumps(
+        {"seeds": seeds, "frames": frames, "backend": backend, "set": list(sets), **result},
+        indent=1, default=str) + "\n")
+    return result
