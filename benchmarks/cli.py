@@ -99,15 +99,17 @@ def bench_eval(frames: int, repeats: int, backend: str) -> None:
               help="Change a config field by its dotted path (VALUE as JSON), repeatable.")
 @click.option("--train/--no-train", default=True, show_default=True,
               help="Train the missing seeds first (else only read the curves in --out).")
+@click.option("--seed-from", type=click.IntRange(min=0), default=0, show_default=True,
+              help="The first seed (so that two commands can share one --out).")
 def bench_stability(seeds: int, frames: int, backend: str, out: Path | None,
-                    sets: tuple[str, ...], train: bool) -> None:
+                    sets: tuple[str, ...], train: bool, seed_from: int) -> None:
     """Train seeds of the quick profile and summarise their evaluation curves (does learning
     hold?)."""
     from benchmarks.stability import main
 
     out = out or Path("runs") / f"stability-{backend}-{frames}"
     try:
-        main(out, seeds, frames, backend, sets, train)
+        main(out, seeds, frames, backend, sets, train, seed_from)
     except ValueError as exc:
         fail(str(exc))
 

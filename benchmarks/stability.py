@@ -134,12 +134,12 @@ def read_late(run_dir: Path, hold_from: int, hold_to: int | None) -> list[tuple[
 
 
 def main(out: Path, seeds: int, frames: int, backend: str, sets: tuple[str, ...],
-         train: bool = True) -> dict[str, object]:
+         train: bool = True, seed_from: int = 0) -> dict[str, object]:
     overrides = parse_sets(sets)
     if train:
-        print(f"stability: {seeds} seeds x {frames:,} frames, {backend}, into {out}"
-              + (f", with {overrides}" if overrides else ""), flush=True)
-        train_seeds(out, list(range(seeds)), frames, backend, overrides)
+        print(f"stability: {seeds} seeds from {seed_from} x {frames:,} frames, {backend}, into "
+              f"{out}" + (f", with {overrides}" if overrides else ""), flush=True)
+        train_seeds(out, list(range(seed_from, seed_from + seeds)), frames, backend, overrides)
     result = summarise(out, hold_to=60_000 if frames <= 60_000 else None)
     # Beside the runs: the figures and what made them (kept results copy this file)
     (out / "summary.json").write_text(json.dumps(
