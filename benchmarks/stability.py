@@ -141,7 +141,9 @@ def main(out: Path, seeds: int, frames: int, backend: str, sets: tuple[str, ...]
               f"{out}" + (f", with {overrides}" if overrides else ""), flush=True)
         train_seeds(out, list(range(seed_from, seed_from + seeds)), frames, backend, overrides)
     result = summarise(out, hold_to=60_000 if frames <= 60_000 else None)
-    # Beside the runs: the figures and what made them (kept results copy this file)
+    if not train:
+        return result
+    # Beside the runs: the figures and the command's settings (kept results copy this file)
     (out / "summary.json").write_text(json.dumps(
         {"seeds": seeds, "frames": frames, "backend": backend, "set": list(sets), **result},
         indent=1, default=str) + "\n")
