@@ -145,16 +145,14 @@ def train(choice: ConfigChoice, run_dir: Path | None, endpoint: str | None, devi
 def _say_curve(run_dir: Path) -> None:
     """The evaluation curve in one line: its best point and file, and whether it collapsed."""
     from experiment.evaluator import BEST, EVAL_LOG, read_points
-    from experiment.holding import COLLAPSE_HIGH, COLLAPSE_LOW, holding
+    from experiment.holding import fall, holding
 
     points = read_points(run_dir / EVAL_LOG)
     if not points:
         return
     fig = holding(points)
-    fall = (f"collapsed at frame {fig.collapse_frame:,} (>= {COLLAPSE_HIGH:.0%}, then <= "
-            f"{COLLAPSE_LOW:.0%})" if fig.collapsed else "no collapse")
     click.echo(f"evaluation curve: {fig.points} points, best {fig.best:.0%} at frame "
-               f"{fig.best_frame:,} ({run_dir / BEST}), {fall}")
+               f"{fig.best_frame:,} ({run_dir / BEST}), {fall(fig)}")
 
 
 @cli.command()
@@ -334,9 +332,11 @@ def evaluator(run_dir: Path, follow: bool, idle_timeout: float, niceness: int) -
         best = evaluator.best
         kept = "" if best is None else (f", best {best['success_rate']:.0%} at "
                                         f"{best['frame']:,} ({run_dir / 'checkpoints' / 'best.safetensors'})")
+        from experiment.holding import fall, holding
+
         click.echo(f"evaluator: {len(points)} points in {run_dir / 'eval.jsonl'}; last "
-                   f"{points[-1]['success_rate']:.0%} at {points[-1]['frame']:,} frames{kept}",
-                   err=True)
+                   f"{points[-1]['success_rate']:.0%} at {points[-1]['frame']:,} frames{kept}; "
+                   f"{fall(holding(points))}", err=True)
 
 
 @cli.command()

@@ -75,6 +75,14 @@ def holding(curve: Iterable[Mapping], hold_from: int = 40_000,  # type: ignore[t
                    late_share=sum(r >= HOLD_LEVEL for r in late) / len(late) if late else None)
 
 
+def fall(fig: Holding) -> str:
+    """The collapse in words, for a closing line."""
+    if not fig.collapsed:
+        return "no collapse"
+    return (f"collapsed at frame {fig.collapse_frame:,} (it had reached {COLLAPSE_HIGH:.0%}; "
+            f"<= {COLLAPSE_LOW:.0%} there)")
+
+
 def over_seeds(runs: Sequence[Holding]) -> dict[str, object]:
     """The figures over runs: counts of collapses and holds, means of the late figures."""
     def mean(values: list[float]) -> float | None:

@@ -351,6 +351,12 @@ def test_train_reports_a_dead_learner_and_resumes(tmp_path):
                             "--no-progress"], cwd=ROOT, capture_output=True, text=True,
                            timeout=300)
     assert again.returncode == 0, again.stdout + again.stderr
+    # The closing lines grade the curve, not only the final weights: its best point and file,
+    # and whether it collapsed (experiment.holding), from the evaluator and from train.
+    assert re.search(r"evaluation curve: 2 points, best \d+% at frame [\d,]+ \(.*best\.safetensors"
+                     r"\), (no collapse|collapsed at frame)", again.stdout), again.stdout
+    assert re.search(r"evaluator: 2 points .*; (no collapse|collapsed at frame)", again.stderr), \
+        again.stderr
     summary = json.loads((run_dir / "learner_summary.json").read_text())
     assert summary["frames"] == 5_000
     assert (run_dir / "DONE").exists()
