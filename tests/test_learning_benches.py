@@ -61,7 +61,7 @@ def test_gaps_are_the_best_two_q_values_apart_along_the_greedy_path(tmp_path) ->
     run, arch, config = fake_run(tmp_path, 2, frames=(2_500,), episodes=3)
     final = run / "checkpoints" / "final.safetensors"
     (run / "checkpoints" / "frames_000002500.safetensors").rename(final)
-    gaps, starts = run_gaps(run)
+    gaps, starts, clear = run_gaps(run)
     from experiment.evaluate import play_episodes
     from game.env import CollisionAvoidanceEnv
     from protocol.checkpoint import load_weights
@@ -73,6 +73,7 @@ def test_gaps_are_the_best_two_q_values_apart_along_the_greedy_path(tmp_path) ->
         env, lambda o: (int(np.argmax(forward(arch, params, o[None])[0])), None), 3,
         config.eval.layout_seed)]
     assert gaps.size == sum(lengths) and starts.size == 3 and (gaps >= 0).all()
+    assert clear.size <= 3 and ((clear >= 0) & (clear <= 1)).all()
     env.reset(seed=config.eval.layout_seed)
     q = np.sort(forward(arch, params, env.reset(seed=config.eval.layout_seed)[0][None])[0])
     assert starts[0] == pytest.approx(q[-1] - q[-2]) == pytest.approx(gaps[0])
