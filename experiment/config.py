@@ -85,8 +85,12 @@ def quick_profile() -> RunConfig:
     README gives the curves): advantage learning (alpha 0.9) against the tiny action gaps of a
     per-frame unicycle, a Polyak-averaged target (tau 0.005 every update) instead of a hard sync
     every 1,000 updates, and the games act with that averaged network. Adam 0.001, batch 32,
-    replay 50,000, γ 0.99 and ε → 0.1 are the paper's, as in the paper profile."""
-    dqn = DQNConfig(al_alpha=0.9, target_update_period=1, target_tau=0.005, policy_net="target")
+    replay 50,000, γ 0.99 and ε → 0.1 are the paper's, as in the paper profile. The second round
+    (issue 24, README "Learning that holds") added 3-step returns: with them the runs held what
+    they learned, where the levers beside them (a longer ε, larger batches, prioritised replay,
+    a Munchausen target, acting with snapshot ensembles) did not."""
+    dqn = DQNConfig(al_alpha=0.9, target_update_period=1, target_tau=0.005, policy_net="target",
+                    n_step=3)
     return RunConfig(acting=ActingConfig(epsilon=EpsilonSchedule(paper.EPSILON_START,
                                                                  paper.EPSILON_FINAL, 30_000)),
                      learner=LearnerConfig(dqn=dqn, train_period=2), total_frames=60_000,
@@ -125,12 +129,15 @@ def pixels_profile() -> RunConfig:
     state holds the ~354 MB replay). The target runs take the quick profile's schedules
     (``experiment/design.py``)."""
     quick = quick_profile()
+    # One-step returns, as the pixel runs were measured with (3-step returns, the quick profile's
+    # since the second round, were measured on rays only).
+    dqn = replace(quick.learner.dqn, n_step=1)
     return replace(
         quick, env=EnvConfig(obs="pixels"),
         acting=replace(quick.acting, epsilon=EpsilonSchedule(paper.EPSILON_START,
                                                              paper.EPSILON_FINAL, 100_000),
                        weight_period=1_000, weight_lag=1_000),
-        learner=replace(quick.learner, train_period=4, learning_starts=5_000,
+        learner=replace(quick.learner, dqn=dqn, train_period=4, learning_starts=5_000,
                         credit_window=4_000, state_period=20_000))
 
 

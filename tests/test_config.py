@@ -3,6 +3,8 @@ across fields added later, and the profiles' networks and losses."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import os
 import stat
@@ -79,15 +81,21 @@ def test_an_edited_config_is_refused_with_the_way_through(tmp_path: Path) -> Non
 def test_fields_added_later_leave_older_runs_hashes_as_they_were(tmp_path: Path) -> None:
     # 4bd93609404fdd64: the quick profile's hash as the kept experiment's expert runs recorded it
     # before DQNConfig.loss and DQNConfig.network existed (results/quick-numpy's experiment).
-    assert config_hash(quick_profile()) == "4bd93609404fdd64"
+    # With the second round's 3-step returns the hash is new; n_step at its default (1) is left
+    # out, so the kept runs' config, written with one step, keeps its hash.
+    one_step = with_overrides(quick_profile(), **{"learner.dqn.n_step": 1})
+    assert config_hash(one_step) == "4bd93609404fdd64"
+    assert config_hash(quick_profile()) == "acb84dc7af17a846"
     squared = with_overrides(quick_profile(), **{"learner.dqn.loss": "squared"})
     nature = with_overrides(quick_profile(), **{"learner.dqn.network": "nature_dueling_cnn"})
     assert len({config_hash(quick_profile()), config_hash(squared), config_hash(nature)}) == 3
     # A config.json written before the fields existed loads, with their defaults, and its hash.
-    old = {"config_hash": "4bd93609404fdd64", "config": to_dict(quick_profile())}
-    del old["config"]["learner"]["dqn"]["loss"], old["config"]["learner"]["dqn"]["network"]
+    old = {"config_hash": "4bd93609404fdd64", "config": to_dict(one_step)}
+    for later in ("loss", "network", "n_step", "munchausen_tau", "munchausen_alpha",
+                  "munchausen_clip", "priority_alpha"):
+        del old["config"]["learner"]["dqn"][later]
     (tmp_path / "config.json").write_text(json.dumps(old))
-    assert load_config(tmp_path / "config.json") == quick_profile()
+    assert load_config(tmp_path / "config.json") == one_step
 
 
 @pytest.mark.parametrize("field, value, message", [
@@ -123,6 +131,9 @@ def test_protocol_md_worked_example_is_what_the_code_computes() -> None:
     text = (Path(__file__).resolve().parents[1] / "PROTOCOL.md").read_text()
     config = quick_profile()
     assert f"prints `{config_hash(config)}`" in text
+    later = [f.name for f in dataclasses.fields(DQNConfig) if f.metadata.get("later")]
+    for name in later:  # every field left out of the hash at its default is listed
+        assert f"`learner.dqn.{name}`" in text, name
     spec = env_spec(config.env)
     assert (f'`("{spec.task}", "{spec.obs_mode}", {spec.obs_shape}, {spec.frame_shape}, '
             f'"{spec.obs_dtype}", {spec.n_actions}, {spec.stack})`') in text

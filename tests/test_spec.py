@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import re
 from pathlib import Path
@@ -10,7 +11,7 @@ import pytest
 from click.testing import CliRunner
 
 from experiment import paper
-from experiment.config import config_hash
+from experiment.config import config_hash, with_overrides
 from experiment.design import PROFILES, configurations, plan, profile_from_spec
 from experiment.spec import SPECS, SpecError, read_spec, shipped
 
@@ -23,16 +24,27 @@ def _plan_digest(profile, student: str = "expert") -> str:  # type: ignore[no-un
                           ).hexdigest()[:16]
 
 
+def one_step(profile):  # type: ignore[no-untyped-def]
+    """The profile as it was before the second round's 3-step returns (``--set
+    learner.dqn.n_step=1``): what made results/quick-numpy."""
+    return dataclasses.replace(profile, base=with_overrides(profile.base,
+                                                            **{"learner.dqn.n_step": 1}))
+
+
 def test_the_shipped_specs_are_the_experiments_of_the_kept_results():
-    """The quick spec plans exactly the runs whose configs made results/quick-numpy (pinned from
-    the profiles as they were defined in code before the spec files), and so on for each."""
+    """The quick spec with one-step returns plans exactly the runs whose configs made
+    results/quick-numpy (pinned from the profiles as they were defined in code before the spec
+    files), and so on for each; with the profile's 3-step returns, the runs of today's quick
+    and smoke experiments."""
     assert {p.stem for p in SPECS.glob("*.toml")} == set(PROFILES)
     assert [len(plan(Path("/x"), PROFILES[n], PROFILES[n].tasks(), EXPERTS, "expert"))
             for n in ("quick", "smoke", "pixels", "paper")] == [100, 12, 18, 60]
-    assert _plan_digest(PROFILES["quick"]) == "40063e338ad4d962"
-    assert _plan_digest(PROFILES["quick"], "random") == "8d52374736cf1c6a"
-    assert _plan_digest(PROFILES["smoke"]) == "e9fe9adfac07a289"
-    assert _plan_digest(PROFILES["pixels"]) == "d13f7bd1715ee37f"
+    assert _plan_digest(one_step(PROFILES["quick"])) == "40063e338ad4d962"
+    assert _plan_digest(one_step(PROFILES["quick"]), "random") == "8d52374736cf1c6a"
+    assert _plan_digest(one_step(PROFILES["smoke"])) == "e9fe9adfac07a289"
+    assert _plan_digest(PROFILES["quick"]) == "fcb2ae9a376277e0"
+    assert _plan_digest(PROFILES["smoke"]) == "d05c8c6ddd7f7081"
+    assert _plan_digest(PROFILES["pixels"]) == "d13f7bd1715ee37f"  # pixels keep one step
     assert _plan_digest(PROFILES["paper"]) == "1d1974fed293edae"
 
 
