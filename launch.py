@@ -169,6 +169,7 @@ def learner(choice: ConfigChoice, run_dir: Path | None, endpoint: str, device: s
     """Start the learner process: bind, wait for a game, train, write the run directory."""
     from experiment.run import run_learner, watch_parent
     from learner.backends import BACKENDS
+    from learner.lock import RunLocked
     from learner.server import LearnerStopped
 
     if list_backends:
@@ -199,12 +200,10 @@ def learner(choice: ConfigChoice, run_dir: Path | None, endpoint: str, device: s
     try:
         summary = run_learner(config, run_dir, settings, resume=resume_dir is not None,
                               listening=listening)
-        click.echo(f"learner: {summary['frames']:,} frames, {summary['updates']:,} updates; "
-                   f"network: {run_dir / summary['final_checkpoint']}", err=True)
     except zmq.ZMQError as exc:
         fail(f"learner: cannot listen on {endpoint}: {exc.strerror} (another learner there? "
              "choose another --endpoint)")
-    except LearnerStopped as exc:
+    except (LearnerStopped, RunLocked) as exc:
         fail(f"learner: {exc}")
     except KeyboardInterrupt:
         fail("learner: interrupted")
@@ -215,6 +214,11 @@ def learner(choice: ConfigChoice, run_dir: Path | None, endpoint: str, device: s
 
         fail(f"learner: {disk_fault(Path(exc.filename or run_dir), exc)}; the newest state in "
              f"{run_dir / 'state'} is intact")
+    if not summary.get("complete", True):  # a truncated run never ends with exit 0
+        fail(f"learner: the run is incomplete: {summary['incomplete']} (learner_summary.json "
+             f"says so); go on with {summary['resume']}")
+    click.echo(f"learner: {summary['frames']:,} frames, {summary['updates']:,} updates; "
+               f"network: {run_dir / summary['final_checkpoint']}", err=True)
 
 
 @cli.command()

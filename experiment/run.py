@@ -192,9 +192,13 @@ def run_keys(run_dir: Path, games: int) -> tuple[list[str], list[list[str]]]:
     return ["--keys", str(keys / "learner.key_secret"), "--allow-keys", str(allowed)], games_args
 
 
-def launch_child(args: list[str], **popen: Any) -> subprocess.Popen:
-    """``launch.py ARGS`` as a child that exits when this process is gone (watch_parent)."""
+def launch_child(args: list[str], lock: Any = None, **popen: Any) -> subprocess.Popen:
+    """``launch.py ARGS`` as a child that exits when this process is gone (watch_parent); with
+    ``lock`` (a held ``learner.lock.RunLock``), the child holds the run directory's lock too."""
     env = dict(os.environ, **{PARENT_ENV: str(os.getpid())})
+    if lock is not None:
+        env.update(lock.child_env())
+        popen["pass_fds"] = (lock.fd,)
     return subprocess.Popen([sys.executable, str(ROOT / "launch.py"), *args], env=env, cwd=ROOT,
                             **popen)
 
@@ -259,17 +263,40 @@ def train(config: RunConfig, run_dir: Path, settings: ProcessSettings | None = N
     reach. Given by the caller, so that this module does not import the cluster's, which
     starts its children through this one.
     """
+    from learner.lock import LOCK_FILE, RunLock, RunLocked
+
     settings = ProcessSettings.of(settings, **options)
+    if resume or not (run_dir / LOCK_FILE).exists():  # no lock file where nothing may start
+        _refuse(run_dir, resume)
+    try:  # one process per run directory (learner/lock.py); the learner child holds it too
+        lock = RunLock.take(run_dir)
+    except RunLocked as exc:
+        raise RunFailed(str(exc)) from None
+    try:
+        _refuse(run_dir, resume)  # again, now that no other process can start here
+        return _train(config, run_dir, settings, lock, evaluate_after, resume, start_game)
+    finally:
+        lock.release()
+
+
+def _refuse(run_dir: Path, resume: bool) -> None:
+    """RunFailed where ``train`` must not start: a new run over another's files, or a resume of
+    a directory that cannot be written or holds a finished run."""
     if not resume:
         refuse_to_overwrite(run_dir)
-    else:
-        from learner.state import refuse_unwritable
+        return
+    from learner.state import refuse_finished, refuse_unwritable
 
-        try:
-            refuse_unwritable(run_dir)
-        except CheckpointError as exc:
-            raise RunFailed(str(exc)) from None
-    run_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        refuse_unwritable(run_dir)
+        refuse_finished(run_dir)
+    except CheckpointError as exc:
+        raise RunFailed(str(exc)) from None
+
+
+def _train(config: RunConfig, run_dir: Path, settings: ProcessSettings, lock: Any,
+           evaluate_after: bool, resume: bool, start_game: Callable[..., Any] | None) -> dict:
+    """:func:`train`, in a run directory it holds the lock of."""
     config_path = run_dir / "config.json"
     if not resume:
         save_config(config, config_path)
@@ -281,7 +308,8 @@ def train(config: RunConfig, run_dir: Path, settings: ProcessSettings | None = N
                                                          str(run_dir)]
     learner_keys, game_keys = run_keys(run_dir, config.learner.games)
     procs = {
-        "learner": launch_child(["learner", *where, *settings.learner_args(), *learner_keys]),
+        "learner": launch_child(["learner", *where, *settings.learner_args(), *learner_keys],
+                                lock=lock),
     }
     for index in range(config.learner.games):
         name = f"game-{index}" if index else "game"

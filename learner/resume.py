@@ -45,7 +45,9 @@ from learner.backends import Backend
 from learner.metrics import EpisodeLog
 from learner.replay import ShardedReplay
 from learner.sessions import Stream
-from learner.state import latest_state, refuse_new_run, rng_state, set_rng_state, split
+from learner.state import (
+    latest_state, refuse_finished, refuse_new_run, rng_state, set_rng_state, split,
+)
 from learner.tensorboard import TB_DIR
 from protocol.checkpoint import CheckpointError, clear_evaluation
 from protocol.messages import Weights
@@ -162,6 +164,8 @@ def open_run(run_dir: Path, resume: bool, config_hash: str,
     """Make ``run_dir`` ready for a learner: with ``resume``, its newest state (path, arrays,
     JSON), checked and with the logs cut back to it; otherwise None, and a run directory that
     holds no run (the logs and curves of a learner that died before its first state go)."""
+    if resume:
+        refuse_finished(run_dir)  # a complete run: nothing to go on with, nothing rewritten
     restored = latest_state(run_dir) if resume else None
     if restored:  # before the logs are opened: they are cut back to the state's point
         with readable_state(restored[0]):

@@ -77,6 +77,7 @@ from pathlib import Path
 from learner.accounting import Accounting
 from learner.backends import Backend
 from learner.config import LearnerConfig
+from learner.lock import LOCK_FILE, RunLock
 from learner.metrics import EpisodeLog
 from learner.replay import ShardedReplay
 from learner.output import Output
@@ -85,7 +86,9 @@ from learner.sessions import (
     Session, Stream, Terms, admit, all_finished, check_sender, due_probe, not_back, owes,
     round_ready, silence,
 )
-from learner.state import refuse_unwritable, save_state
+from learner.state import (
+    completion, refuse_finished, refuse_new_run, refuse_unwritable, save_state,
+)
 from learner.trainer import LearnerStopped, Trainer
 from learner.weights import Send, WeightBook, reached
 from protocol.checkpoint import snapshots
@@ -116,8 +119,19 @@ class LearnerServer:
         self.backend_name = backend_name
         run_id = f"{run_dir.name}-{uuid.uuid4().hex[:8]}"
         refuse_unwritable(run_dir)  # before the socket: a read-only directory starts nothing
+        if resume:  # a finished run: refused before anything (the lock file too) is touched
+            refuse_finished(run_dir)
+        elif not (run_dir / LOCK_FILE).exists():
+            # Before the lock file: a directory that is not a run's gets none.
+            refuse_new_run(run_dir, "launch.py learner --resume")
         self._refused = ""  # the last refused handshake, for the join timeout's message
         self.channel = LearnerChannel(endpoint, config.max_message_bytes, security=security)
+        try:  # one process per run directory (learner/lock.py), before anything changes
+            self.lock = RunLock.take(run_dir)
+        except BaseException:
+            self.channel.close()
+            raise
+        self.total_frames = total_frames
         self.endpoint = self.channel.endpoint
         self.security = security
         self.terms = Terms(spec, mode, config_hash, run_dir / "config.json", config.games)
@@ -189,6 +203,7 @@ class LearnerServer:
             self.output.close()
             self.episodes.close()
             self.channel.close()
+            self.lock.release()
 
     def _wait_for_games(self, waited: float, said_waiting: float) -> float:
         """No game connected: say so every WAIT_NOTICE s; past join_timeout stop (no game ever
@@ -494,8 +509,8 @@ class LearnerServer:
 
     def _finish(self) -> None:
         self._show_progress(force=True)
-        if self.frames != self.durable.frames:
-            self._save_state()
+        if self.frames != self.durable.frames or self.durable.path is None:
+            self._save_state()  # an incomplete run too can go on with --resume
         path = self.trainer.finish()
         elapsed = time.monotonic() - self.accounting.started
         summary = {"frames": self.frames, "updates": self.backend.n_updates,
@@ -508,4 +523,8 @@ class LearnerServer:
                    "final_checkpoint": str(path.relative_to(self.run_dir)),
                    "state": str(self.state_path.relative_to(self.run_dir))
                    if self.state_path else None}
+        # Whether the run got its budget (learner/state.py): an incomplete one says why and how
+        # to go on, and the learner's command exits non-zero.
+        summary.update(completion(self.frames, self.total_frames, summary["games_finished"],
+                                  self._refused, self.resume_command()))
         (self.run_dir / "learner_summary.json").write_text(json.dumps(summary, indent=2) + "\n")

@@ -148,6 +148,50 @@ def refuse_new_run(run_dir: Path, resume: str) -> None:
                               "(or delete this one yourself); nothing was written")
 
 
+SUMMARY = "learner_summary.json"
+
+
+def completion(frames: int, budget: int | None, games_finished: int, refused: str,
+               resume: str) -> dict[str, Any]:
+    """The summary's word on whether a run got its budget: ``{"complete": True}``, or
+    ``complete`` False with ``incomplete`` (why, one line) and ``resume`` (the command that goes
+    on). Incomplete: fewer frames than ``budget`` (all games together; None: unknown), or no
+    game finished (its only game refused or gone)."""
+    why = []
+    if budget is not None and frames < budget:
+        why.append(f"{frames:,} of its {budget:,} frames")
+    if games_finished == 0:
+        why.append("no game finished" + (f" (a handshake was refused: {refused})"
+                                         if refused else ""))
+    if not why:
+        return {"complete": True}
+    return {"complete": False, "incomplete": "; ".join(why), "resume": resume}
+
+
+def finished_run(run_dir: Path) -> dict[str, Any] | None:
+    """The summary of a run that finished with its budget, or None (no summary, an incomplete
+    one, or one that cannot be read: then a resume may go on). A summary written before
+    ``complete`` existed counts as complete."""
+    try:
+        summary = json.loads((Path(run_dir) / SUMMARY).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(summary, dict) or summary.get("complete", True) is not True:
+        return None
+    return summary
+
+
+def refuse_finished(run_dir: Path) -> None:
+    """CheckpointError for a resume of a run that is complete: nothing is left to do, and a
+    resume would rewrite its final network, state and logs."""
+    summary = finished_run(run_dir)
+    if summary is not None:
+        frames = summary.get("frames")
+        raise CheckpointError(f"{run_dir} holds a finished run"
+                              f"{f' ({frames:,} frames)' if isinstance(frames, int) else ''}: "
+                              "there is nothing to resume; nothing was changed")
+
+
 def latest_state(run_dir: Path) -> tuple[Path, dict[str, np.ndarray], dict[str, Any]]:
     """The newest state of ``run_dir``, loaded; a clear CheckpointError when there is none or
     when the newest is damaged (the message names it and the previous one, if that is intact)."""

@@ -152,7 +152,8 @@ def load_weights(path: Path) -> tuple[ArchSpec, dict[str, np.ndarray], dict[str,
 # recordings, the evaluator, the experiment's DONE marker and train.log).
 RUN_ENTRIES = frozenset({"DONE", "config.json", "train.log", "episodes.jsonl", "eval.jsonl",
                          "eval.json", "learner_metrics.jsonl", "learner_summary.json",
-                         "checkpoints", "recordings", "state", "eval", "keys", "tb"})
+                         "checkpoints", "recordings", "state", "eval", "keys", "tb",
+                         "run.lock"})
 
 
 def foreign_entries(run_dir: Path) -> list[str]:

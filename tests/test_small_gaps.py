@@ -133,6 +133,7 @@ def test_a_state_with_a_valid_digest_but_a_missing_key_is_a_clear_error(tmp_path
     del state["files"]
     newest.unlink()
     save_state(run, int(state["frames"]), arrays, state)  # re-digested: only the key is missing
+    (run / "learner_summary.json").unlink()  # a finished run's resume is refused before reading
     done = subprocess.run([*LAUNCH, "learner", "--resume", str(run), "--no-progress"], cwd=ROOT,
                           capture_output=True, text=True, timeout=120)
     said = done.stdout + done.stderr
