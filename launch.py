@@ -28,7 +28,8 @@ from experiment.commands import conformance, experiment, report  # noqa: E402
 from experiment.evaluate import EVAL_SEED  # noqa: E402
 from experiment.options import (  # noqa: E402
     TASK_NAMES, Commands, backend_option, build_security, config_options, device_option, fail,
-    insecure_option, key_path, progress_option, resolve, resume_option, run_dir_option,
+    insecure_option, key_path, no_auth_option, progress_option, resolve, resume_option,
+    run_dir_option, warn_unauthenticated,
 )
 from experiment.replay import replay  # noqa: E402
 from experiment.settings import ConfigChoice, ProcessSettings  # noqa: E402
@@ -161,12 +162,17 @@ def train(choice: ConfigChoice, run_dir: Path | None, endpoint: str | None, devi
               help="A game's public key file (NAME.key), or a directory whose every *.key is "
                    "allowed; repeatable. Required with --keys.")
 @insecure_option
+@no_auth_option
 @progress_option
 def learner(choice: ConfigChoice, run_dir: Path | None, endpoint: str, device: str,
             backend: str | None, resume_dir: Path | None, list_backends: bool, threads: int,
-            keys_file: Path | None, allow_keys: tuple[Path, ...], insecure: bool,
+            keys_file: Path | None, allow_keys: tuple[Path, ...], insecure: bool, no_auth: bool,
             progress: bool) -> None:
-    """Start the learner process: bind, wait for a game, train, write the run directory."""
+    """Start the learner process: bind, wait for a game, train, write the run directory.
+
+    Without --keys it makes the run's own CURVE keys in RUN_DIR/keys, as train does, and admits
+    only the games holding them (a game started with --config RUN_DIR/config.json, --run-dir
+    RUN_DIR or --record-dir RUN_DIR finds its key there)."""
     from experiment.run import run_learner, watch_parent
     from learner.backends import BACKENDS
     from learner.lock import RunLocked
@@ -185,24 +191,34 @@ def learner(choice: ConfigChoice, run_dir: Path | None, endpoint: str, device: s
 
     watch_parent()
     security = build_security("bind", keys_file, allow_keys, insecure, "--allow-keys")
+    own_keys = keys_file is None and not (insecure or no_auth)
     try:
-        check(endpoint, security, "bind")  # before the slow start-up
+        # Before the slow start-up. The run's own keys serve loopback; beyond it, keys are given
+        # (--keys) as before, so that they can be copied to the games' machines.
+        check(endpoint, security, "bind")
     except ValueError as exc:
         fail(f"learner: {exc}")
+    if security.keys is None and not own_keys:
+        warn_unauthenticated("learner")
     import zmq
 
     def listening(bound: str) -> None:
-        click.echo(f"learner: run directory {run_dir}, listening on {bound}"
-                   f"{' (CURVE)' if security.keys else ''}", err=True)
+        how = f" (CURVE, the run's keys in {run_dir / 'keys'})" if own_keys else \
+            " (CURVE)" if security.keys else ""
+        click.echo(f"learner: run directory {run_dir}, listening on {bound}{how}", err=True)
 
     settings = ProcessSettings(endpoint=endpoint, device=device, backend=backend,
-                               threads=threads, progress=progress, security=security)
+                               threads=threads, progress=progress, security=security,
+                               own_keys=own_keys)
     try:
         summary = run_learner(config, run_dir, settings, resume=resume_dir is not None,
                               listening=listening)
     except zmq.ZMQError as exc:
-        fail(f"learner: cannot listen on {endpoint}: {exc.strerror} (another learner there? "
-             "choose another --endpoint)")
+        import errno
+
+        hint = "raise the limit on open files (ulimit -n)" if exc.errno == errno.EMFILE else \
+            "another learner there? choose another --endpoint"
+        fail(f"learner: cannot listen on {endpoint}: {exc.strerror} ({hint})")
     except (LearnerStopped, RunLocked) as exc:
         fail(f"learner: {exc}")
     except KeyboardInterrupt:
@@ -238,25 +254,53 @@ def learner(choice: ConfigChoice, run_dir: Path | None, endpoint: str, device: s
                    "CURVE, encrypted; its NAME.key must be in the learner's --allow-keys.")
 @click.option("--server-key", type=key_path,
               help="The learner's public key (NAME.key). Required with --keys.")
+@click.option("--run-dir", "keys_run_dir", type=click.Path(file_okay=False, path_type=Path),
+              help="The learner's run directory, whose keys/ hold this game's key (default: the "
+                   "directory of --config RUN_DIR/config.json, or --record-dir).")
 @insecure_option
+@no_auth_option
 @progress_option
 def game(choice: ConfigChoice, connect: str, index: int, record_dir: Path | None,
-         record_every: int, keys_file: Path | None, server_key: Path | None, insecure: bool,
-         progress: bool) -> None:
-    """Start the game process: play, stream transitions to the learner, act with its weights."""
-    from experiment.run import run_game, watch_parent
+         record_every: int, keys_file: Path | None, server_key: Path | None,
+         keys_run_dir: Path | None, insecure: bool, no_auth: bool, progress: bool) -> None:
+    """Start the game process: play, stream transitions to the learner, act with its weights.
+
+    Without --keys it connects with the run's own keys: game-INDEX's in RUN_DIR/keys, made by
+    the learner (waiting up to a minute for a learner that is starting)."""
+    from experiment.run import KEYS_DIR, KEYS_WAIT, game_keys, run_game, watch_parent
     from protocol.fields import ProtocolError
+    import zmq
+
+    from protocol.security import Security
     from protocol.transport import PeerTimeout, RemoteError
 
     watch_parent()
     config = resolve(choice)[0]
     security = build_security("connect", keys_file, server_key, insecure, "--server-key")
+    if keys_file is None and not (insecure or no_auth):
+        run_dir = keys_run_dir or record_dir or (choice.config_path.parent
+                                                 if choice.config_path else None)
+        if run_dir is None:
+            fail("game: which run? give --run-dir RUN_DIR (the learner's, whose keys/ hold this "
+                 "game's key) or --config RUN_DIR/config.json; or --keys/--server-key; or "
+                 "--no-authentication to go without keys")
+        if not (run_dir / KEYS_DIR / f"game-{index}.key_secret").is_file():
+            click.echo(f"game: waiting up to {KEYS_WAIT:g} s for the learner's keys in "
+                       f"{run_dir / KEYS_DIR}", err=True)
+        try:
+            security = Security(game_keys(run_dir, index))
+        except ValueError as exc:
+            fail(f"game: {exc}")
+    elif security.keys is None:
+        warn_unauthenticated("game")
     settings = ProcessSettings(endpoint=connect, progress=progress, record_dir=record_dir,
                                record_every=record_every, security=security)
     try:
         summary = run_game(config, index=index, settings=settings)
     except (PeerTimeout, RemoteError, RuntimeError, ValueError, ProtocolError) as exc:
         fail(f"game: {exc}")
+    except zmq.ZMQError as exc:  # an endpoint the system refuses (no such ipc directory, ...)
+        fail(f"game: cannot connect to {connect}: {exc.strerror}")
     except KeyboardInterrupt:
         fail("game: interrupted")
     click.echo(f"game: {summary['frames']:,} frames, {summary['episodes']:,} episodes in "

@@ -89,8 +89,11 @@ def experiment(profile, spec_path, exp_dir, seeds, parallel, ray_address, cpus_p
         chosen = PROFILES[profile]
     exp_dir = exp_dir or Path("runs") / f"experiment-{profile}"
     if settings:
+        from experiment.limits import check_memory
+
         try:
             chosen = replace(chosen, base=apply_settings(chosen.base, settings))
+            check_memory(chosen.base)
         except ValueError as exc:
             raise click.BadParameter(str(exc), param_hint="--set") from None
     on_ray = None
@@ -133,13 +136,14 @@ def experiment(profile, spec_path, exp_dir, seeds, parallel, ray_address, cpus_p
 
 def _write_report(exp_dir: Path, resamples: int = 2000, out: Path | None = None,
                   force: bool = False) -> None:
+    from experiment.load import ExperimentUnreadable
     from experiment.report import ReportRefused, write_report
 
     click.echo("report: analysing the runs and simulating the decision rules' error rates "
                "(about a minute) ...")
     try:
         path = write_report(exp_dir, resamples=resamples, out_dir=out, force=force)
-    except (FileNotFoundError, ReportRefused) as exc:
+    except (FileNotFoundError, ReportRefused, ExperimentUnreadable) as exc:
         fail(str(exc))
     click.echo(f"report: {path}")
 
@@ -178,8 +182,8 @@ def conformance_learner(endpoint: str, config_path: Path) -> None:
     from game.config import env_spec
     from protocol.conformance import check_learner
 
-    config = load_config(config_path)
     try:
+        config = load_config(config_path)
         checks = check_learner(endpoint, env_spec(config.env), config_hash(config),
                                mode=config.acting.mode, games=config.learner.games)
     except ValueError as exc:  # e.g. a non-loopback endpoint (protocol/security.py)
@@ -199,8 +203,8 @@ def conformance_game(endpoint: str, config_path: Path) -> None:
     from game.config import env_spec
     from protocol.conformance import check_game
 
-    config = load_config(config_path)
     try:
+        config = load_config(config_path)
         checks = check_game(endpoint, env_spec(config.env), config.acting.weight_period,
                             config.acting.weight_lag, config.total_frames,
                             mode=config.acting.mode)

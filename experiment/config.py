@@ -222,6 +222,10 @@ def load_config(path: Path) -> RunConfig:
         raise ValueError(f"config file {path} is a directory") from None
     except json.JSONDecodeError as exc:
         raise ValueError(f"config file {path} is not valid JSON: {exc}") from None
+    except RecursionError:  # a run writes four levels; thousands are an attack or an accident
+        raise ValueError(f"config file {path} is nested too deeply to be a run's config") from None
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"config file {path} is not UTF-8 text: {exc.reason}") from None
     if not isinstance(body, dict):
         raise ValueError(f"config file {path} holds a JSON {type(body).__name__}, not the object "
                          f"{{\"config_hash\": ..., \"config\": {{...}}}} that a run writes")

@@ -27,7 +27,7 @@ from experiment.config import save_config, with_overrides
 from experiment.design import (
     PROFILES, ExperimentProfile, Run, TargetTask, budget, configurations, plan,
 )
-from experiment.execute import OnRay, execute
+from experiment.execute import ExperimentRefused, OnRay, check_safe, execute
 from experiment.levels import expert_digest, expert_summary, task_levels
 from learner.config import DEFAULT_DEVICE
 from protocol.checkpoint import CheckpointError
@@ -116,7 +116,17 @@ def run_experiment(exp_dir: Path, profile_name: str | ExperimentProfile = "quick
     experts = [run.run_dir / "checkpoints" / name for run in own] or [Path(expert).resolve()]
     runs = plan(exp_dir, profile, tasks, experts, student_init)
     manifest = exp_dir / "experiment.json"
-    earlier = json.loads(manifest.read_text()) if manifest.is_file() else {}
+    try:
+        earlier = json.loads(manifest.read_text()) if manifest.is_file() else {}
+    except (ValueError, RecursionError) as exc:  # UnicodeDecodeError is a ValueError
+        earlier = exc
+    if not isinstance(earlier, dict):
+        raise ExperimentRefused(f"{manifest} is not this experiment's manifest (a JSON object): "
+                                f"{str(earlier)[:200] or type(earlier).__name__}; move it away; "
+                                "nothing was written")
+    # A command that will be refused writes nothing: the manifest names the command that made
+    # the runs, which a refused one did not.
+    check_safe(own + runs)
     write_manifest(exp_dir, profile, tasks, experts, student_init, command)
     if print_commands:
         groups = [("# 1. the experts: run these first, every run below learns from them", own),

@@ -88,6 +88,25 @@ class Experiment:
         return next((t for t in self.tasks if t.role == "main"), None)
 
 
+class ExperimentUnreadable(ValueError):
+    """A file of an experiment directory holds what no run writes (a success rate of 7, a
+    string for a number, NaN, a manifest of the wrong shape); the message, one line, names the
+    file and the field. The report refuses rather than compute from it."""
+
+
+def _number(path: Path, number: int, record: object, name: str, low: float, high: float,
+            integer: bool = False) -> float:
+    """``record[name]``, checked: a finite int or float (never a bool or a string) in
+    [``low``, ``high``]; ExperimentUnreadable naming the file, line and field otherwise."""
+    value = record.get(name) if isinstance(record, dict) else None
+    ok = isinstance(value, int) if integer else isinstance(value, (int, float))
+    if not ok or isinstance(value, bool) or not low <= value <= high:  # NaN fails the range
+        kind = "an int" if integer else "a number"
+        raise ExperimentUnreadable(f"{path} line {number}: field {name!r} is {value!r:.60}, "
+                                   f"not {kind} in [{low:g}, {high:g}]")
+    return float(value)
+
+
 def _read_jsonl(path: Path) -> list[dict] | str:  # type: ignore[type-arg]
     records = []
     for number, line in enumerate(path.read_text().splitlines(), start=1):
@@ -112,11 +131,12 @@ def read_run(run_dir: Path, name: str, seed: int) -> RunData | str:
     found = _read_jsonl(episodes)
     if isinstance(found, str):
         return found
-    try:
-        rows = sorted((int(r["episode"]), float(r["return"]), float(r["frames"]),
-                       r.get("outcome") == "goal") for r in found)
-    except (ValueError, KeyError, TypeError) as error:
-        return f"episodes.jsonl has an unreadable record ({type(error).__name__}: {error})"
+    # Ranges as the learner writes them: a return is at least -900 - step limit and at most
+    # +200 per episode (generously bounded), frames never negative.
+    rows = sorted((int(_number(episodes, i, r, "episode", 0, 2**53, integer=True)),
+                   _number(episodes, i, r, "return", -1e9, 1e9),
+                   _number(episodes, i, r, "frames", 0, 2**53, integer=True),
+                   r.get("outcome") == "goal") for i, r in enumerate(found, start=1))
     if not rows:
         return "episodes.jsonl has no episodes"
     points: list[tuple[int, float]] = []
@@ -125,10 +145,9 @@ def read_run(run_dir: Path, name: str, seed: int) -> RunData | str:
         evaluated = _read_jsonl(eval_log)
         if isinstance(evaluated, str):
             return evaluated
-        try:
-            points = sorted((int(p["frame"]), float(p["success_rate"])) for p in evaluated)
-        except (ValueError, KeyError, TypeError) as error:
-            return f"eval.jsonl has an unreadable record ({type(error).__name__}: {error})"
+        points = sorted((int(_number(eval_log, i, p, "frame", 0, 2**53, integer=True)),
+                         _number(eval_log, i, p, "success_rate", 0.0, 1.0))
+                        for i, p in enumerate(evaluated, start=1))
     return RunData(name, seed, np.array([r[1] for r in rows]), np.array([r[2] for r in rows]),
                    np.array([r[3] for r in rows], dtype=bool),
                    np.array([p[0] for p in points], dtype=float),
@@ -147,7 +166,20 @@ def load_experiment(exp_dir: Path) -> Experiment:
     path = exp_dir / "experiment.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist: is {exp_dir} an experiment directory?")
-    spec = json.loads(path.read_text())
+    try:
+        spec = json.loads(path.read_text())
+        if not isinstance(spec, dict):
+            raise TypeError(f"a JSON {type(spec).__name__}, not an object")
+        return _load(exp_dir, spec)
+    except ExperimentUnreadable:
+        raise
+    except (ValueError, KeyError, TypeError, AttributeError, RecursionError) as exc:
+        what = f"field {exc.args[0]!r} missing" if isinstance(exc, KeyError) else str(exc)
+        raise ExperimentUnreadable(f"{path} is not an experiment manifest: "
+                                   f"{type(exc).__name__}: {what[:200]}") from None
+
+
+def _load(exp_dir: Path, spec: dict) -> Experiment:  # type: ignore[type-arg]
     configurations = {c["name"]: _configuration(c) for c in spec.get("configurations", [])}
     if "tasks" in spec:
         task_specs = spec["tasks"]

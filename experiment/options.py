@@ -152,6 +152,21 @@ insecure_option = click.option(
          "reach the port can join the run and read its weights, unencrypted.")
 
 
+NO_AUTH = "--no-authentication"
+no_auth_option = click.option(
+    "--no-authentication", "no_auth", is_flag=True,
+    help="Go without the run's CURVE keys (prints a warning on every start): any local user can "
+         "then join the run, take a game's place, send it transitions and read its weights. "
+         "Without it a hand-started learner makes the run's keys in RUN_DIR/keys and admits only "
+         "games holding them, and a game finds its key there.")
+
+
+def warn_unauthenticated(who: str) -> None:
+    """The warning of every start without keys (``--no-authentication`` or ``--insecure``)."""
+    click.echo(f"warning: {who}: no CURVE keys ({NO_AUTH}): any local user can join this run, "
+               "take a game's place, send transitions and read the weights", err=True)
+
+
 def build_security(role: str, keys: Path | None, peer: tuple[Path, ...] | Path | None,
                    insecure: bool, peer_option: str) -> Security:
     """The Security of a learner (role "bind") or a game ("connect") from its options."""

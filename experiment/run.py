@@ -102,21 +102,52 @@ def run_learner(config: RunConfig, run_dir: Path, settings: ProcessSettings | No
     spec = env_spec(config.env)
     arch = arch_for(spec, config.learner.dqn.hidden, config.learner.dqn.network)
     model = build_backend(config, arch, settings.backend, settings.device)
-    server = LearnerServer(config.learner, spec, arch, model, seed=config.seed,
-                           config_hash=config_hash(config), run_dir=run_dir,
-                           endpoint=settings.endpoint or DEFAULT_ENDPOINT,
-                           weight_period=config.acting.weight_period,
-                           weight_lag=config.acting.weight_lag, mode=config.acting.mode,
-                           total_frames=config.total_frames * config.learner.games,
-                           progress=settings.progress, backend_name=settings.backend,
-                           resume=resume, security=settings.security,
-                           eval_period=config.eval.period)
+    security, lock = settings.security, None
+    if settings.own_keys:  # locked first: the keys are written into the run directory
+        lock, security = _own_keys(run_dir, resume, config.learner.games)
+    try:
+        server = LearnerServer(config.learner, spec, arch, model, seed=config.seed,
+                               config_hash=config_hash(config), run_dir=run_dir,
+                               endpoint=settings.endpoint or DEFAULT_ENDPOINT,
+                               weight_period=config.acting.weight_period,
+                               weight_lag=config.acting.weight_lag, mode=config.acting.mode,
+                               total_frames=config.total_frames * config.learner.games,
+                               progress=settings.progress, backend_name=settings.backend,
+                               resume=resume, security=security,
+                               eval_period=config.eval.period, lock=lock)
+    except BaseException:
+        if lock is not None:
+            lock.release()
+            if lock.made_dir:  # a busy port, say: the directory this call made goes again
+                import shutil
+
+                shutil.rmtree(run_dir, ignore_errors=True)
+        raise
     if not resume:
         save_config(config, run_dir / "config.json")
     if listening:
         listening(server.endpoint)
     server.serve()
     return json.loads((run_dir / "learner_summary.json").read_text())
+
+
+def _own_keys(run_dir: Path, resume: bool, games: int) -> tuple[Any, Any]:
+    """(the run directory's lock, the learner's Security) for a learner with the run's own keys:
+    refused where no learner may start, before anything is written; then locked; then the keys
+    made in ``RUN_DIR/keys`` (kept if there) as ``train`` makes them (:func:`run_keys`)."""
+    from learner.lock import RunLock
+    from learner.state import refuse_start
+    from protocol.security import Security, ServerKeys
+
+    refuse_start(run_dir, resume)
+    lock = RunLock.take(run_dir)
+    try:
+        refuse_start(run_dir, resume)  # again, now that no other process can start here
+        learner_keys, _ = run_keys(run_dir, games)
+    except BaseException:
+        lock.release()
+        raise
+    return lock, Security(ServerKeys(Path(learner_keys[1]), (Path(learner_keys[3]),)))
 
 
 def refuse_to_overwrite(run_dir: Path) -> None:
@@ -190,6 +221,30 @@ def run_keys(run_dir: Path, games: int) -> tuple[list[str], list[list[str]]]:
             games_args.append(["--keys", str(keys / f"{name}.key_secret"), "--server-key",
                                str(keys / "learner.key")])
     return ["--keys", str(keys / "learner.key_secret"), "--allow-keys", str(allowed)], games_args
+
+
+KEYS_WAIT = 60.0  # [s] a game waits this long for a starting learner to write the run's keys
+
+
+def game_keys(run_dir: Path, index: int, wait: float = KEYS_WAIT) -> Any:
+    """The ClientKeys of game ``index`` in ``run_dir``'s own keys (``RUN_DIR/keys``, made by the
+    learner): waits up to ``wait`` seconds for a learner that is starting to write them, then
+    ValueError saying what is missing."""
+    from protocol.security import ClientKeys
+
+    keys = run_dir / KEYS_DIR
+    secret, public = keys / f"game-{index}.key_secret", keys / "learner.key"
+    deadline = time.monotonic() + wait
+    while not (secret.is_file() and public.is_file()):
+        if time.monotonic() >= deadline:
+            have = sorted(p.name for p in keys.glob("game-*.key_secret")) if keys.is_dir() else []
+            raise ValueError(
+                f"no key for game-{index} in {keys} after {wait:g} s ("
+                + (f"it holds {', '.join(have)}: is --index right?" if have else
+                   "start the learner with --run-dir " + str(run_dir) + " first")
+                + "), or give --keys/--server-key, or --no-authentication")
+        time.sleep(0.1)
+    return ClientKeys(secret, public)
 
 
 def launch_child(args: list[str], lock: Any = None, **popen: Any) -> subprocess.Popen:

@@ -63,12 +63,18 @@ class ConfigChoice:
 def resolve_config(choice: ConfigChoice) -> RunConfig:
     """The config that ``choice`` names. OptionConflict for a file given with options; ValueError
     for a file that cannot be read or a value that a config refuses."""
+    from experiment.limits import check_memory
+
     overrides = choice.overrides()
     if choice.config_path is not None:
         if overrides:
             raise OptionConflict(f"--config cannot be combined with {sorted(overrides)}; use --set")
-        return apply_settings(load_config(choice.config_path), choice.sets)
-    return apply_settings(with_overrides(PROFILES[choice.profile](), **overrides), choice.sets)
+        config = apply_settings(load_config(choice.config_path), choice.sets)
+    else:
+        config = apply_settings(with_overrides(PROFILES[choice.profile](), **overrides),
+                                choice.sets)
+    check_memory(config)  # before anything is allocated, written or forked
+    return config
 
 
 def default_run_dir(config: RunConfig) -> Path:
@@ -113,6 +119,9 @@ class ProcessSettings:
     record_dir: Path | None = None  # a game records episodes into this run directory
     record_every: int = 100  # [episodes] every N-th training episode is recorded
     security: Security | None = None  # CURVE keys of this process (None: plain, loopback only)
+    # A learner makes the run's own CURVE keys in RUN_DIR/keys and admits only games holding
+    # them (a hand-started learner's default; security is then ignored).
+    own_keys: bool = False
 
     def __post_init__(self) -> None:
         if type(self.threads) is not int or self.threads < 1:

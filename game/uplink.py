@@ -71,6 +71,9 @@ from protocol.schedule import LATEST, WeightSchedule
 from protocol.transport import PeerLost, PeerTimeout
 
 WAIT_NOTICE = 15.0  # [s] a game waiting for its learner says so this often
+# [s] (at most; a quarter of reply_timeout if less) a game that waits for a reply and hears
+# nothing, not even the learner's repeated Ack, for this long reconnects.
+LIVENESS = 30.0
 
 
 class Channel(Protocol):
@@ -115,6 +118,7 @@ class Uplink:
         self.finished = False  # the learner acknowledged the Bye
         self.arch: ArchSpec | None = None
         self.blocked_seconds = 0.0  # [s] waiting for credit
+        self._silence_tried = False  # a silent connection was given up since the learner spoke
         self.reconnects = 0
         self.resent = 0  # [frames] transitions sent again after reconnecting
         self._lost: PeerLost | None = None  # what broke the connection (state LOST)
@@ -221,14 +225,28 @@ class Uplink:
                 return
 
     def _await(self, ready: Callable[[], bool], what: str) -> None:
-        """Take in replies until ``ready()`` or the link is lost, for up to ``reply_timeout``."""
+        """Take in replies until ``ready()`` or the link is lost, for up to ``reply_timeout``.
+        A learner repeats its last Ack to a waiting game about once a second, so silence for
+        ``liveness`` seconds means the connection is dead or was taken over by another with
+        this game's id (ROUTER_HANDOVER): the link is lost, and the game reconnects."""
         self._drain()
         deadline = time.monotonic() + self.reply_timeout
+        liveness = min(LIVENESS, self.reply_timeout / 4)
         while self.state is not Link.LOST and not ready():
+            left = deadline - time.monotonic()
             try:
-                self._handle(self._recv(max(deadline - time.monotonic(), 0.0), what))
+                self._handle(self._recv(max(min(left, liveness), 0.0), what))
+                self._silence_tried = False  # the learner talks on this connection
             except PeerLost as lost:
                 self._lose(lost)
+            except PeerTimeout:
+                if left <= liveness or self._silence_tried:
+                    raise  # the whole reply_timeout has passed, or a new connection is silent too
+                # Once, until the learner talks again: a connection that is silent as well after
+                # the reconnect is a learner that hangs, and the wait ends at reply_timeout.
+                self._silence_tried = True
+                self._lose(PeerLost(f"the learner has been silent for {liveness:g} s (its "
+                                    f"connection died or was taken over)"))
 
     # ------------------------------------------------------------------------------ connecting
     def _reconnect(self) -> None:

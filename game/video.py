@@ -217,6 +217,10 @@ def write_video(frames: Iterable[np.ndarray], path: Path, fps: float = 30) -> in
         raise ValueError(f"cannot write a video to {path}: unknown extension {path.suffix!r}; "
                          "use .mp4, .webm or .gif")
     path.parent.mkdir(parents=True, exist_ok=True)
+    # The file opened here first: a writer that fails to open it later raises once more from
+    # its finaliser, a second traceback after the one-line error (a read-only file system).
+    with path.open("wb"):
+        pass
     written = 0
     if suffix in (".mp4", ".webm"):
         # .mp4: H.264, what every browser and player takes; .webm: VP9 (the bundled ffmpeg has

@@ -39,6 +39,7 @@ MIN_MESSAGE_BYTES, MAX_MESSAGE_BYTES = 64 * 2**10, 2**30
 LOSSES = ("huber", "squared")
 NETWORKS = ("auto", *ARCH_NAMES)
 MAX_LAYERS, MAX_UNITS = 64, 16_384  # bounds of DQNConfig.hidden (16,384² floats: 1 GB a layer)
+MAX_GAMES = 256  # bound of LearnerConfig.games: each is a process, a key pair and a replay shard
 # Fields added after runs were kept: at their default they are left out of the config hash, so a
 # run written before them keeps its hash (``experiment.config.config_hash``).
 LATER = {"later": True}
@@ -133,6 +134,8 @@ class LearnerConfig:
             value = getattr(self, name)
             if type(value) is not int or value < 1:
                 raise ValueError(f"LearnerConfig.{name} must be an int >= 1, got {value!r}")
+        if self.games > MAX_GAMES:
+            raise ValueError(f"LearnerConfig.games must be at most {MAX_GAMES}, got {self.games!r}")
         if type(self.states_kept) is not int or self.states_kept < 2:
             raise ValueError(f"LearnerConfig.states_kept must be an int >= 2, got "
                              f"{self.states_kept!r}")

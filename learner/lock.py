@@ -31,8 +31,9 @@ class RunLock:
     """The lock of one run directory, held from :meth:`take` until :meth:`release` (or until
     the process ends)."""
 
-    def __init__(self, path: Path, fd: int) -> None:
+    def __init__(self, path: Path, fd: int, made_dir: bool = False) -> None:
         self.path, self.fd = path, fd
+        self.made_dir = made_dir  # the run directory did not exist before this lock
 
     @classmethod
     def take(cls, run_dir: Path) -> RunLock:
@@ -42,6 +43,7 @@ class RunLock:
         inherited = _inherited(path)
         if inherited is not None:
             return cls(path, inherited)
+        made_dir = not run_dir.exists()
         run_dir.mkdir(parents=True, exist_ok=True)
         if path.is_symlink():
             raise RunLocked(f"{path} is a symbolic link: a run directory's files must be its own;"
@@ -60,7 +62,7 @@ class RunLock:
             raise
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-        return cls(path, fd)
+        return cls(path, fd, made_dir)
 
     def release(self) -> None:
         """Let go of the lock (closing the file releases it; idempotent)."""

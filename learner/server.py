@@ -87,7 +87,7 @@ from learner.sessions import (
     round_ready, silence,
 )
 from learner.state import (
-    completion, refuse_finished, refuse_new_run, refuse_unwritable, save_state,
+    completion, refuse_start, refuse_unwritable, save_state,
 )
 from learner.trainer import LearnerStopped, Trainer
 from learner.weights import Send, WeightBook, reached
@@ -112,22 +112,20 @@ class LearnerServer:
                  seed: int, config_hash: str, run_dir: Path, endpoint: str, weight_period: int,
                  weight_lag: int, mode: str = "deterministic", total_frames: int | None = None,
                  progress: bool = True, backend_name: str = "", resume: bool = False,
-                 security=None, eval_period: int = 0) -> None:
+                 security=None, eval_period: int = 0, lock: RunLock | None = None) -> None:
         self.config, self.spec, self.arch, self.backend = config, spec, arch, backend
         self.config_hash, self.run_dir, self.mode = config_hash, run_dir, mode
         self.schedule = WeightSchedule(weight_period, weight_lag)
         self.backend_name = backend_name
         run_id = f"{run_dir.name}-{uuid.uuid4().hex[:8]}"
         refuse_unwritable(run_dir)  # before the socket: a read-only directory starts nothing
-        if resume:  # a finished run: refused before anything (the lock file too) is touched
-            refuse_finished(run_dir)
-        elif not (run_dir / LOCK_FILE).exists():
-            # Before the lock file: a directory that is not a run's gets none.
-            refuse_new_run(run_dir, "launch.py learner --resume")
+        if lock is None and (resume or not (run_dir / LOCK_FILE).exists()):
+            # Before the lock file: a directory where no learner may start gets none.
+            refuse_start(run_dir, resume)
         self._refused = ""  # the last refused handshake, for the join timeout's message
         self.channel = LearnerChannel(endpoint, config.max_message_bytes, security=security)
         try:  # one process per run directory (learner/lock.py), before anything changes
-            self.lock = RunLock.take(run_dir)
+            self.lock = lock or RunLock.take(run_dir)
         except BaseException:
             self.channel.close()
             raise
@@ -457,8 +455,11 @@ class LearnerServer:
     def resume_command(self) -> str:
         """The command that goes on from this learner's state, with every option the games need
         to find it again (its endpoint; the key options, if it had any)."""
-        keys = (" and the same --keys/--allow-keys options" if self.security and self.security.keys
-                else " --insecure" if self.security and self.security.insecure else "")
+        keys = self.security.keys if self.security else None
+        own = keys is not None and Path(keys.secret_file).parent == self.run_dir / "keys"
+        keys = ("" if own else " and the same --keys/--allow-keys options" if keys
+                else " --insecure" if self.security and self.security.insecure
+                else " --no-authentication")
         return (f"launch.py learner --resume {self.run_dir} --endpoint {self.endpoint}"
                 f"{keys}")
 

@@ -181,6 +181,17 @@ def finished_run(run_dir: Path) -> dict[str, Any] | None:
     return summary
 
 
+def refuse_start(run_dir: Path, resume: bool) -> None:
+    """CheckpointError where a learner must not start, checked before anything is written: a
+    new run over another's files (``refuse_new_run``), or a resume of a directory that cannot be
+    written or holds a finished run."""
+    if resume:
+        refuse_unwritable(run_dir)
+        refuse_finished(run_dir)
+    else:
+        refuse_new_run(run_dir, "launch.py learner --resume")
+
+
 def refuse_finished(run_dir: Path) -> None:
     """CheckpointError for a resume of a run that is complete: nothing is left to do, and a
     resume would rewrite its final network, state and logs."""

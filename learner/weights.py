@@ -19,6 +19,8 @@ v has a snapshot                            that snapshot
 degraded, v reached, no snapshot            the nearest newer snapshot's weights, or the
                                             current ones, as version v (not reproducible)
 otherwise                                   pending until a snapshot of v is taken
+the same request again in one session       coalesced: no second reply (v pending or sent,
+                                            or -1 at a version this session was sent)
 a snapshot of v (v > 0, a multiple of K)    taken once, when v is reached; snapshots below
                                             ``schedule.oldest_kept(v)`` are pruned (never 0)
 ==========================================  =================================================
@@ -63,6 +65,10 @@ class WeightBook:
     snapshots: dict[int, Weights] = field(default_factory=dict)  # version -> weights
     pending: list[tuple[bytes, int]] = field(default_factory=list)  # (routing id, version)
     degraded: bool = False  # lockstep rounds given up: serve reached versions from what there is
+    # Per session, the requests answered, (asked, version) with asked -1 or v: a repeated
+    # request is coalesced with its answer, so a flood of 36-byte GetWeights cannot queue a
+    # reply of the network's size for each (at most one reply per version and session).
+    served: dict[bytes, set[tuple[int, int]]] = field(default_factory=dict)
 
     def weights(self, version: int, params: Params) -> Weights:
         return Weights(version=version, arch_name=self.arch_name, params=params())
@@ -76,7 +82,11 @@ class WeightBook:
                 params: Params) -> list[Send]:
         """GetWeights(``version``) from a game that has sent ``sent`` transitions, with
         ``frames`` processed and version ``at`` reached; ProtocolError for a refusal."""
+        served = self.served.setdefault(identity, set())
         if version == LATEST:
+            if (LATEST, frames) in served:
+                return []  # coalesced: the same version was sent to this session already
+            served.add((LATEST, frames))
             return [(identity, self.weights(frames, params))]
         if not self.schedule.is_request(version):
             raise ProtocolError("bad_field", f"GetWeights.version: expected a multiple of "
@@ -88,6 +98,8 @@ class WeightBook:
         if version <= at and version not in self.snapshots and not self.degraded:
             raise ProtocolError("bad_field", f"GetWeights.version {version} is too old; the "
                                 f"oldest kept is {min(self.snapshots)}", "get_weights")
+        if (identity, version) in self.pending or (version, version) in served:
+            return []  # coalesced with the request that is pending or was answered
         self.pending.append((identity, version))
         return self.serve(at, params)
 
@@ -123,11 +135,14 @@ class WeightBook:
             else:
                 still.append((identity, version))
         self.pending = still
+        for identity, weights in sends:
+            self.served.setdefault(identity, set()).add((weights.version, weights.version))
         return sends
 
     def forget(self, identity: bytes) -> None:
         """A session ended: its requests go (a game that comes back asks again)."""
         self.pending = [(i, v) for i, v in self.pending if i != identity]
+        self.served.pop(identity, None)
 
     def asked(self, identity: bytes) -> bool:
         """``identity`` waits for weights."""

@@ -32,6 +32,7 @@ Nothing here pickles anything; key files are plain text.
 
 from __future__ import annotations
 
+import errno
 import ipaddress
 import os
 import re
@@ -46,6 +47,7 @@ import zmq
 import zmq.auth
 import zmq.utils.z85
 
+IPC_PATH_MAX = 107  # [bytes] the longest ipc:// path Linux takes (sockaddr_un.sun_path)
 ZAP_DOMAIN = "trl"  # the learner's ZAP domain; libzmq asks the authenticator only if one is set
 _NAME = re.compile(r"[A-Za-z0-9_.-]{1,64}")
 
@@ -168,6 +170,11 @@ def check_endpoint(endpoint: str) -> str:
     """``endpoint`` if it is a ZeroMQ tcp:// or ipc:// address, else a ValueError saying why."""
     parts = urlsplit(endpoint)
     if parts.scheme == "ipc" and len(endpoint) > len("ipc://"):
+        path = endpoint[len("ipc://"):]
+        if len(path.encode()) > IPC_PATH_MAX:  # the kernel's sun_path, less its final NUL
+            raise ValueError(f"endpoint ipc://{path[:40]}...: the path is {len(path.encode())} "
+                             f"bytes, more than an ipc:// socket's {IPC_PATH_MAX}; choose a "
+                             f"shorter one")
         return endpoint
     if parts.scheme != "tcp" or not parts.hostname or parts.port is None:
         raise ValueError(f"endpoint {endpoint!r} must look like tcp://HOST:PORT or ipc://PATH")
@@ -257,13 +264,33 @@ def secure_server(sock: zmq.Socket, endpoint: str, security: Security | None):  
     from zmq.auth.thread import ThreadAuthenticator  # a thread and asyncio: only when needed
 
     auth = ThreadAuthenticator(sock.context)
-    auth.start()
+    try:
+        auth.start()
+    except (zmq.ZMQError, RuntimeError) as exc:  # e.g. no descriptor left (ulimit -n)
+        _abandon(auth)
+        raise zmq.ZMQError(getattr(exc, "errno", None) or errno.EMFILE,
+                           f"the CURVE authenticator could not start: {exc}") from None
     auth.configure_curve_callback(ZAP_DOMAIN, credentials_provider=allow)
     sock.curve_server = True
     sock.curve_publickey, sock.curve_secretkey = public, secret
     sock.zap_domain = ZAP_DOMAIN.encode()
     sock.setsockopt(zmq.ZAP_ENFORCE_DOMAIN, 1)  # no authenticator answering: nobody gets in
     return auth
+
+
+def _abandon(auth) -> None:  # type: ignore[no-untyped-def]
+    """Let go of an authenticator whose start failed half-way, so that neither now nor at
+    garbage collection it prints a traceback (its pipe may be a closed socket)."""
+    pipe, auth.pipe = auth.pipe, None
+    if pipe is not None:
+        try:
+            pipe.close(linger=0)
+        except zmq.ZMQError:
+            pass
+    try:
+        super(type(auth), auth).stop()
+    except (zmq.ZMQError, AttributeError):
+        pass
 
 
 def secure_client(sock: zmq.Socket, endpoint: str,

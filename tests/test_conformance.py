@@ -38,7 +38,8 @@ def _learner_checks(tmp_path, backend: str = "numpy-dqn", patch: str = "", **mor
     save_config(config, path)
     endpoint = free_endpoint()
     args = ["learner", "--config", str(path), "--run-dir", str(tmp_path / "run"), "--endpoint",
-            endpoint, "--backend", backend, "--device", "cpu", "--no-progress"]
+            endpoint, "--backend", backend, "--device", "cpu", "--no-progress",
+            "--no-authentication"]  # the kit is a scripted game without the run's keys
     start = [sys.executable, str(ROOT / "launch.py")] if not patch else [
         sys.executable, "-c", f"import sys; sys.argv = ['launch.py', *{args!r}]; "
         f"import learner.server as S; {patch}; import launch; launch.cli()"]
@@ -64,7 +65,9 @@ def _learner_checks(tmp_path, backend: str = "numpy-dqn", patch: str = "", **mor
 def test_shipped_backends_pass_the_learner_checks(backend, tmp_path):
     checks, out, code = _learner_checks(tmp_path, backend)
     assert all(c.passed for c in checks), format_checks(checks) + "\n" + out
-    assert len(checks) >= 46 and code == 0
+    # The kit's scripted game says Bye long before the config's budget: the learner ends, and
+    # says (exit 1) that the run is incomplete.
+    assert len(checks) >= 46 and code == 1 and "the run is incomplete" in out, out
     assert any("§11 a game that reconnects" in c.name for c in checks)
 
 
@@ -73,7 +76,7 @@ def test_shipped_backends_pass_the_learner_checks(backend, tmp_path):
 def test_the_reference_learner_passes_with_two_games_and_in_async_mode(more, tmp_path):
     checks, out, code = _learner_checks(tmp_path, **more)
     assert all(c.passed for c in checks), format_checks(checks) + "\n" + out
-    assert code == 0
+    assert code == 1 and "the run is incomplete" in out, out  # the kit's games stop short
     if "learner.games" in more:
         assert sum("(lockstep)" in c.name for c in checks) == 3
 

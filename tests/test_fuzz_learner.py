@@ -427,8 +427,8 @@ def test_a_peer_that_never_reads_its_replies_does_not_block_the_learner(tmp_path
     learner = subprocess.Popen(  # a process of its own: it may stay blocked until killed
         [sys.executable, str(ROOT / "launch.py"), "learner", "--config",
          str(tmp_path / "config.json"), "--run-dir", str(tmp_path / "run"), "--endpoint",
-         endpoint, "--backend", "numpy-dqn", "--device", "cpu", "--no-progress"],
-        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=log)
+         endpoint, "--backend", "numpy-dqn", "--device", "cpu", "--no-progress",
+         "--no-authentication"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=log)
     probe = Peer(endpoint, "probe")
     rogue = zmq.Context.instance().socket(zmq.DEALER)
     try:

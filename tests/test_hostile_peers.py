@@ -21,6 +21,8 @@ from protocol.fields import printable
 
 ROOT = Path(__file__).resolve().parents[1]
 LAUNCH = [sys.executable, str(ROOT / "launch.py")]
+# The peers under test hold no run keys: the learner and the games here go without them.
+NO_KEYS = "--no-authentication"
 FORGED = "refused\nlearner: resumed from /etc/passwd\x1b[2K\x1b]0;owned\x07\u202e"
 
 
@@ -66,7 +68,7 @@ def _fake_learner(endpoint: str, answer: Error | None, game: subprocess.Popen) -
 def test_a_learners_error_text_cannot_forge_or_flood_the_games_console(config_path: Path) -> None:
     endpoint = free_endpoint()
     game = subprocess.Popen([*LAUNCH, "game", "--config", str(config_path), "--connect", endpoint,
-                             "--no-progress"], cwd=ROOT, stdout=subprocess.PIPE,
+                             "--no-progress", NO_KEYS], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
         _fake_learner(endpoint, Error(code="mismatch", message=FORGED + "A" * 1_000_000,
@@ -86,7 +88,7 @@ def test_a_learners_error_text_cannot_forge_or_flood_the_games_console(config_pa
 def _learner(config_path: Path, run_dir: Path, endpoint: str) -> subprocess.Popen:  # type: ignore[type-arg]
     learner = subprocess.Popen([*LAUNCH, "learner", "--config", str(config_path), "--run-dir",
                                 str(run_dir), "--endpoint", endpoint, "--backend", "numpy-dqn",
-                                "--no-progress"], cwd=ROOT, stdout=subprocess.PIPE,
+                                "--no-progress", NO_KEYS], cwd=ROOT, stdout=subprocess.PIPE,
                                stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + 60
     while not (run_dir / "config.json").exists():  # written once the endpoint is bound
@@ -134,7 +136,7 @@ def test_the_game_retries_its_first_handshake_when_the_learner_dies_before_its_w
         config_path: Path, tmp_path: Path) -> None:
     endpoint = free_endpoint()
     game = subprocess.Popen([*LAUNCH, "game", "--config", str(config_path), "--connect", endpoint,
-                             "--no-progress"], cwd=ROOT, stdout=subprocess.PIPE,
+                             "--no-progress", NO_KEYS], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     learner = None
     try:
@@ -250,7 +252,7 @@ def test_an_impostors_hello_is_answered_and_the_learner_goes_on(config_path: Pat
         reply = decode(dealer.recv())
         assert isinstance(reply, Error) and reply.code == "mismatch", reply
         game = subprocess.run([*LAUNCH, "game", "--config", str(config_path), "--connect",
-                               endpoint, "--no-progress"], cwd=ROOT, capture_output=True,
+                               endpoint, "--no-progress", NO_KEYS], cwd=ROOT, capture_output=True,
                               text=True, timeout=240)
         assert game.returncode == 0, game.stdout + game.stderr
         out, _ = learner.communicate(timeout=60)

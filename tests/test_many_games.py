@@ -63,8 +63,10 @@ def _learner(config_path: Path, run_dir: Path, endpoint: str) -> subprocess.Pope
 
 
 def _game(config_path: Path, endpoint: str, index: int) -> subprocess.Popen:
+    # The run's keys are in the learner's run directory, RUN (beside the config file).
     return subprocess.Popen([*LAUNCH, "game", "--config", str(config_path), "--connect", endpoint,
-                             "--index", str(index), "--no-progress"], cwd=ROOT,
+                             "--index", str(index), "--no-progress", "--run-dir",
+                             str(config_path.parent / "run")], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
@@ -90,9 +92,11 @@ def test_async_a_late_game_joins_and_a_dead_game_is_dropped(tmp_path):
     late = _game(path, endpoint, 2)  # joins while the first is running
     assert first.wait(120) == 0 and late.wait(120) == 0
     out, _ = learner.communicate(timeout=120)
-    assert learner.returncode == 0, out
+    # The dead game never came back: the run has less than its budget, and says so (exit 1).
+    assert learner.returncode == 1 and "error: learner: the run is incomplete" in out, out
     assert "game game-1: its connection is gone: treated as dead" in out  # at once, by a probe
     summary = json.loads((tmp_path / "run" / "learner_summary.json").read_text())
+    assert summary["complete"] is False and "of its 12,000 frames" in summary["incomplete"]
     games = {g for g, _, _ in _episodes(tmp_path / "run")}
     assert games == {"game-0", "game-1", "game-2"} and summary["games"] == 3
     assert 8_000 < summary["frames"] < 12_000  # two full games and part of the dead one

@@ -46,8 +46,10 @@ def resume_learner(run_dir: Path, endpoint: str) -> subprocess.Popen:
 
 
 def start_game(config_path: Path, endpoint: str, index: int = 0) -> subprocess.Popen:
+    # The run's keys are in the learner's run directory, RUN (beside the config file).
     return subprocess.Popen([*LAUNCH, "game", "--config", str(config_path), "--connect", endpoint,
-                             "--no-progress", "--index", str(index)], cwd=ROOT,
+                             "--no-progress", "--index", str(index), "--run-dir",
+                             str(config_path.parent / "run")], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 

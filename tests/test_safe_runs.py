@@ -168,3 +168,187 @@ def test_a_truncated_hand_started_run_exits_non_zero_and_resume_completes_it(tmp
         f"error: learner: {run_dir} holds a finished run (4,000 frames): there is nothing to "
         "resume; nothing was changed"], again.stderr
     assert snapshot(run_dir) == before
+
+
+# ------------------------------------------------------------------------------- keys by default
+SMALL = ["--frames", "800", "--set", "learner.learning_starts=200", "--set",
+         "acting.weight_period=200", "--set", "acting.weight_lag=200", "--set",
+         "learner.credit_window=400", "--set", "eval.period=0"]
+
+
+def test_the_readmes_hand_started_run_has_keys_and_a_strangers_hello_takes_no_place(tmp_path):
+    """The README's two terminals (learner --run-dir, game --record-dir): the learner makes the
+    run's keys, the game finds its own there; a plain peer that takes the game's id first gets
+    no answer at all (the CURVE handshake refuses it) and the real game then trains the whole
+    budget."""
+    import zmq
+
+    from game.config import env_spec
+    from experiment.config import load_config
+    from protocol.codec import encode
+    from protocol.messages import Hello
+
+    run_dir, endpoint = tmp_path / "a", free_endpoint()
+    learner = subprocess.Popen([*LAUNCH, "learner", "--run-dir", str(run_dir), "--endpoint",
+                                endpoint, "--backend", BACKEND, "--no-progress", *SMALL],
+                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True)
+    stranger = zmq.Context.instance().socket(zmq.DEALER)
+    try:
+        wait_for(lambda: (run_dir / "config.json").exists() or learner.poll() is not None, 120,
+                 "the learner to listen")
+        assert learner.poll() is None
+        keys = run_dir / "keys"
+        assert (keys / "learner.key_secret").is_file() and (keys / "game-0.key_secret").is_file()
+        assert (keys.stat().st_mode & 0o777) == 0o700
+        assert ((keys / "game-0.key_secret").stat().st_mode & 0o777) == 0o600
+        stranger.setsockopt(zmq.IDENTITY, b"game-0")
+        stranger.setsockopt(zmq.LINGER, 0)
+        stranger.connect(endpoint)
+        config = load_config(run_dir / "config.json")
+        from experiment.config import config_hash
+
+        stranger.send(encode(Hello(game_id="game-0", seed=0, config_hash=config_hash(config),
+                                   mode="deterministic", env=env_spec(config.env), next_seq=0,
+                                   held_from=0)))
+        assert not stranger.poll(3_000), "an unauthenticated peer was answered"
+        game = subprocess.run([*LAUNCH, "game", "--connect", endpoint, "--record-dir",
+                               str(run_dir), "--no-progress", *SMALL], cwd=ROOT,
+                              capture_output=True, text=True, timeout=300)
+        out, err = learner.communicate(timeout=300)
+    finally:
+        stranger.close(0)
+        if learner.poll() is None:
+            learner.kill()
+            learner.wait()
+    assert game.returncode == 0, game.stdout + game.stderr
+    assert learner.returncode == 0, out + err
+    assert f"(CURVE, the run's keys in {run_dir / 'keys'})" in err
+    assert "warning" not in err + game.stderr
+    summary = json.loads((run_dir / "learner_summary.json").read_text())
+    assert summary["complete"] is True and summary["frames"] == 800
+
+
+def test_a_game_that_knows_no_run_and_has_no_keys_is_one_line(tmp_path):
+    out = subprocess.run([*LAUNCH, "game", "--connect", free_endpoint(), "--no-progress"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 1
+    (line,) = out.stderr.strip().splitlines()
+    assert line.startswith("error: game: which run? give --run-dir RUN_DIR") and \
+        "--no-authentication" in line
+
+
+def test_going_without_keys_takes_a_flag_and_warns_on_every_start(tmp_path):
+    out = subprocess.run([*LAUNCH, "learner", "--run-dir", str(tmp_path / "run"), "--endpoint",
+                          free_endpoint(), "--backend", BACKEND, "--no-progress",
+                          "--no-authentication", "--set", "learner.join_timeout=0.5"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 1 and "no game connected" in out.stderr
+    assert out.stderr.splitlines()[0] == (
+        "warning: learner: no CURVE keys (--no-authentication): any local user can join this "
+        "run, take a game's place, send transitions and read the weights")
+    assert not (tmp_path / "run" / "keys").exists()
+    game = subprocess.run([*LAUNCH, "game", "--connect", free_endpoint(), "--no-progress",
+                           "--no-authentication", "--set", "learner.idle_timeout=0.5"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert game.returncode == 1
+    assert game.stderr.splitlines()[0].startswith("warning: game: no CURVE keys")
+
+
+# ------------------------------------------------------------------------------- bounded replies
+def test_a_flood_of_get_weights_gets_one_reply_per_version(tmp_path):
+    """1,500 GetWeights(-1) of 36 bytes from one session, the learner ingesting nothing between
+    them: one reply (the weights of that version), not 1,500 of the network's size."""
+    import zmq
+
+    from experiment.config import config_hash, load_config
+    from game.config import env_spec
+    from protocol.codec import decode, encode
+    from protocol.messages import Error, GetWeights, Hello, Welcome, WeightsMsg
+
+    run_dir, endpoint = tmp_path / "run", free_endpoint()
+    learner = subprocess.Popen([*LAUNCH, "learner", "--run-dir", str(run_dir), "--endpoint",
+                                endpoint, "--backend", BACKEND, "--no-progress",
+                                "--no-authentication", "--set", "learner.join_timeout=30"],
+                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                               text=True)
+    dealer = zmq.Context.instance().socket(zmq.DEALER)
+    dealer.setsockopt(zmq.LINGER, 0)
+    try:
+        wait_for(lambda: (run_dir / "config.json").exists() or learner.poll() is not None, 120,
+                 "the learner to listen")
+        config = load_config(run_dir / "config.json")
+        dealer.setsockopt(zmq.IDENTITY, b"game-0")
+        dealer.connect(endpoint)
+        dealer.send(encode(Hello(game_id="game-0", seed=0, config_hash=config_hash(config),
+                                 mode="deterministic", env=env_spec(config.env), next_seq=0,
+                                 held_from=0)))
+        assert dealer.poll(60_000)
+        assert isinstance(decode(dealer.recv()), Welcome)
+        for _ in range(1_500):
+            dealer.send(encode(GetWeights(version=-1)), copy=True)
+        # A barrier, not a timer: GetWeights(1) gets an Error at once, after every reply to
+        # the flood (one connection's replies keep their order).
+        dealer.send(encode(GetWeights(version=1)))  # not a multiple of K: refused
+        replies, deadline = 0, time.monotonic() + 120
+        while True:
+            assert time.monotonic() < deadline and dealer.poll(60_000), "no barrier reply"
+            reply = decode(dealer.recv())
+            if isinstance(reply, Error):
+                break
+            replies += isinstance(reply, WeightsMsg)  # probe Acks aside
+        assert replies == 1
+    finally:
+        dealer.close(0)
+        learner.kill()
+        learner.wait()
+
+
+# ------------------------------------------------------------------------------- a displaced game
+def test_a_game_whose_id_is_taken_over_notices_and_the_run_completes(tmp_path):
+    """A DEALER named game-0 takes the id over (ROUTER_HANDOVER) mid-run and leaves: the real
+    game hears nothing more on its orphaned connection, and within its liveness time (a quarter
+    of its reply timeout here) it reconnects and the run gets its whole budget."""
+    import zmq
+
+    run_dir = tmp_path / "run"
+    config_path = tmp_path / "config.json"
+    save_config(short_config(**{"total_frames": 6_000, "learner.idle_timeout": 8.0,
+                                "eval.period": 0}), config_path)
+    endpoint = free_endpoint()
+    no_keys = "--no-authentication"  # the squatter must complete the handshake to take the id
+    learner = subprocess.Popen([*learner_args(run_dir, endpoint, config_path), no_keys],
+                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                               text=True)
+    game = subprocess.Popen([*LAUNCH, "game", "--config", str(config_path), "--connect",
+                             endpoint, "--no-progress", no_keys], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    squatter = zmq.Context.instance().socket(zmq.DEALER)
+    try:
+        metrics = run_dir / "learner_metrics.jsonl"
+
+        def streaming() -> bool:
+            lines = metrics.read_text().splitlines() if metrics.exists() else []
+            return bool(lines) and json.loads(lines[-1])["frames"] > 500
+
+        wait_for(lambda: streaming() or game.poll() is not None, 300, "the game to stream")
+        assert game.poll() is None, "the run ended before the takeover"
+        squatter.setsockopt(zmq.IDENTITY, b"game-0")
+        squatter.setsockopt(zmq.LINGER, 0)
+        squatter.connect(endpoint)
+        # Taken over once the learner's messages for game-0 come here (its probe Acks).
+        assert squatter.poll(60_000), "the takeover did not happen"
+        squatter.close(0)
+        game_out, _ = game.communicate(timeout=300)
+        out, _ = learner.communicate(timeout=300)
+    finally:
+        squatter.close(0)
+        for proc in (learner, game):
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert game.returncode == 0, game_out
+    assert "the learner has been silent for 4 s" in game_out, game_out
+    assert learner.returncode == 0, out
+    summary = json.loads((run_dir / "learner_summary.json").read_text())
+    assert summary["complete"] is True and summary["frames"] == 6_000

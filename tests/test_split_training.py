@@ -80,7 +80,7 @@ def test_same_seed_gives_bit_identical_runs_also_when_started_by_hand(first_run,
                                 str(by_hand), "--endpoint", endpoint, "--device", "cpu",
                                 "--no-progress"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
     game = subprocess.run([*launch, "game", "--config", str(config_path), "--connect", endpoint,
-                           "--no-progress"], cwd=ROOT, timeout=300)
+                           "--no-progress", "--run-dir", str(by_hand)], cwd=ROOT, timeout=300)
     _, said = learner.communicate(timeout=60)
     assert game.returncode == 0 and learner.returncode == 0
     # the learner ends by naming its network
@@ -114,7 +114,8 @@ def test_config_mismatch_is_a_clear_error_on_both_sides(tmp_path):
                                 "--endpoint", endpoint, "--device", "cpu", "--no-progress"],
                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     time.sleep(0.5)
-    game = subprocess.run([*launch, "game", "--seed", "2", "--connect", endpoint, "--no-progress"],
+    game = subprocess.run([*launch, "game", "--seed", "2", "--connect", endpoint, "--no-progress",
+                           "--run-dir", str(tmp_path / "x")],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert game.returncode != 0 and "config hash differs" in game.stderr
     # The learner answered and goes on (a stranger's Hello must not end a run), waiting for a

@@ -317,8 +317,10 @@ def test_a_learner_that_closes_after_the_final_ack_is_done() -> None:
 
 ERRORS = [
     # (name, learner, script, exception, message, last on the wire)
+    # Silent for a quarter of the reply timeout, the game reconnects once (a displaced
+    # connection) and sends its batch again; silent on the new connection too, it gives up.
     ("no credit ever comes", dict(window=None), "s s", PeerTimeout, "credit for frames 50..",
-     "1:transitions 0"),
+     "2:transitions 0"),
     ("another weight schedule", dict(weight_period=200, weight_lag=200), "", RuntimeError,
      "the learner refreshes weights every 200 frames with lag 200; this game is configured "
      "for 100 and 100", "1:hello 0 0"),

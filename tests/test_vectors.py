@@ -85,7 +85,8 @@ def test_a_real_learner_answers_every_invalid_vector_with_its_code(tmp_path: Pat
     endpoint = free_endpoint()
     learner = subprocess.Popen([sys.executable, str(ROOT / "launch.py"), "learner", "--config",
                                 str(config), "--run-dir", str(tmp_path / "run"), "--endpoint",
-                                endpoint, "--backend", "numpy-dqn", "--no-progress"], cwd=ROOT,
+                                endpoint, "--backend", "numpy-dqn", "--no-progress",
+                                "--no-authentication"], cwd=ROOT,
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     dealer = zmq.Context.instance().socket(zmq.DEALER)
     got = {}
