@@ -95,6 +95,7 @@ def run_learner(config: RunConfig, run_dir: Path, settings: ProcessSettings | No
     from protocol.fields import DEFAULT_ENDPOINT
 
     settings = ProcessSettings.of(settings, **options)
+    _more_descriptors()
     if "torch" in BACKENDS.get(settings.backend, ""):  # a numpy backend's process never loads torch
         import torch
 
@@ -129,6 +130,24 @@ def run_learner(config: RunConfig, run_dir: Path, settings: ProcessSettings | No
         listening(server.endpoint)
     server.serve()
     return json.loads((run_dir / "learner_summary.json").read_text())
+
+
+DESCRIPTORS = 65_536  # the learner raises its soft limit on open files to this (or the hard one)
+
+
+def _more_descriptors() -> None:
+    """A learner holds one descriptor per connection, and connections that never complete their
+    handshake for up to ``protocol.transport.HANDSHAKE_DEADLINE`` each: the soft limit (often
+    1,024) is raised to the hard one, up to DESCRIPTORS, so that its own files still open."""
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    want = DESCRIPTORS if hard == resource.RLIM_INFINITY else min(hard, DESCRIPTORS)
+    if soft != resource.RLIM_INFINITY and soft < want:
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (want, hard))
+        except (ValueError, OSError):
+            pass  # as it was: the limit stands, and a fault says to raise it
 
 
 def _own_keys(run_dir: Path, resume: bool, games: int) -> tuple[Any, Any]:

@@ -35,6 +35,9 @@ class RemoteError(RuntimeError):
         self.error = error
 
 
+HANDSHAKE_DEADLINE = 10.0  # [s] a learner closes a connection that has not completed its handshake
+
+
 def _socket(kind: int, max_bytes: int, context: zmq.Context | None = None) -> zmq.Socket:
     sock = (context or zmq.Context.instance()).socket(kind)
     sock.setsockopt(zmq.LINGER, 0)  # closing never blocks on a dead peer
@@ -60,6 +63,10 @@ class LearnerChannel:
         # A game that comes back (a new process, or a reconnect) takes its routing id over from a
         # connection ZeroMQ still holds for it; without this its Hello would be dropped unseen.
         self.sock.setsockopt(zmq.ROUTER_HANDOVER, 1)
+        # A connection that has not completed ZeroMQ's handshake (with keys: CURVE, which a peer
+        # without a run's key never completes) within this is closed: an idle or unauthenticated
+        # connection holds a descriptor for at most HANDSHAKE_DEADLINE.
+        self.sock.setsockopt(zmq.HANDSHAKE_IVL, int(HANDSHAKE_DEADLINE * 1000))
         try:
             self._auth = secure_server(self.sock, endpoint, security)  # before any peer can come
             self.sock.bind(endpoint)

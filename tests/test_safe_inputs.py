@@ -9,7 +9,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 from click.testing import CliRunner
 
@@ -121,10 +120,12 @@ def test_too_few_descriptors_at_start_is_one_line(tmp_path):
 
 
 def test_a_video_that_cannot_be_written_is_one_line(tmp_path):
-    from game.video import write_video
-
-    blocked = tmp_path / "file"
-    blocked.write_text("")
-    frames = [np.zeros((8, 8, 3), dtype=np.uint8)] * 2
-    with pytest.raises(OSError):  # the command group turns it into one line (test_disk_faults)
-        write_video(frames, blocked / "x.gif")
+    """Once a file that cannot be opened (/sys: no file may be made there, even by root) was a
+    one-line error followed by the video writer's traceback from its finaliser."""
+    if not Path("/sys").is_dir():
+        pytest.skip("needs a directory where no file can be made (/sys)")
+    checkpoint = ROOT / "results" / "pixels-torch" / "expert" / "best.safetensors"
+    out = subprocess.run([*LAUNCH, "replay", "--checkpoint", str(checkpoint), "--task", "source",
+                          "--out", "/sys/trl-test.gif"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=300)
+    assert "could not write /sys/trl-test.gif" in _one_error_line(out)

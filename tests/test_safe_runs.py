@@ -352,3 +352,50 @@ def test_a_game_whose_id_is_taken_over_notices_and_the_run_completes(tmp_path):
     assert learner.returncode == 0, out
     summary = json.loads((run_dir / "learner_summary.json").read_text())
     assert summary["complete"] is True and summary["frames"] == 6_000
+
+
+# ------------------------------------------------------------------------------- descriptors
+def test_idle_connections_are_closed_at_the_handshake_deadline_and_descriptors_are_raised(
+        tmp_path):
+    """200 TCP connections that never speak ZeroMQ: the learner closes each within its
+    handshake deadline (10 s; ZeroMQ's default was 30 s), and it raised its soft limit on open
+    files so that such connections do not take the descriptors its own files need."""
+    import resource
+    import socket as sockets
+
+    from protocol.transport import HANDSHAKE_DEADLINE
+
+    run_dir, endpoint = tmp_path / "run", free_endpoint()
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    learner = subprocess.Popen([*LAUNCH, "learner", "--run-dir", str(run_dir), "--endpoint",
+                                endpoint, "--backend", BACKEND, "--no-progress", "--set",
+                                "learner.join_timeout=120"], cwd=ROOT, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL,
+                               preexec_fn=lambda: resource.setrlimit(
+                                   resource.RLIMIT_NOFILE, (min(1024, hard), hard)))
+    conns = []
+    try:
+        wait_for(lambda: (run_dir / "config.json").exists() or learner.poll() is not None, 120,
+                 "the learner to listen")
+        limits = Path(f"/proc/{learner.pid}/limits").read_text()
+        (line,) = [x for x in limits.splitlines() if x.startswith("Max open files")]
+        assert int(line.split()[3]) == min(hard, 65_536) or hard <= 1024, line
+        host, port = endpoint[len("tcp://"):].rsplit(":", 1)
+        started = time.monotonic()
+        for _ in range(200):
+            conn = sockets.create_connection((host, int(port)), timeout=30)
+            conns.append(conn)
+        for conn in conns:  # each ends with EOF (or a reset) from the learner's side
+            conn.settimeout(max(started + 2 * HANDSHAKE_DEADLINE - time.monotonic(), 0.1))
+            try:
+                while conn.recv(4096):  # its ZMTP greeting, then the close
+                    pass
+            except ConnectionResetError:
+                pass
+        assert time.monotonic() - started < 2 * HANDSHAKE_DEADLINE
+        assert learner.poll() is None
+    finally:
+        for conn in conns:
+            conn.close()
+        learner.kill()
+        learner.wait()
