@@ -356,11 +356,15 @@ def train(config: RunConfig, run_dir: Path, settings: ProcessSettings | None = N
 def _refuse(run_dir: Path, resume: bool) -> None:
     """RunFailed where ``train`` must not start: a new run over another's files, or a resume of
     a directory that cannot be written or holds a finished run."""
+    from learner.state import refuse_finished, refuse_links_outside, refuse_unwritable
+
+    try:
+        refuse_links_outside(run_dir)
+    except CheckpointError as exc:
+        raise RunFailed(str(exc)) from None
     if not resume:
         refuse_to_overwrite(run_dir)
         return
-    from learner.state import refuse_finished, refuse_unwritable
-
     try:
         refuse_unwritable(run_dir)
         refuse_finished(run_dir)

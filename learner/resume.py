@@ -46,7 +46,8 @@ from learner.metrics import EpisodeLog
 from learner.replay import ShardedReplay
 from learner.sessions import Stream
 from learner.state import (
-    latest_state, refuse_finished, refuse_new_run, rng_state, set_rng_state, split,
+    latest_state, refuse_finished, refuse_links_outside, refuse_new_run, rng_state,
+    set_rng_state, split,
 )
 from learner.tensorboard import TB_DIR
 from protocol.checkpoint import CheckpointError, clear_evaluation
@@ -164,6 +165,7 @@ def open_run(run_dir: Path, resume: bool, config_hash: str,
     """Make ``run_dir`` ready for a learner: with ``resume``, its newest state (path, arrays,
     JSON), checked and with the logs cut back to it; otherwise None, and a run directory that
     holds no run (the logs and curves of a learner that died before its first state go)."""
+    refuse_links_outside(run_dir)  # before any log is cut back or deleted
     if resume:
         refuse_finished(run_dir)  # a complete run: nothing to go on with, nothing rewritten
     restored = latest_state(run_dir) if resume else None

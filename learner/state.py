@@ -181,10 +181,33 @@ def finished_run(run_dir: Path) -> dict[str, Any] | None:
     return summary
 
 
+def refuse_links_outside(run_dir: Path) -> None:
+    """CheckpointError if an entry of ``run_dir`` (or of its folders) is a symbolic link that
+    leads outside it: a learner truncates, rewrites and deletes its files, which must not reach
+    through a link to a file that is not the run's."""
+    import os
+
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        return
+    home = os.path.realpath(run_dir)
+    for top, dirs, files in os.walk(run_dir):  # links to folders are not followed, but checked
+        for name in (*dirs, *files):
+            path = Path(top) / name
+            if not path.is_symlink():
+                continue
+            target = os.path.realpath(path)
+            if os.path.commonpath([home, target]) != home:
+                raise CheckpointError(f"{path} is a symbolic link to {target}, outside the run "
+                                      "directory: a run's files must be its own; replace it "
+                                      "with a copy; nothing was changed")
+
+
 def refuse_start(run_dir: Path, resume: bool) -> None:
     """CheckpointError where a learner must not start, checked before anything is written: a
     new run over another's files (``refuse_new_run``), or a resume of a directory that cannot be
-    written or holds a finished run."""
+    written or holds a finished run; and, either way, links that lead outside it."""
+    refuse_links_outside(run_dir)
     if resume:
         refuse_unwritable(run_dir)
         refuse_finished(run_dir)

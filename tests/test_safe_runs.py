@@ -399,3 +399,25 @@ def test_idle_connections_are_closed_at_the_handshake_deadline_and_descriptors_a
             conn.close()
         learner.kill()
         learner.wait()
+
+
+# ------------------------------------------------------------------------------- links
+def test_a_resume_refuses_a_log_that_links_outside_the_run(tmp_path):
+    """episodes.jsonl as a symbolic link to a file elsewhere: a resume would cut it back to the
+    state's length. Refused in one line, the file outside untouched."""
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    save_config(short_config(), run_dir / "config.json")
+    outside = tmp_path / "precious.jsonl"
+    outside.write_text("a line of someone else's\n" * 100)
+    (run_dir / "episodes.jsonl").symlink_to(outside)
+    for args in ([*LAUNCH, "learner", "--resume", str(run_dir), "--endpoint", free_endpoint(),
+                  "--backend", BACKEND, "--no-progress"],
+                 [*LAUNCH, "train", "--resume", str(run_dir), "--backend", BACKEND,
+                  "--no-progress"]):
+        out = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert out.returncode == 1, out.stderr
+        (line,) = out.stderr.strip().splitlines()
+        assert f"{run_dir / 'episodes.jsonl'} is a symbolic link to {outside}" in line, line
+        assert outside.read_text() == "a line of someone else's\n" * 100
+        assert not (run_dir / "run.lock").exists()
