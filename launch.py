@@ -267,7 +267,8 @@ def game(choice: ConfigChoice, connect: str, index: int, record_dir: Path | None
 
     Without --keys it connects with the run's own keys: game-INDEX's in RUN_DIR/keys, made by
     the learner (waiting up to a minute for a learner that is starting)."""
-    from experiment.run import KEYS_DIR, KEYS_WAIT, game_keys, run_game, watch_parent
+    from experiment.keys import KEYS_DIR, KEYS_WAIT, game_keys
+    from experiment.run import run_game, watch_parent
     from protocol.fields import ProtocolError
     import zmq
 
