@@ -38,7 +38,12 @@ WHY_NOT = _namespace_works()
 pytestmark = pytest.mark.skipif(bool(WHY_NOT), reason=WHY_NOT)
 
 
-def in_namespace(*command: str, timeout: float = 420) -> subprocess.CompletedProcess:
+# [s] Each Ray test's budget. A quiet 2-core machine needs about a minute; the tiny experiment
+# timed out at 420 s with the cores shared by a dozen other runs, so the budget is for that.
+RAY_BUDGET = 1_200
+
+
+def in_namespace(*command: str, timeout: float = RAY_BUDGET) -> subprocess.CompletedProcess:
     """``command`` in a new network namespace with only loopback up, Ray's usage stats off."""
     env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0", PYTHONPATH=str(ROOT))
     script = "ip link set lo up && exec " + " ".join(f"'{c}'" for c in command)
@@ -94,7 +99,7 @@ def test_a_tiny_experiment_on_ray_is_the_same_as_without(tmp_path: Path) -> None
     assert found and found[1] == "127.0.0.1", on_ray.stdout  # loopback alone
     assert found[2] == found[3]  # one run per CPU
     local = subprocess.run([sys.executable, str(tmp_path / "tiny.py"), str(tmp_path / "local"),
-                            "local"], cwd=ROOT, capture_output=True, text=True, timeout=420,
+                            "local"], cwd=ROOT, capture_output=True, text=True, timeout=RAY_BUDGET,
                            env=dict(os.environ, PYTHONPATH=str(ROOT)))
     assert local.returncode == 0, local.stdout[-3000:] + local.stderr[-3000:]
     runs = sorted(p.parent.relative_to(tmp_path / "ray") for p in (tmp_path / "ray").rglob("DONE"))
