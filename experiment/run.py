@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from experiment.config import RunConfig, config_hash, save_config
+from experiment.keys import KEYS_DIR, own_keys, run_keys  # noqa: F401 (run_keys: benchmarks)
 from experiment.settings import ProcessSettings
 from learner.backends import DEFAULT_BACKEND
 from learner.config import DEFAULT_DEVICE
@@ -95,6 +96,7 @@ def run_learner(config: RunConfig, run_dir: Path, settings: ProcessSettings | No
     from protocol.fields import DEFAULT_ENDPOINT
 
     settings = ProcessSettings.of(settings, **options)
+    _more_descriptors()
     if "torch" in BACKENDS.get(settings.backend, ""):  # a numpy backend's process never loads torch
         import torch
 
@@ -102,21 +104,51 @@ def run_learner(config: RunConfig, run_dir: Path, settings: ProcessSettings | No
     spec = env_spec(config.env)
     arch = arch_for(spec, config.learner.dqn.hidden, config.learner.dqn.network)
     model = build_backend(config, arch, settings.backend, settings.device)
-    server = LearnerServer(config.learner, spec, arch, model, seed=config.seed,
-                           config_hash=config_hash(config), run_dir=run_dir,
-                           endpoint=settings.endpoint or DEFAULT_ENDPOINT,
-                           weight_period=config.acting.weight_period,
-                           weight_lag=config.acting.weight_lag, mode=config.acting.mode,
-                           total_frames=config.total_frames * config.learner.games,
-                           progress=settings.progress, backend_name=settings.backend,
-                           resume=resume, security=settings.security,
-                           eval_period=config.eval.period)
+    security, lock = settings.security, None
+    if settings.own_keys:  # locked first: the keys are written into the run directory
+        lock, security = own_keys(run_dir, resume, config.learner.games)
+    try:
+        server = LearnerServer(config.learner, spec, arch, model, seed=config.seed,
+                               config_hash=config_hash(config), run_dir=run_dir,
+                               endpoint=settings.endpoint or DEFAULT_ENDPOINT,
+                               weight_period=config.acting.weight_period,
+                               weight_lag=config.acting.weight_lag, mode=config.acting.mode,
+                               total_frames=config.total_frames * config.learner.games,
+                               progress=settings.progress, backend_name=settings.backend,
+                               resume=resume, security=security,
+                               eval_period=config.eval.period, lock=lock)
+    except BaseException:
+        if lock is not None:
+            lock.release()
+            if lock.made_dir:  # a busy port, say: the directory this call made goes again
+                import shutil
+
+                shutil.rmtree(run_dir, ignore_errors=True)
+        raise
     if not resume:
         save_config(config, run_dir / "config.json")
     if listening:
         listening(server.endpoint)
     server.serve()
     return json.loads((run_dir / "learner_summary.json").read_text())
+
+
+DESCRIPTORS = 65_536  # the learner raises its soft limit on open files to this (or the hard one)
+
+
+def _more_descriptors() -> None:
+    """A learner holds one descriptor per connection, and connections that never complete their
+    handshake for up to ``protocol.transport.HANDSHAKE_DEADLINE`` each: the soft limit (often
+    1,024) is raised to the hard one, up to DESCRIPTORS, so that its own files still open."""
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    want = DESCRIPTORS if hard == resource.RLIM_INFINITY else min(hard, DESCRIPTORS)
+    if soft != resource.RLIM_INFINITY and soft < want:
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (want, hard))
+        except (ValueError, OSError):
+            pass  # as it was: the limit stands, and a fault says to raise it
 
 
 def refuse_to_overwrite(run_dir: Path) -> None:
@@ -164,37 +196,13 @@ def run_game(config: RunConfig, endpoint: str | None = None, index: int = 0,
 
 
 # ------------------------------------------------------------------------------- train
-KEYS_DIR = "keys"
-
-
-def run_keys(run_dir: Path, games: int) -> tuple[list[str], list[list[str]]]:
-    """The run's own CURVE keys, so that only its own processes join it, on loopback too (any
-    local user can reach 127.0.0.1): made once in ``RUN_DIR/keys`` (mode 0700, secrets 0600) and
-    kept for a resume. Returns the learner's options and each game's (``--keys``,
-    ``--allow-keys`` / ``--server-key``). A process without a game's secret key cannot complete
-    the CURVE handshake, so it can neither send the learner a message nor take a game's id."""
-    import shutil
-
-    from protocol.security import write_key_pair
-
-    keys, allowed = run_dir / KEYS_DIR, run_dir / KEYS_DIR / "games"
-    keys.mkdir(mode=0o700, exist_ok=True)
-    os.chmod(keys, 0o700)
-    allowed.mkdir(exist_ok=True)
-    games_args = []
-    for name in ("learner", *(f"game-{i}" for i in range(games))):
-        if not (keys / f"{name}.key_secret").is_file() or not (keys / f"{name}.key").is_file():
-            write_key_pair(keys, name, force=True)
-        if name != "learner":
-            shutil.copyfile(keys / f"{name}.key", allowed / f"{name}.key")  # the public half
-            games_args.append(["--keys", str(keys / f"{name}.key_secret"), "--server-key",
-                               str(keys / "learner.key")])
-    return ["--keys", str(keys / "learner.key_secret"), "--allow-keys", str(allowed)], games_args
-
-
-def launch_child(args: list[str], **popen: Any) -> subprocess.Popen:
-    """``launch.py ARGS`` as a child that exits when this process is gone (watch_parent)."""
+def launch_child(args: list[str], lock: Any = None, **popen: Any) -> subprocess.Popen:
+    """``launch.py ARGS`` as a child that exits when this process is gone (watch_parent); with
+    ``lock`` (a held ``learner.lock.RunLock``), the child holds the run directory's lock too."""
     env = dict(os.environ, **{PARENT_ENV: str(os.getpid())})
+    if lock is not None:
+        env.update(lock.child_env())
+        popen["pass_fds"] = (lock.fd,)
     return subprocess.Popen([sys.executable, str(ROOT / "launch.py"), *args], env=env, cwd=ROOT,
                             **popen)
 
@@ -259,17 +267,44 @@ def train(config: RunConfig, run_dir: Path, settings: ProcessSettings | None = N
     reach. Given by the caller, so that this module does not import the cluster's, which
     starts its children through this one.
     """
+    from learner.lock import LOCK_FILE, RunLock, RunLocked
+
     settings = ProcessSettings.of(settings, **options)
+    if resume or not (run_dir / LOCK_FILE).exists():  # no lock file where nothing may start
+        _refuse(run_dir, resume)
+    try:  # one process per run directory (learner/lock.py); the learner child holds it too
+        lock = RunLock.take(run_dir)
+    except RunLocked as exc:
+        raise RunFailed(str(exc)) from None
+    try:
+        _refuse(run_dir, resume)  # again, now that no other process can start here
+        return _train(config, run_dir, settings, lock, evaluate_after, resume, start_game)
+    finally:
+        lock.release()
+
+
+def _refuse(run_dir: Path, resume: bool) -> None:
+    """RunFailed where ``train`` must not start: a new run over another's files, or a resume of
+    a directory that cannot be written or holds a finished run."""
+    from learner.state import refuse_finished, refuse_links_outside, refuse_unwritable
+
+    try:
+        refuse_links_outside(run_dir)
+    except CheckpointError as exc:
+        raise RunFailed(str(exc)) from None
     if not resume:
         refuse_to_overwrite(run_dir)
-    else:
-        from learner.state import refuse_unwritable
+        return
+    try:
+        refuse_unwritable(run_dir)
+        refuse_finished(run_dir)
+    except CheckpointError as exc:
+        raise RunFailed(str(exc)) from None
 
-        try:
-            refuse_unwritable(run_dir)
-        except CheckpointError as exc:
-            raise RunFailed(str(exc)) from None
-    run_dir.mkdir(parents=True, exist_ok=True)
+
+def _train(config: RunConfig, run_dir: Path, settings: ProcessSettings, lock: Any,
+           evaluate_after: bool, resume: bool, start_game: Callable[..., Any] | None) -> dict:
+    """:func:`train`, in a run directory it holds the lock of."""
     config_path = run_dir / "config.json"
     if not resume:
         save_config(config, config_path)
@@ -281,7 +316,8 @@ def train(config: RunConfig, run_dir: Path, settings: ProcessSettings | None = N
                                                          str(run_dir)]
     learner_keys, game_keys = run_keys(run_dir, config.learner.games)
     procs = {
-        "learner": launch_child(["learner", *where, *settings.learner_args(), *learner_keys]),
+        "learner": launch_child(["learner", *where, *settings.learner_args(), *learner_keys],
+                                lock=lock),
     }
     for index in range(config.learner.games):
         name = f"game-{index}" if index else "game"

@@ -77,6 +77,7 @@ from pathlib import Path
 from learner.accounting import Accounting
 from learner.backends import Backend
 from learner.config import LearnerConfig
+from learner.lock import LOCK_FILE, RunLock
 from learner.metrics import EpisodeLog
 from learner.replay import ShardedReplay
 from learner.output import Output
@@ -85,7 +86,9 @@ from learner.sessions import (
     Session, Stream, Terms, admit, all_finished, check_sender, due_probe, not_back, owes,
     round_ready, silence,
 )
-from learner.state import refuse_unwritable, save_state
+from learner.state import (
+    completion, refuse_start, refuse_unwritable, save_state,
+)
 from learner.trainer import LearnerStopped, Trainer
 from learner.weights import Send, WeightBook, reached
 from protocol.checkpoint import snapshots
@@ -109,15 +112,24 @@ class LearnerServer:
                  seed: int, config_hash: str, run_dir: Path, endpoint: str, weight_period: int,
                  weight_lag: int, mode: str = "deterministic", total_frames: int | None = None,
                  progress: bool = True, backend_name: str = "", resume: bool = False,
-                 security=None, eval_period: int = 0) -> None:
+                 security=None, eval_period: int = 0, lock: RunLock | None = None) -> None:
         self.config, self.spec, self.arch, self.backend = config, spec, arch, backend
         self.config_hash, self.run_dir, self.mode = config_hash, run_dir, mode
         self.schedule = WeightSchedule(weight_period, weight_lag)
         self.backend_name = backend_name
         run_id = f"{run_dir.name}-{uuid.uuid4().hex[:8]}"
         refuse_unwritable(run_dir)  # before the socket: a read-only directory starts nothing
+        if lock is None and (resume or not (run_dir / LOCK_FILE).exists()):
+            # Before the lock file: a directory where no learner may start gets none.
+            refuse_start(run_dir, resume)
         self._refused = ""  # the last refused handshake, for the join timeout's message
         self.channel = LearnerChannel(endpoint, config.max_message_bytes, security=security)
+        try:  # one process per run directory (learner/lock.py), before anything changes
+            self.lock = lock or RunLock.take(run_dir)
+        except BaseException:
+            self.channel.close()
+            raise
+        self.total_frames = total_frames
         self.endpoint = self.channel.endpoint
         self.security = security
         self.terms = Terms(spec, mode, config_hash, run_dir / "config.json", config.games)
@@ -189,6 +201,7 @@ class LearnerServer:
             self.output.close()
             self.episodes.close()
             self.channel.close()
+            self.lock.release()
 
     def _wait_for_games(self, waited: float, said_waiting: float) -> float:
         """No game connected: say so every WAIT_NOTICE s; past join_timeout stop (no game ever
@@ -442,8 +455,11 @@ class LearnerServer:
     def resume_command(self) -> str:
         """The command that goes on from this learner's state, with every option the games need
         to find it again (its endpoint; the key options, if it had any)."""
-        keys = (" and the same --keys/--allow-keys options" if self.security and self.security.keys
-                else " --insecure" if self.security and self.security.insecure else "")
+        keys = self.security.keys if self.security else None
+        own = keys is not None and Path(keys.secret_file).parent == self.run_dir / "keys"
+        keys = ("" if own else " and the same --keys/--allow-keys options" if keys
+                else " --insecure" if self.security and self.security.insecure
+                else " --no-authentication")
         return (f"launch.py learner --resume {self.run_dir} --endpoint {self.endpoint}"
                 f"{keys}")
 
@@ -494,8 +510,8 @@ class LearnerServer:
 
     def _finish(self) -> None:
         self._show_progress(force=True)
-        if self.frames != self.durable.frames:
-            self._save_state()
+        if self.frames != self.durable.frames or self.durable.path is None:
+            self._save_state()  # an incomplete run too can go on with --resume
         path = self.trainer.finish()
         elapsed = time.monotonic() - self.accounting.started
         summary = {"frames": self.frames, "updates": self.backend.n_updates,
@@ -508,4 +524,8 @@ class LearnerServer:
                    "final_checkpoint": str(path.relative_to(self.run_dir)),
                    "state": str(self.state_path.relative_to(self.run_dir))
                    if self.state_path else None}
+        # Whether the run got its budget (learner/state.py): an incomplete one says why and how
+        # to go on, and the learner's command exits non-zero.
+        summary.update(completion(self.frames, self.total_frames, summary["games_finished"],
+                                  self._refused, self.resume_command()))
         (self.run_dir / "learner_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
