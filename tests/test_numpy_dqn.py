@@ -250,15 +250,20 @@ def test_double_dqn_target_online_selects_target_evaluates() -> None:
     assert abs(vanilla - expected) > 0.01 * expected  # a vanilla-DQN target would have failed
 
 
+def with_another_target(config: DQNConfig):  # type: ignore[no-untyped-def]
+    """A SMALL agent whose target net differs from its online one, their params, a batch of 64."""
+    agent = NumpyDQN(SMALL, config, seed=3)
+    other = init_params(SMALL, np.random.default_rng(4))
+    agent.load_state_dict({**agent.state_dict(), **{f"target.{k}": v for k, v in other.items()}})
+    return agent, agent.params(), target_params(agent), random_batch(SMALL, 64,
+                                                                     np.random.default_rng(5))
+
+
 @pytest.mark.parametrize("alpha", [0.5, 0.9])
 def test_advantage_learning_target_subtracts_alpha_times_the_target_nets_gap(alpha) -> None:
     """y - alpha (max_b Q_target(s, b) - Q_target(s, a)), from protocol q_values."""
     config = DQNConfig(reward_scale=0.001, gamma=0.9, target_update_period=1000, al_alpha=alpha)
-    agent = NumpyDQN(SMALL, config, seed=3)
-    other = init_params(SMALL, np.random.default_rng(4))
-    agent.load_state_dict({**agent.state_dict(), **{f"target.{k}": v for k, v in other.items()}})
-    online, target = agent.params(), target_params(agent)
-    batch = random_batch(SMALL, 64, np.random.default_rng(5))
+    agent, online, target, batch = with_another_target(config)
     rows = np.arange(64)
     q_next_online, q_next_target = (q_values(SMALL, p, batch.next_obs) for p in (online, target))
     q_target_s = q_values(SMALL, target, batch.obs)
@@ -448,11 +453,7 @@ def test_munchausen_target_from_the_target_nets_soft_policy() -> None:
     tau, alpha, clip = 0.5, 0.9, -1.0
     config = DQNConfig(reward_scale=0.001, gamma=0.9, target_update_period=1000,
                        munchausen_tau=tau, munchausen_alpha=alpha, munchausen_clip=clip)
-    agent = NumpyDQN(SMALL, config, seed=3)
-    other = init_params(SMALL, np.random.default_rng(4))
-    agent.load_state_dict({**agent.state_dict(), **{f"target.{k}": v for k, v in other.items()}})
-    online, target = agent.params(), target_params(agent)
-    batch = random_batch(SMALL, 64, np.random.default_rng(5))
+    agent, online, target, batch = with_another_target(config)
     rows = np.arange(64)
 
     def log_pi(q: np.ndarray) -> np.ndarray:
