@@ -1,4 +1,5 @@
-"""Frame-deduplicated replay memory and the double-DQN TD target (numpy reference).
+"""Frame-deduplicated replay memory, with k-step returns and prioritised sampling (the TD
+targets that read its batches: `learner.targets`).
 
 Stream (per game): for each episode `add_first(f_0)`, then for each step
 `add_step(a_t, r_t, terminated, truncated, f_{t+1})`. After a step with `terminated` or
@@ -35,7 +36,7 @@ or 2.8 GB for separate stacks).
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -397,102 +398,3 @@ def bytes_per_transition(replay: FrameReplay) -> float:
     if len(replay) == 0:
         raise ValueError("bytes_per_transition needs a replay with at least one valid transition")
     return replay.nbytes / len(replay)
-
-
-def td_target(rewards: np.ndarray, next_q_online: np.ndarray, next_q_target: np.ndarray,
-              terminated: np.ndarray, gamma: float | np.ndarray) -> np.ndarray:
-    """Double-DQN target y = r + gamma * (1 - terminated) * Q_target(s', argmax_a Q_online(s', a)).
-
-    Numpy reference (the torch backend has its own for training). Shapes: rewards and terminated
-    (B,), next_q_* (B, A); ``gamma`` a number, or (B,) gamma^k for k-step returns
-    (``Batch.discount``).
-    """
-    best = np.argmax(next_q_online, axis=1)  # the online net selects, the target net evaluates
-    next_value = np.take_along_axis(next_q_target, best[:, None], axis=1)[:, 0]
-    # Easy to miss: only a true terminal stops bootstrapping. A truncated (time-limit) step is
-    # not an end of the MDP, so it still bootstraps; that is why `truncated` is not an argument.
-    return rewards + gamma * (1.0 - terminated) * next_value
-
-
-def munchausen_target(rewards: np.ndarray, q_target_s: np.ndarray, next_q_target: np.ndarray,
-                      actions: np.ndarray, terminated: np.ndarray, gamma: float | np.ndarray,
-                      tau: float, alpha: float, clip: float) -> np.ndarray:
-    """Munchausen-DQN target (Vieillard et al. 2020), numpy reference; float32 throughout:
-
-        y = r + alpha clip(tau log pi(a|s), clip, 0)
-              + gamma (1 - terminated) sum_a' pi(a'|s') (Q(s', a') - tau log pi(a'|s'))
-
-    with pi = softmax(Q_target / tau) on s and s'. Shapes as `td_target`; actions (B,) int.
-    """
-    f32 = np.float32
-    log_pi_s = log_softmax(q_target_s, tau)
-    taken = log_pi_s[np.arange(len(actions)), actions]
-    bonus = f32(alpha) * np.clip(f32(tau) * taken, f32(clip), f32(0))
-    log_pi_next = log_softmax(next_q_target, tau)
-    soft_value = (np.exp(log_pi_next) * (next_q_target - f32(tau) * log_pi_next)).sum(axis=1)
-    return rewards + bonus + gamma * (1.0 - terminated) * soft_value
-
-
-def log_softmax(q: np.ndarray, tau: float) -> np.ndarray:
-    """log softmax(q / tau) along the actions (B, A), shifted by the row's max for stability."""
-    z = q / q.dtype.type(tau)
-    z = z - z.max(axis=1, keepdims=True)
-    return z - np.log(np.exp(z).sum(axis=1, keepdims=True))
-
-
-class ShardedReplay:
-    """One replay for several games: a FrameReplay shard per game, sampled as one.
-
-    Each game's stream goes to its own shard, so stacks never mix games or episodes however the
-    games' messages interleave. A mini-batch is uniform over all stored transitions: the number
-    drawn from each shard is multinomial in the shards' sizes, with shards taken in sorted game-id
-    order, so sampling is deterministic for a given rng state and insertion history. With one
-    shard it is exactly that shard's sampling.
-    """
-
-    def __init__(self, capacity: int, shards: int, frame_shape: tuple[int, ...],
-                 frame_dtype: np.dtype | type, stack: int, priority_alpha: float = 0.0) -> None:
-        if shards < 1 or capacity // shards < 2:
-            raise ValueError(f"ShardedReplay: capacity {capacity} cannot be split {shards} ways")
-        if priority_alpha and shards > 1:
-            raise ValueError("ShardedReplay: prioritised replay serves one game only")
-        self.shard_capacity = capacity // shards
-        self.max_shards = shards
-        self._args = (frame_shape, frame_dtype, stack, priority_alpha)
-        self.shards: dict[str, FrameReplay] = {}
-
-    def shard(self, game: str) -> FrameReplay:
-        """The shard of ``game``, created at its first use."""
-        if game not in self.shards:
-            if len(self.shards) == self.max_shards:
-                raise ValueError(f"ShardedReplay: already {self.max_shards} games")
-            self.shards[game] = FrameReplay(self.shard_capacity, *self._args)
-        return self.shards[game]
-
-    def __len__(self) -> int:
-        return sum(len(shard) for shard in self.shards.values())
-
-    @property
-    def nbytes(self) -> int:
-        return sum(shard.nbytes for shard in self.shards.values())
-
-    def update_priorities(self, indices: np.ndarray, td_errors: np.ndarray) -> None:
-        """Prioritised replay's new priorities (its one shard: see __init__)."""
-        (shard,) = self.shards.values()
-        shard.update_priorities(indices, td_errors)
-
-    def sample(self, batch_size: int, rng: np.random.Generator, n_step: int = 1,
-               gamma: float = 1.0) -> Batch:
-        shards = [self.shards[game] for game in sorted(self.shards) if len(self.shards[game])]
-        if len(shards) == 1:
-            return shards[0].sample(batch_size, rng, n_step, gamma)
-        if not shards:
-            raise ValueError("cannot sample from a replay with no valid transitions")
-        sizes = np.array([len(shard) for shard in shards], dtype=np.float64)
-        counts = rng.multinomial(batch_size, sizes / sizes.sum())
-        parts = [shard.sample(int(c), rng, n_step, gamma) for shard, c in zip(shards, counts)
-                 if c]
-        columns = {f.name: np.concatenate([getattr(p, f.name) for p in parts])
-                   for f in fields(Batch) if f.name not in ("discount", "weights", "indices")}
-        discount = None if n_step == 1 else np.concatenate([p.discount for p in parts])
-        return Batch(**columns, discount=discount)

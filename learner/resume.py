@@ -43,7 +43,7 @@ import numpy as np
 from learner.accounting import Accounting
 from learner.backends import Backend
 from learner.metrics import EpisodeLog
-from learner.replay import ShardedReplay
+from learner.sharded import ShardedReplay
 from learner.sessions import Stream
 from learner.state import (
     latest_state, refuse_finished, refuse_links_outside, refuse_new_run, rng_state,

@@ -79,7 +79,7 @@ from learner.backends import Backend
 from learner.config import LearnerConfig
 from learner.lock import LOCK_FILE, RunLock
 from learner.metrics import EpisodeLog
-from learner.replay import ShardedReplay
+from learner.sharded import ShardedReplay
 from learner.output import Output
 from learner.resume import Durability, Parts, capture, open_run, readable_state, restore
 from learner.sessions import (

@@ -29,7 +29,8 @@ import numpy as np
 from learner.backends import Backend, NonFiniteUpdate
 from learner.config import LearnerConfig
 from learner.metrics import EpisodeLog
-from learner.replay import FrameReplay, ShardedReplay
+from learner.replay import FrameReplay
+from learner.sharded import ShardedReplay
 from learner.state import list_states
 from protocol.checkpoint import EVAL_DIR, EVAL_END, save_weights, snapshot_path
 from protocol.messages import EnvSpec, Transitions

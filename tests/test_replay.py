@@ -16,7 +16,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from learner.replay import Batch, FrameReplay, ShardedReplay, bytes_per_transition, td_target
+from learner.replay import Batch, FrameReplay, bytes_per_transition
+from learner.sharded import ShardedReplay
+from learner.targets import td_target
 
 PIXEL_BYTES = 84 * 84
 

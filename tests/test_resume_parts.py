@@ -13,7 +13,7 @@ from learner.accounting import Accounting
 from learner.backends import make_backend
 from learner.config import DQNConfig
 from learner.metrics import EpisodeLog
-from learner.replay import ShardedReplay
+from learner.sharded import ShardedReplay
 from learner.resume import Durability, Parts, capture, restore
 from learner.sessions import Stream
 from protocol.messages import EnvSpec, Weights

@@ -15,7 +15,7 @@ from safetensors.numpy import load_file, save_file
 from learner.backends.torch_dqn import (DQNConfig, TorchDQN, build_network, export_params,
                                         import_params, td_target)
 from learner.replay import Batch
-from learner.replay import td_target as td_target_numpy
+from learner.targets import td_target as td_target_numpy
 from protocol.models import ArchSpec, init_params, param_shapes, q_values
 
 RAYS = ArchSpec("dueling_mlp", (27,), 5, (256, 256))

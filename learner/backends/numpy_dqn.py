@@ -7,7 +7,7 @@ refused (use torch-dqn). One `NumpyDQN.update(batch)` is one Adam step:
     y    = reward_scale * r + gamma * (1 - terminated) * Q_target(s', argmax_a Q_online(s', a))
            - al_alpha * (max_b Q_target(s, b) - Q_target(s, a))      (advantage learning; 0: off)
     (k-step returns: r is the batch's discounted k-step sum and gamma its gamma^k, Batch.discount;
-    Munchausen, munchausen_tau > 0: `learner.replay.munchausen_target` instead of the max term)
+    Munchausen, munchausen_tau > 0: `learner.targets.munchausen_target` instead of the max term)
     loss = mean_B Huber_delta(Q_online(s, a) - y)
     clip the global gradient L2 norm to grad_clip_norm; Adam step (torch's, bias-corrected);
     every target_update_period updates: target <- target + tau (online - target)
@@ -47,7 +47,8 @@ import numpy as np
 
 from learner.backends import check_finite
 from learner.config import DQNConfig
-from learner.replay import Batch, munchausen_target, td_target
+from learner.replay import Batch
+from learner.targets import munchausen_target, td_target
 from protocol.models import init_params, param_shapes
 
 

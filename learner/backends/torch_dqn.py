@@ -14,7 +14,7 @@ One `TorchDQN.update(batch)` is one Adam step:
     y    = reward_scale * r + gamma * (1 - terminated) * Q_target(s', argmax_a Q_online(s', a))
            - al_alpha * (max_b Q_target(s, b) - Q_target(s, a))      (advantage learning; 0: off)
     (k-step returns: r is the batch's discounted k-step sum and gamma its gamma^k, Batch.discount;
-    Munchausen, munchausen_tau > 0: `learner.replay.munchausen_target` instead of the max term)
+    Munchausen, munchausen_tau > 0: `learner.targets.munchausen_target` instead of the max term)
     loss = mean_B Huber_delta(Q_online(s, a) - y)      (config.loss "huber")
          or mean_B (Q_online(s, a) - y)^2             (config.loss "squared", the paper's)
     clip the global gradient L2 norm to grad_clip_norm; Adam step;
@@ -190,7 +190,7 @@ def import_params(net: nn.Module, params: Mapping[str, np.ndarray]) -> None:
 
 def td_target(rewards: torch.Tensor, next_q_online: torch.Tensor, next_q_target: torch.Tensor,
               terminated: torch.Tensor, gamma: float | torch.Tensor) -> torch.Tensor:
-    """Double-DQN target (torch twin of `learner.replay.td_target`): rewards (B,), next_q_* (B, A)."""
+    """Double-DQN target (torch twin of `learner.targets.td_target`): rewards (B,), next_q_* (B, A)."""
     best = next_q_online.argmax(dim=1, keepdim=True)  # online selects, target evaluates
     next_value = next_q_target.gather(1, best).squeeze(1)
     # Easy to miss: only a true terminal stops bootstrapping; a truncated step still bootstraps.
@@ -201,7 +201,7 @@ def munchausen_target(rewards: torch.Tensor, q_target_s: torch.Tensor,
                       next_q_target: torch.Tensor, actions: torch.Tensor,
                       terminated: torch.Tensor, gamma: float | torch.Tensor, tau: float,
                       alpha: float, clip: float) -> torch.Tensor:
-    """Munchausen-DQN target (torch twin of `learner.replay.munchausen_target`)."""
+    """Munchausen-DQN target (torch twin of `learner.targets.munchausen_target`)."""
     log_pi_s = torch.log_softmax(q_target_s / tau, dim=1)
     bonus = alpha * (tau * log_pi_s.gather(1, actions[:, None])[:, 0]).clamp(clip, 0.0)
     log_pi_next = torch.log_softmax(next_q_target / tau, dim=1)
