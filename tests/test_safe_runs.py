@@ -248,11 +248,17 @@ def test_going_without_keys_takes_a_flag_and_warns_on_every_start(tmp_path):
         "warning: learner: no CURVE keys (--no-authentication): any local user can join this "
         "run, take a game's place, send transitions and read the weights")
     assert not (tmp_path / "run" / "keys").exists()
-    game = subprocess.run([*LAUNCH, "game", "--connect", free_endpoint(), "--no-progress",
-                           "--no-authentication", "--set", "learner.idle_timeout=0.5"],
-                          cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert game.returncode == 1
-    assert game.stderr.splitlines()[0].startswith("warning: game: no CURVE keys")
+    # The game warns before it connects; nobody listens, so it would wait for its first Welcome
+    # (60 s): its first line is read, then it is stopped.
+    game = subprocess.Popen([*LAUNCH, "game", "--connect", free_endpoint(), "--no-progress",
+                             "--no-authentication"], cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        first = game.stderr.readline()  # blocks until the line (or the end, if it exited)
+    finally:
+        game.kill()
+        game.communicate(timeout=60)
+    assert first.startswith("warning: game: no CURVE keys"), first
 
 
 # ------------------------------------------------------------------------------- bounded replies
