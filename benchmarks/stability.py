@@ -73,7 +73,7 @@ def summarise(out: Path, level: float = HOLD_LEVEL, hold_from: int = 40_000,
               hold_to: int | None = None) -> dict[str, object]:
     """The table and the targets' counts for the runs in ``out`` (``s<seed>/eval.jsonl``), with
     each run's collapse (``experiment.holding``) and the lowest point after its first 90%."""
-    rows, figures = [], []
+    rows, figures, late = [], [], []
     for run_dir in sorted(out.glob("s*"), key=lambda p: int(p.name[1:]) if p.name[1:].isdigit()
                           else -1):
         curve = read_points(run_dir / EVAL_LOG)
@@ -85,6 +85,7 @@ def summarise(out: Path, level: float = HOLD_LEVEL, hold_from: int = 40_000,
         held = [v for f, v in points.items() if f >= hold_from and (hold_to is None or f <= hold_to)]
         fig = holding(curve, hold_from, hold_to)
         figures.append(fig)
+        late += held
         rows.append({"seed": run_dir.name, "marks": {m: points.get(m) for m in MARKS},
                      "last_frame": max(points), "held_min": min(held) if held else None,
                      "held_share": sum(v >= level for v in held) / len(held) if held else None,
@@ -110,7 +111,6 @@ def summarise(out: Path, level: float = HOLD_LEVEL, hold_from: int = 40_000,
     every = sum(r["held_min"] is not None and r["held_min"] >= level for r in rows)
     mostly = sum(r["held_share"] is not None and r["held_share"] >= 0.9 for r in rows)
     seeds = over_seeds(figures)
-    late = [v for r in rows for f, v in read_late(out / r["seed"], hold_from, hold_to)]
     print(f"  every point from {hold_from // 1000}k at >= {level:.0%}: {every} of {len(rows)} seeds")
     print(f"  >= 90% of the points from {hold_from // 1000}k at >= {level:.0%}: {mostly} of "
           f"{len(rows)} seeds")
@@ -125,12 +125,6 @@ def summarise(out: Path, level: float = HOLD_LEVEL, hold_from: int = 40_000,
               f" over the {seeds['reached_hold']} runs that reached it")
     return {"rows": rows, "every": every, "mostly": mostly, "late_points": len(late),
             "late_points_held": sum(v >= level for v in late), **seeds}
-
-
-def read_late(run_dir: Path, hold_from: int, hold_to: int | None) -> list[tuple[int, float]]:
-    """(frame, success) of the run's points in the late window."""
-    return [(p["frame"], p["success_rate"]) for p in read_points(run_dir / EVAL_LOG)
-            if p["frame"] >= hold_from and (hold_to is None or p["frame"] <= hold_to)]
 
 
 def main(out: Path, seeds: int, frames: int, backend: str, sets: tuple[str, ...],
