@@ -33,10 +33,14 @@ def bench_env(steps: int, repeats: int) -> None:
 @click.option("--repeats", type=click.IntRange(min=1), default=5, show_default=True)
 @device_option
 def bench_learner(repeats: int, device: str) -> None:
-    """Learner updates/s at batch 32 against a minimal torch loop (ratio)."""
+    """Learner updates/s at batch 32 against a minimal torch loop (ratio), and how near its
+    arithmetic each update runs (fraction of its own GEMMs' rate)."""
+    from benchmarks import update_limit
     from benchmarks.learner_speed import main
 
-    main(repeats, "cpu" if device == "auto" else device)  # the CPU figure unless told cuda
+    chosen = "cpu" if device == "auto" else device  # the CPU figure unless told cuda
+    main(repeats, chosen)
+    update_limit.main(repeats, chosen)
 
 
 @bench.command("pixels")

@@ -25,3 +25,16 @@ def median_rate(work: Callable[[], int], repeats: int) -> tuple[float, list[floa
         items = work()
         rates.append(items / (time.perf_counter() - start))
     return statistics.median(rates), rates
+
+
+def cpu_model() -> str:
+    """The CPU's model name as /proc/cpuinfo gives it ("unknown CPU" elsewhere): every figure
+    names the machine it ran on."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown CPU"

@@ -20,7 +20,7 @@ def td_target(rewards: np.ndarray, next_q_online: np.ndarray, next_q_target: np.
     (``Batch.discount``).
     """
     best = np.argmax(next_q_online, axis=1)  # the online net selects, the target net evaluates
-    next_value = np.take_along_axis(next_q_target, best[:, None], axis=1)[:, 0]
+    next_value = next_q_target[np.arange(len(best)), best]
     # Easy to miss: only a true terminal stops bootstrapping. A truncated (time-limit) step is
     # not an end of the MDP, so it still bootstraps; that is why `truncated` is not an argument.
     return rewards + gamma * (1.0 - terminated) * next_value

@@ -92,7 +92,11 @@ def forward(layers: Layers, x: np.ndarray, acts: Sequence[np.ndarray]) -> np.nda
 def dueling(head: np.ndarray) -> np.ndarray:
     """Q = V + Adv - mean_a Adv, from head = [V, Adv] (N, 1+A) -> (N, A)."""
     advantage = head[:, 1:]
-    return head[:, :1] + advantage - advantage.mean(axis=1, keepdims=True)
+    # ndarray.mean's own arithmetic (a sum, then a division by the count) without its Python
+    # wrapper, which cost more than the sum for these few rows
+    mean = np.add.reduce(advantage, axis=1, keepdims=True)
+    mean /= head.dtype.type(advantage.shape[1])
+    return head[:, :1] + advantage - mean
 
 
 def huber(diff: np.ndarray, delta: float, weights: np.ndarray | None = None
@@ -102,18 +106,24 @@ def huber(diff: np.ndarray, delta: float, weights: np.ndarray | None = None
     delta_ = diff.dtype.type(delta)
     size = np.abs(diff)
     losses = np.where(size < delta_, 0.5 * size * size, delta_ * (size - 0.5 * delta_))
-    grad = np.clip(diff, -delta_, delta_) * diff.dtype.type(1.0 / diff.size)
+    grad = np.minimum(np.maximum(diff, -delta_), delta_)  # np.clip's values, without its wrapper
+    grad *= diff.dtype.type(1.0 / diff.size)
     if weights is None:
-        return float(losses.mean()), grad
-    return float((weights * losses).mean()), weights * grad
+        return _mean(losses), grad
+    return _mean(weights * losses), weights * grad
 
 
 def squared(diff: np.ndarray, weights: np.ndarray | None = None) -> tuple[float, np.ndarray]:
     """Mean squared error of `diff` (B,) (the paper's loss) and its gradient 2 diff / B; with
     ``weights``, of the weighted errors."""
     if weights is None:
-        return float((diff * diff).mean()), diff * diff.dtype.type(2.0 / diff.size)
-    return float((weights * diff * diff).mean()), weights * diff * diff.dtype.type(2.0 / diff.size)
+        return _mean(diff * diff), diff * diff.dtype.type(2.0 / diff.size)
+    return _mean(weights * diff * diff), weights * diff * diff.dtype.type(2.0 / diff.size)
+
+
+def _mean(values: np.ndarray) -> float:
+    """float(values.mean()) of a 1-D float32 array, bit for bit, at a fraction of the cost."""
+    return float(np.add.reduce(values) / values.dtype.type(values.size))
 
 
 def backward(layers: Layers, grads: Layers, x: np.ndarray, acts: Sequence[np.ndarray],
@@ -256,7 +266,7 @@ class NumpyDQN:
                 np.subtract(self._online, self._target, out=self._tmp)
                 self._tmp *= np.float32(cfg.target_tau)
                 self._target += self._tmp
-        return {"loss": loss, "q_mean": float(q_sa.mean()) / cfg.reward_scale,
+        return {"loss": loss, "q_mean": _mean(q_sa) / cfg.reward_scale,
                 "grad_norm": grad_norm}
 
     def _clip_grad_norm(self) -> float:

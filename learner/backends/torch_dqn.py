@@ -51,6 +51,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from learner.backends import check_finite
+from learner.backends.torch_mlp import FlatMLPUpdate
+from learner.backends.torch_targets import munchausen_target, td_target  # noqa: F401 (re-exported)
 from learner.config import DEVICES, DQNConfig
 from learner.replay import Batch
 from protocol.models import CNNS, conv_output_shape, init_params, param_shapes
@@ -188,27 +190,6 @@ def import_params(net: nn.Module, params: Mapping[str, np.ndarray]) -> None:
             p.copy_(torch.from_numpy(np.ascontiguousarray(params[name])))
 
 
-def td_target(rewards: torch.Tensor, next_q_online: torch.Tensor, next_q_target: torch.Tensor,
-              terminated: torch.Tensor, gamma: float | torch.Tensor) -> torch.Tensor:
-    """Double-DQN target (torch twin of `learner.targets.td_target`): rewards (B,), next_q_* (B, A)."""
-    best = next_q_online.argmax(dim=1, keepdim=True)  # online selects, target evaluates
-    next_value = next_q_target.gather(1, best).squeeze(1)
-    # Easy to miss: only a true terminal stops bootstrapping; a truncated step still bootstraps.
-    return rewards + gamma * (1.0 - terminated) * next_value
-
-
-def munchausen_target(rewards: torch.Tensor, q_target_s: torch.Tensor,
-                      next_q_target: torch.Tensor, actions: torch.Tensor,
-                      terminated: torch.Tensor, gamma: float | torch.Tensor, tau: float,
-                      alpha: float, clip: float) -> torch.Tensor:
-    """Munchausen-DQN target (torch twin of `learner.targets.munchausen_target`)."""
-    log_pi_s = torch.log_softmax(q_target_s / tau, dim=1)
-    bonus = alpha * (tau * log_pi_s.gather(1, actions[:, None])[:, 0]).clamp(clip, 0.0)
-    log_pi_next = torch.log_softmax(next_q_target / tau, dim=1)
-    soft_value = (log_pi_next.exp() * (next_q_target - tau * log_pi_next)).sum(dim=1)
-    return rewards + bonus + gamma * (1.0 - terminated) * soft_value
-
-
 def torch_device(device: str) -> torch.device:
     """The torch device for "auto" (cuda when available), "cpu" or "cuda"."""
     if device not in DEVICES:
@@ -233,7 +214,8 @@ class TorchDQN:
         device: "auto", "cpu" or "cuda".
     """
 
-    def __init__(self, arch: ArchLike, config: DQNConfig, seed: int, device: str = "cpu") -> None:
+    def __init__(self, arch: ArchLike, config: DQNConfig, seed: int, device: str = "cpu",
+                 autograd: bool = False) -> None:
         self.arch = arch
         self.config = config
         self.device = torch_device(device)
@@ -246,6 +228,10 @@ class TorchDQN:
         # tensor: about 25% more updates/s for the small rays MLP on one CPU thread.
         self._optim = torch.optim.Adam(self.online.parameters(), lr=config.lr, eps=config.adam_eps,
                                        fused=True)
+        # The rays MLP trains without autograd (learner/backends/torch_mlp.py): the same numbers,
+        # several times the updates/s. ``autograd=True`` keeps the module path (its reference).
+        self._flat = FlatMLPUpdate(self.online, self.target, config, self.device) \
+            if arch.name == "dueling_mlp" and not autograd else None
         self._obs_dtype = np.uint8 if arch.name in CNNS else np.float32
         self.n_updates = 0  # [updates] Adam steps taken
         self.td_errors = np.zeros(0, np.float32)  # [scaled] |y - Q(s, a)| of the last update
@@ -259,24 +245,16 @@ class TorchDQN:
         obs = online.prepare(self._tensor(batch.obs))
         next_obs = online.prepare(self._tensor(batch.next_obs))
         actions = self._tensor(batch.actions)
+        if self._flat is not None:
+            return self._flat_update(batch, obs, next_obs, actions)
         with torch.no_grad():
             if cfg.al_alpha or cfg.munchausen_tau:  # the target net on s too
                 q_target_s, next_q_target = target_net.body(obs), target_net.body(next_obs)
             else:
                 next_q_target = target_net.body(next_obs)
-            rewards = self._tensor(batch.rewards) * cfg.reward_scale
-            terminated = self._tensor(batch.terminated)
-            gamma = cfg.gamma if batch.discount is None else self._tensor(batch.discount)
-            if cfg.munchausen_tau:
-                target = munchausen_target(rewards, q_target_s, next_q_target, actions,
-                                           terminated, gamma, cfg.munchausen_tau,
-                                           cfg.munchausen_alpha, cfg.munchausen_clip)
-            else:
-                target = td_target(rewards, online.body(next_obs), next_q_target, terminated,
-                                   gamma)
-            if cfg.al_alpha:
-                gap = q_target_s.max(dim=1).values - q_target_s.gather(1, actions[:, None])[:, 0]
-                target = target - cfg.al_alpha * gap
+            target = self._targets(batch, actions, lambda: online.body(next_obs),
+                                   q_target_s if cfg.al_alpha or cfg.munchausen_tau else None,
+                                   next_q_target)
         q = online.body(obs).gather(1, actions[:, None]).squeeze(1)
         if batch.weights is not None:  # prioritised replay: each sample's loss weighted
             weights = self._tensor(batch.weights)
@@ -298,15 +276,53 @@ class TorchDQN:
             check_finite(self.n_updates, loss_value, norm)  # raises: nothing was changed
         self._optim.step()
         self.n_updates += 1
+        self._sync_target()
+        return {"loss": loss_value, "q_mean": q.detach().mean().item() / cfg.reward_scale,
+                "grad_norm": norm}
+
+    def _targets(self, batch: Batch, actions: torch.Tensor, next_q_online, q_target_s,  # type: ignore[no-untyped-def]
+                 next_q_target: torch.Tensor) -> torch.Tensor:
+        """y (B,) of the module docstring; ``next_q_online`` is called only where needed."""
+        cfg = self.config
+        rewards = self._tensor(batch.rewards) * cfg.reward_scale
+        terminated = self._tensor(batch.terminated)
+        gamma = cfg.gamma if batch.discount is None else self._tensor(batch.discount)
+        if cfg.munchausen_tau:
+            target = munchausen_target(rewards, q_target_s, next_q_target, actions, terminated,
+                                       gamma, cfg.munchausen_tau, cfg.munchausen_alpha,
+                                       cfg.munchausen_clip)
+        else:
+            target = td_target(rewards, next_q_online(), next_q_target, terminated, gamma)
+        if cfg.al_alpha:
+            gap = q_target_s.max(dim=1).values - q_target_s.gather(1, actions[:, None])[:, 0]
+            target = target - cfg.al_alpha * gap
+        return target
+
+    def _flat_update(self, batch: Batch, obs: torch.Tensor, next_obs: torch.Tensor,
+                     actions: torch.Tensor) -> dict[str, float]:
+        """The rays update without autograd (`torch_mlp.FlatMLPUpdate`)."""
+        assert self._flat is not None
+        with torch.no_grad():
+            loss, norm, q_mean, td = self._flat.update(
+                batch, obs, next_obs, actions,
+                lambda q_next, q_ts, q_tn: self._targets(batch, actions, lambda: q_next, q_ts,
+                                                         q_tn), self.n_updates)
+        self.td_errors = td.cpu().numpy()
+        self.n_updates += 1
+        self._sync_target()
+        return {"loss": loss, "q_mean": q_mean / self.config.reward_scale, "grad_norm": norm}
+
+    def _sync_target(self) -> None:
+        cfg = self.config
         if self.n_updates % cfg.target_update_period == 0:
-            if cfg.target_tau == 1.0:
+            if self._flat is not None:
+                self._flat.sync_target(cfg.target_tau)
+            elif cfg.target_tau == 1.0:
                 self.target.load_state_dict(self.online.state_dict())
             else:  # Polyak: target += tau (online - target), float32 like numpy_dqn's
                 with torch.no_grad():
                     for t, o in zip(self.target.parameters(), self.online.parameters()):
                         t.add_((o - t).mul_(cfg.target_tau))
-        return {"loss": loss_value, "q_mean": q.detach().mean().item() / cfg.reward_scale,
-                "grad_norm": norm}
 
     def q_values(self, obs: np.ndarray) -> np.ndarray:
         """Online Q(s, .) for a numpy batch (B, *in_shape) -> (B, A) float32."""
@@ -332,7 +348,9 @@ class TorchDQN:
         state: dict[str, np.ndarray | int] = {}
         for prefix, net in (("online", self.online), ("target", self.target)):
             state.update({f"{prefix}.{k}": v for k, v in export_params(net).items()})
-        for name, p in self.online.named_parameters():
+        if self._flat is not None:
+            state.update(self._flat.adam_state([n for n, _ in self.online.named_parameters()]))
+        for name, p in self.online.named_parameters() if self._flat is None else ():
             slots = self._optim.state.get(p, {})
             # Before the first step Adam has no state; zeros with step 0 behave the same.
             state[f"adam.{name}.exp_avg"] = _numpy(slots.get("exp_avg", torch.zeros_like(p)))
@@ -354,6 +372,10 @@ class TorchDQN:
             raise ValueError(f"TorchDQN state: n_updates must be >= 0, got {n_updates}")
         import_params(self.online, {n: state[f"online.{n}"] for n in names})
         import_params(self.target, {n: state[f"target.{n}"] for n in names})
+        if self._flat is not None:
+            self._flat.load_adam_state(names, state)
+            self.n_updates = n_updates
+            return
         optim_state = self._optim.state_dict()
         params = dict(self.online.named_parameters())
 
