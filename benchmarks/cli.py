@@ -66,15 +66,32 @@ def bench_protocol(frames: int, repeats: int) -> None:
 @click.option("--repeats", type=click.IntRange(min=1), default=3, show_default=True)
 @click.option("--profile", type=click.Choice(["quick", "pixels"]), default="quick",
               show_default=True, help="quick (rays) or pixels (the paper's network).")
-def bench_pipeline(frames: int, repeats: int, profile: str) -> None:
-    """End-to-end frames/s of train over the slower stage's standalone rate, and the game's
-    frames/s over the learner's."""
+@click.option("--rates/--no-rates", default=True, show_default=True,
+              help="The frames/s figures (else only the busy tables).")
+@click.option("--busy", "at_once", type=click.IntRange(min=1), multiple=True, default=(1, 2),
+              show_default=True, help="Busy time per process of this many quick train runs "
+              "started at once (repeatable).")
+@click.option("--backend", default="numpy-dqn", show_default=True,
+              help="Learner backend of the busy runs (the quick experiment's).")
+def bench_pipeline(frames: int, repeats: int, profile: str, rates: bool,
+                   at_once: tuple[int, ...], backend: str) -> None:
+    """End-to-end frames/s of train over the slower stage's standalone rate, the game's
+    frames/s over the learner's, and busy time per process (CPU s over wall s) of quick runs
+    alone and at once."""
     from benchmarks.pipeline import main
 
-    try:
-        main(frames, repeats, profile)
-    except ValueError as exc:
-        raise click.BadParameter(str(exc), param_hint="--frames") from None
+    if rates:
+        try:
+            main(frames, repeats, profile)
+        except ValueError as exc:
+            raise click.BadParameter(str(exc), param_hint="--frames") from None
+    if at_once:
+        from benchmarks.busy import main as busy
+
+        try:
+            busy(frames, list(at_once), backend)
+        except RuntimeError as exc:
+            fail(str(exc))
 
 
 @bench.command("eval")
