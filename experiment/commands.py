@@ -34,7 +34,8 @@ from protocol.fields import DEFAULT_ENDPOINT
 @click.option("--seeds", type=click.IntRange(min=1), help="Seeds per configuration "
                                                           "(default: the profile's).")
 @click.option("--parallel", type=click.IntRange(min=1), default=None,
-              help="Runs at once (each is a game and a learner process)  [default: 2; with "
+              help="Runs at once (each is a game and a learner process)  [default: as many "
+                   "as keep every core busy, printed at start (experiment/cores.py); with "
                    "--ray, as many as the cluster holds]")
 @click.option("--ray", "ray_address", is_flag=False, flag_value="local", default=None,
               metavar="[ADDRESS]", help="Run every incomplete run as a Ray task: on the cluster "
@@ -115,6 +116,11 @@ def experiment(profile, spec_path, exp_dir, seeds, parallel, ray_address, cpus_p
         parallel = parallel or cluster_slots(ray, cpus_per_run, gpus)
         click.echo(f"experiment: on Ray ({ray_address}), {parallel} run(s) at once, each "
                    f"{cpus_per_run:g} CPU(s)" + (f" and {gpus:g} GPU(s)" if gpus else ""))
+    if parallel is None and not print_commands:
+        from experiment.cores import choose
+
+        parallel, why = choose(chosen.base)
+        click.echo(f"experiment: {why}")
     started = time.monotonic()
     try:
         failed = run_experiment(exp_dir, chosen, seeds, backend, parallel or 2, expert,
