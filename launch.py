@@ -28,8 +28,8 @@ from experiment.commands import conformance, experiment, report  # noqa: E402
 from experiment.evaluate import EVAL_SEED  # noqa: E402
 from experiment.options import (  # noqa: E402
     TASK_NAMES, Commands, backend_option, build_security, config_options, device_option, fail,
-    insecure_option, key_path, no_auth_option, progress_option, resolve, resume_option,
-    run_dir_option, warn_unauthenticated,
+    insecure_option, key_path, no_auth_option, portable_kernels_option, progress_option, resolve,
+    resume_option, run_dir_option, warn_unauthenticated,
 )
 from experiment.replay import replay  # noqa: E402
 from experiment.settings import ConfigChoice, ProcessSettings  # noqa: E402
@@ -99,6 +99,7 @@ def keys(out_dir: Path, name: str, force: bool) -> None:
               "instance): the learner and evaluator run here, each game is a Ray task that "
               "connects back over TCP with the run's CURVE keys. Give --endpoint "
               "tcp://THIS_HOST:PORT for other nodes (default: this node's Ray address).")
+@portable_kernels_option
 def train(choice: ConfigChoice, run_dir: Path | None, endpoint: str | None, device: str,
           backend: str | None, resume_dir: Path | None, progress: bool,
           ray_address: str | None) -> None:
@@ -178,6 +179,7 @@ def _say_curve(run_dir: Path) -> None:
 @insecure_option
 @no_auth_option
 @progress_option
+@portable_kernels_option
 def learner(choice: ConfigChoice, run_dir: Path | None, endpoint: str, device: str,
             backend: str | None, resume_dir: Path | None, list_backends: bool, threads: int,
             keys_file: Path | None, allow_keys: tuple[Path, ...], insecure: bool, no_auth: bool,

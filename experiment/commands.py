@@ -12,7 +12,7 @@ from pathlib import Path
 
 import click
 
-from experiment.options import check_backend, fail, progress_option
+from experiment.options import check_backend, fail, portable_kernels_option, progress_option
 from experiment.spec import PROFILE_NAMES
 from protocol.fields import DEFAULT_ENDPOINT
 
@@ -62,6 +62,7 @@ from protocol.fields import DEFAULT_ENDPOINT
                    "own schedules of ε, T_tran, budget and evaluation, the target runs'), e.g. "
                    "--set learner.dqn.lr=0.0005; repeatable.")
 @progress_option
+@portable_kernels_option
 def experiment(profile, spec_path, exp_dir, seeds, parallel, ray_address, cpus_per_run,
                gpus_per_run, expert, student_init, print_commands, backend, settings,
                progress) -> None:  # type: ignore[no-untyped-def]

@@ -6,7 +6,8 @@ the runs is ``experiment/execute.py``'s; the levels and the experts' own figures
 
 Layout of the experiment directory
     ``experiment.json`` (profile, scale, the command, experts, tasks with their seeds and
-    configurations, each task's levels; paths relative to the directory), ``experts/expert_<k>/``
+    configurations, each task's levels, the machine and kernels of the process that wrote it;
+    paths relative to the directory), ``experts/expert_<k>/``
     (the source-task runs), and ``runs/<task>/<configuration>/seed_<s>/``, each an ordinary run
     directory (config, episodes, evaluation points, checkpoints, ``DONE`` once complete). Rerunning
     the same command skips complete runs and reruns the others from their start;
@@ -32,6 +33,7 @@ from experiment.levels import expert_digest, expert_summary, task_levels
 from learner.config import DEFAULT_DEVICE
 from protocol.checkpoint import CheckpointError
 from protocol.progress import ProgressLine
+from protocol.provenance import describe
 
 def _relative(path: Path, exp_dir: Path) -> str:
     return os.path.relpath(path, exp_dir)
@@ -66,6 +68,8 @@ def write_manifest(exp_dir: Path, profile: ExperimentProfile, tasks: list[Target
     }
     if levels and "source" in levels:
         manifest["source_levels"] = levels["source"]
+    # This process's (it evaluates the experts); each run's learner records its own machine.json.
+    manifest["machine"] = describe()
     (exp_dir / "experiment.json").write_text(json.dumps(manifest, indent=2) + "\n")
 
 

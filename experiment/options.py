@@ -123,6 +123,21 @@ device_option = click.option("--device", type=click.Choice(DEVICES), default=DEF
                              show_default=True, help="Where the learner trains.")
 progress_option = click.option("--progress/--no-progress", default=True, show_default=True,
                                help="Show a live progress line on stderr.")
+
+
+def _pin(ctx: click.Context, param: click.Parameter, value: bool) -> None:
+    if value:  # protocol/provenance.py: starts the command again, pinned, where it pins anything
+        from protocol.provenance import restart_pinned
+
+        restart_pinned()
+
+
+portable_kernels_option = click.option(
+    "--portable-kernels", is_flag=True, expose_value=False, callback=_pin,
+    help="Pin one AVX2 kernel set (OPENBLAS_CORETYPE=Haswell, numpy's AVX-512 loops off) for "
+         "this command and every process it starts, where the environment sets neither "
+         "variable (a machine's own setting stands), so that a run's weights match across CPU "
+         "families; recorded in machine.json. Not on Ray nodes.")
 resume_option = click.option(
     "--resume", "resume_dir", type=click.Path(exists=True, file_okay=False, path_type=Path),
     help="Go on from the newest learner state in this run directory (its config.json is the "

@@ -27,6 +27,7 @@ from experiment.simulate import error_rates
 from experiment.tables import (
     claim_value, claims_table, experts_text, pct, rules_text, summary_table, table,
 )
+from protocol.provenance import summary_line
 
 FIGURES = ("fig6_mean_reward", "fig7_seeds", "fig8_std")
 
@@ -129,7 +130,10 @@ def report_markdown(exp: Experiment, analyses: Sequence[TaskAnalysis],
         "# Transfer RL for collision avoidance: the experiment's report (second edition)", "",
         f"Profile **{exp.profile}** (frame scale {exp.frame_scale}: a target run's budget is "
         f"{exp.budget:,} frames), {exp.n_experts} expert(s). "
-        + (f"Made by `{exp.command}` then `python launch.py report`." if exp.command else ""),
+        + (f"Made by `{exp.command}` then `python launch.py report`." if exp.command else "")
+        + (f" Computed on {summary_line(exp.spec['machine'])}; byte-identical reruns need the same "
+           "kernel set (each run's machine.json)." if isinstance(exp.spec.get("machine"), dict)
+           else ""),
         "",
         rules_text(rates, families), "",
         "## In one paragraph", "",

@@ -31,6 +31,7 @@ from experiment.settings import ProcessSettings
 from learner.backends import DEFAULT_BACKEND
 from learner.config import DEFAULT_DEVICE
 from protocol.checkpoint import CheckpointError, clear_evaluation
+from protocol.provenance import record
 
 ROOT = Path(__file__).resolve().parents[1]
 PARENT_ENV = "TRL_PARENT_PID"
@@ -127,6 +128,7 @@ def run_learner(config: RunConfig, run_dir: Path, settings: ProcessSettings | No
         raise
     if not resume:
         save_config(config, run_dir / "config.json")
+    record(run_dir, resumed=resume)  # from the learner itself: its kernels make the weights
     if listening:
         listening(server.endpoint)
     server.serve()

@@ -153,7 +153,7 @@ def load_weights(path: Path) -> tuple[ArchSpec, dict[str, np.ndarray], dict[str,
 RUN_ENTRIES = frozenset({"DONE", "config.json", "train.log", "episodes.jsonl", "eval.jsonl",
                          "eval.json", "learner_metrics.jsonl", "learner_summary.json",
                          "checkpoints", "recordings", "state", "eval", "keys", "tb",
-                         "run.lock"})
+                         "run.lock", "machine.json"})
 
 
 def foreign_entries(run_dir: Path) -> list[str]:

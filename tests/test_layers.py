@@ -72,6 +72,7 @@ PROTOCOL_LAYERS = (
     "protocol.transport",    # the ZeroMQ sockets
     "protocol.checkpoint",   # network files (safetensors)
     "protocol.progress",     # the live progress line
+    "protocol.provenance",   # the machine and kernels a process computes with
     "protocol.vectors",      # golden vectors (a package)
     "protocol.conformance",  # the conformance kit (a package)
 )
