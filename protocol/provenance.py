@@ -198,10 +198,12 @@ def _part(description: Mapping[str, Any], key: str) -> Mapping[str, Any]:
 
 
 def kernel_set(description: Mapping[str, Any]) -> dict[str, Any]:
-    """What must match for the same seed to give the same bytes: OpenBLAS's kernel set and
-    numpy's active SIMD targets (None where a description lacks them)."""
+    """What must match for the same seed to give the same bytes: OpenBLAS's kernel set, its
+    thread count (Haswell's kernels split a GEMM's sums by thread: 1 and 2 threads differ on the
+    rays update; launch.py sets 1) and numpy's active SIMD targets (None where unknown)."""
     simd = _part(description, "numpy").get("simd")
     return {"blas_corename": _part(description, "blas").get("corename"),
+            "blas_threads": _part(description, "blas").get("num_threads"),
             "numpy_simd": list(simd) if isinstance(simd, list) else None}
 
 
@@ -253,7 +255,8 @@ def restart_pinned(argv: list[str] | None = None) -> dict[str, str]:
     if add:
         print("pinning kernels for this run: " + ", ".join(
             f"{k}={v}" for k, v in add.items() if k != PINNED_VAR), file=sys.stderr, flush=True)
-        argv = [sys.executable, *sys.argv] if argv is None else argv
+        # orig_argv: the interpreter's own options and a -c program too, not only sys.argv
+        argv = [sys.executable, *sys.orig_argv[1:]] if argv is None else argv
         os.execve(argv[0], argv, {**os.environ, **add})
     return add
 

@@ -13,6 +13,7 @@ import pytest
 from experiment.config import quick_profile, with_overrides
 from experiment.design import ExperimentProfile, TargetTask
 from experiment.experiment import run_experiment
+from protocol.provenance import MACHINE_FILE, describe, kernel_set
 
 TINY = ExperimentProfile("tiny", 0.001, 2, with_overrides(quick_profile(), **{
     "total_frames": 1_500, "learner.learning_starts": 300, "acting.weight_period": 100,
@@ -44,6 +45,10 @@ def test_every_run_is_complete_with_its_branches(tiny):
     assert straight["target"] > 0.3 > straight["clutter"]
     assert manifest["source_levels"]["straight_success_rate"] < 0.1  # the obstacle is in the way
     assert manifest["command"] == "" and manifest["expert_of_seed"] == "seed % 2"
+    # The machine and kernels: the experiment process's in its manifest, each learner's in its run.
+    assert kernel_set(manifest["machine"]) == kernel_set(describe())
+    machine = json.loads((tiny / "experts" / "expert_0" / MACHINE_FILE).read_text())
+    assert kernel_set(machine["learners"][0]) == kernel_set(describe())
     # Each expert is its source run's best evaluation point, reported on held-out layouts; the
     # manifest's paths are relative to the experiment directory.
     assert [e["checkpoint"] for e in manifest["experts"]] == [

@@ -82,6 +82,8 @@ def make_experiment(root: Path, midpoints: dict[str, float], seeds: tuple[int, .
                           "random_success_rate": 0.05}
     spec = {"edition": 2, "profile": "quick", "frame_scale": 0.02, "budget_frames": BUDGET,
             "configurations": configs, "tasks": [task], "command": "python launch.py test",
+            "machine": {"cpu": {"model_name": "Test CPU", "vendor": "TestVendor"},
+                        "blas": {"corename": "Haswell"}, "numpy": {"simd": ["X86_V3"]}},
             "experts": [{"name": "expert_0", "seed": 0, "checkpoint": "e0",
                          "eval": {"episodes": 300, "layout_seed": 3,
                                   "source": {"success_rate": 1.0, "ci95": [0.99, 1.0]},
@@ -130,6 +132,8 @@ def test_the_rules_come_before_the_numbers_and_state_their_error_rates(fast_repo
     assert "first edition's variance rule" in report
     assert "target: 10 primary tests" in report and "up to 40%" in report
     assert "Made by `python launch.py test`" in report
+    assert ("Computed on Test CPU (TestVendor), OpenBLAS kernels Haswell, numpy SIMD X86_V3; "
+            "byte-identical reruns need the same kernel set") in report
 
 
 def test_clear_effects_are_reproduced_in_direction_with_sizes_apart(fast_report) -> None:

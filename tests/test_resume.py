@@ -20,6 +20,7 @@ from experiment.run import free_endpoint, train
 from learner.metrics import read_episodes
 from learner.state import latest_state, list_states, load_state, save_state
 from protocol.checkpoint import CheckpointError
+from protocol.provenance import describe, kernel_set
 from tests.test_split_training import params_bytes, short_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -153,6 +154,10 @@ def test_a_killed_learner_resumes_and_the_run_equals_an_uninterrupted_one(refere
     print(f"{how}: game {frames:,} frames, reconnected {reconnects}, {resent:,} sent again")
     summary = json.loads((run_dir / "learner_summary.json").read_text())
     assert frames == summary["frames"] == ref_summary["frames"] == 6_000
+    # Each learner process recorded its machine and kernels, the resumed one after the first.
+    learners = json.loads((run_dir / "machine.json").read_text())["learners"]
+    assert [entry["resumed"] for entry in learners] == [False, True]
+    assert kernel_set(learners[0]) == kernel_set(learners[1]) == kernel_set(describe())
     assert reconnects == 1
     assert summary["updates"] == ref_summary["updates"]
     # Nothing lost, nothing counted twice: the same episodes, numbered once, in the same order.
