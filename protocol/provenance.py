@@ -30,7 +30,8 @@ description never stops a run. :func:`kernel_set` is the part that must match fo
 the same seed to give the same bytes.
 
 :func:`pin_kernels` is the opt-in that makes more numbers travel: the variables that pin one
-AVX2 kernel set (OpenBLAS ``Haswell``; numpy's AVX-512 targets off) for the processes a run
+AVX2 kernel set (OpenBLAS ``Haswell``; numpy's AVX-512 targets off; torch's MKL and ATen on
+their AVX2 paths, ``MKL_CBWR=AVX2``, ``ATEN_CPU_CAPABILITY=avx2``) for the processes a run
 starts, only for those the environment leaves unset. A machine that sets OPENBLAS_CORETYPE (or
 the numpy mask) does so for a reason (older OpenBLAS builds compute wrong results or crash on
 some processors): its value stands. Both variables are read only when a process loads the
@@ -48,10 +49,11 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-KERNEL_VARS = ("OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES")
-"""The variables that choose the kernels (read when the library loads)."""
+KERNEL_VARS = ("OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES", "MKL_CBWR", "ATEN_CPU_CAPABILITY")
+"""The variables that choose the kernels (read when the library loads): numpy's OpenBLAS and
+SIMD targets, torch's MKL (its GEMMs) and ATen's vectorised kernels."""
 ENV_VARS = (*KERNEL_VARS, "NPY_ENABLE_CPU_FEATURES", "OPENBLAS_L2_SIZE", "OPENBLAS_NUM_THREADS",
-            "OMP_NUM_THREADS", "MKL_NUM_THREADS", "MKL_CBWR", "ATEN_CPU_CAPABILITY")
+            "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 """Recorded as found: the kernel choice, the thread counts, MKL's and ATen's overrides."""
 PINNED_VAR = "TRL_PINNED_KERNELS"  # names the KERNEL_VARS that pin_kernels set, comma-separated
 PORTABLE_CORE = "Haswell"  # OpenBLAS's AVX2+FMA kernel set, which every x86-64-v3 CPU runs
@@ -240,6 +242,11 @@ def pin_kernels(environ: Mapping[str, str] | None = None,
     wide = [t for t in simd if "AVX512" in t or t == "X86_V4"]
     if "NPY_DISABLE_CPU_FEATURES" not in environ and wide:
         add["NPY_DISABLE_CPU_FEATURES"] = " ".join(wide)
+    # torch: MKL's AVX2 code path (its conditional numerical reproducibility: on this Xeon the
+    # rays update's digest changes with it) and ATen's AVX2 kernels (issue 25, README)
+    for name, value in (("MKL_CBWR", "AVX2"), ("ATEN_CPU_CAPABILITY", "avx2")):
+        if name not in environ:
+            add[name] = value
     if add:
         add[PINNED_VAR] = ",".join(add)
     return add

@@ -139,16 +139,22 @@ AVX512_HOST = {"cpu": {"simd_flags": ["avx", "avx2", "fma", "avx512f"]},
 AVX2_HOST = {"cpu": {"simd_flags": ["avx", "avx2", "fma"]}, "numpy": {"simd": ["X86_V3"]}}
 
 
+TORCH_PIN = {"MKL_CBWR": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"}
+
+
 @pytest.mark.parametrize("environ, host, want", [
     ({}, AVX512_HOST, {"OPENBLAS_CORETYPE": "Haswell",
-                       "NPY_DISABLE_CPU_FEATURES": "X86_V4 AVX512_ICL AVX512_SPR",
-                       PINNED_VAR: "OPENBLAS_CORETYPE,NPY_DISABLE_CPU_FEATURES"}),
+                       "NPY_DISABLE_CPU_FEATURES": "X86_V4 AVX512_ICL AVX512_SPR", **TORCH_PIN,
+                       PINNED_VAR: "OPENBLAS_CORETYPE,NPY_DISABLE_CPU_FEATURES,MKL_CBWR,"
+                                   "ATEN_CPU_CAPABILITY"}),
     # The machine's own setting stands; only what it leaves free is set.
-    ({"OPENBLAS_CORETYPE": "Zen"}, AVX512_HOST,
-     {"NPY_DISABLE_CPU_FEATURES": "X86_V4 AVX512_ICL AVX512_SPR",
-      PINNED_VAR: "NPY_DISABLE_CPU_FEATURES"}),
-    ({"OPENBLAS_CORETYPE": "", "NPY_DISABLE_CPU_FEATURES": "AVX512_SPR"}, AVX512_HOST, {}),
-    ({}, AVX2_HOST, {"OPENBLAS_CORETYPE": "Haswell", PINNED_VAR: "OPENBLAS_CORETYPE"}),
+    ({"OPENBLAS_CORETYPE": "Zen", "MKL_CBWR": "COMPATIBLE"}, AVX512_HOST,
+     {"NPY_DISABLE_CPU_FEATURES": "X86_V4 AVX512_ICL AVX512_SPR", "ATEN_CPU_CAPABILITY": "avx2",
+      PINNED_VAR: "NPY_DISABLE_CPU_FEATURES,ATEN_CPU_CAPABILITY"}),
+    ({"OPENBLAS_CORETYPE": "", "NPY_DISABLE_CPU_FEATURES": "AVX512_SPR", "MKL_CBWR": "AUTO",
+      "ATEN_CPU_CAPABILITY": "default"}, AVX512_HOST, {}),
+    ({}, AVX2_HOST, {"OPENBLAS_CORETYPE": "Haswell", **TORCH_PIN,
+                     PINNED_VAR: "OPENBLAS_CORETYPE,MKL_CBWR,ATEN_CPU_CAPABILITY"}),
     # No AVX2: Haswell kernels would not run, so nothing is pinned.
     ({}, {"cpu": {"simd_flags": ["sse4_2", "avx"]}, "numpy": {"simd": []}}, {}),
     ({}, {"cpu": None, "numpy": None}, {}),
