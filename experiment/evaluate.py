@@ -1,5 +1,5 @@
 """Playing episodes outside training, with numpy only (no learner, no torch): the one episode
-loop, and greedy evaluation of a network.
+loop, and greedy evaluation of a network, one episode at a time or all together.
 
 :func:`play_episodes` is the loop that ``demo``, a task's levels (a uniform-random and a
 straight-ahead policy, ``experiment/levels.py``), greedy evaluation (:func:`play`) and a fresh
@@ -8,6 +8,21 @@ before each further episode, and step a policy until the episode is terminated o
 Layouts are drawn from ``seed``: the same seed gives the same layouts, whatever the policy does
 (the environment draws a layout only at a reset). A policy that draws random actions takes its
 own generator, so the layouts and the actions are separate streams.
+
+Greedy evaluation of a rays network plays its episodes together (:func:`play_greedy`): the
+layouts are drawn first, from the same stream and in the same order as :func:`play_episodes`
+draws them (an env's resets; the environment draws nothing else), then each step is one batched
+forward over the live episodes and one vectorised step of them (``game.batch.EpisodeBatch``,
+bit for bit the env's game). The episodes are exactly those of the one-at-a-time loop, which stays
+as the reference (``batched=False``): same layouts, actions, outcomes, returns and lengths, so an
+``eval.jsonl`` is byte-identical. The one risk is the forward: a GEMM over the live rows rounds
+differently from the batch-of-one GEMV in the last bits (nearly every row, by up to ~1e-5 on a
+trained network, where actions can lead by as little as ~1e-5), which could flip an argmax at a
+near-tie. So the batched forward is ``protocol.models.forward_rows``: one call, but for each row
+the same GEMV, with the same arguments, as the reference's batch of one, hence the same bits.
+(A certified alternative, a GEMM with a rigorous rounding bound and the reference's forward for
+the rows it cannot decide, was tried: the bound is ~2,000 times the actual differences, and
+left ~40% of a trained network's rows undecided.) Pixels networks play one episode at a time.
 
 The checkpoint's architecture must fit the environment: a pixels network on a pixels game, a
 rays network on a rays game with the same number of rays; anything else is a clear error.
@@ -24,12 +39,13 @@ from typing import Any
 
 import numpy as np
 
+from game.batch import EpisodeBatch
 from game.env import CollisionAvoidanceEnv, observation_shape
 from game.policy import greedy
 from game.rays import DEFAULT_N_RAYS
 from game.world import N_ACTIONS, Layout
 from protocol.checkpoint import CheckpointError, load_weights
-from protocol.models import CNNS, ArchSpec, check_params, forward
+from protocol.models import CNNS, ArchSpec, check_params, forward, forward_rows
 
 # Layouts of a greedy evaluation unless told; a run's final one plays on its seed plus this.
 EVAL_SEED = 1_000_003
@@ -105,6 +121,61 @@ def greedy_policy(arch: ArchSpec, params: Mapping[str, np.ndarray]) -> Policy:
     return act
 
 
+def layouts_of(env: CollisionAvoidanceEnv, episodes: int, seed: int) -> list[Layout]:
+    """The layouts :func:`play_episodes` plays on ``env`` from ``seed``, drawn by the same
+    resets (the environment draws a layout only at a reset, nothing else)."""
+    layouts = []
+    for index in range(episodes):
+        env.reset(seed=seed) if index == 0 else env.reset()
+        layouts.append(env.layout)
+    return layouts
+
+
+def greedy_many(arch: ArchSpec, params: Mapping[str, np.ndarray],
+                obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(actions (B,), their Q values (B,)) of a batch of ray observations: on each row what
+    ``greedy_policy`` gives on that row alone, bit for bit (``forward_rows``)."""
+    q = forward_rows(arch, params, obs)
+    actions = q.argmax(axis=1)  # the lowest index on ties, as game.policy.greedy
+    return actions, q[np.arange(len(q)), actions]
+
+
+def play_greedy(arch: ArchSpec, params: Mapping[str, np.ndarray], task: str, episodes: int,
+                seed: int, n_rays: int = DEFAULT_N_RAYS) -> list[Episode]:
+    """The greedy episodes ``play_episodes(env, greedy_policy(arch, params), episodes, seed)``
+    plays, all together (module docstring), in index order. A rays network only."""
+    check_params(arch, params)
+    if arch.is_cnn:
+        raise ValueError(f"play_greedy: rays networks only, got {arch.name}")
+    env = CollisionAvoidanceEnv(task, "rays", n_rays=n_rays)
+    layouts = layouts_of(env, episodes, seed)
+    batch = EpisodeBatch(env.task, layouts, n_rays)
+    actions: list[list[int]] = [[] for _ in layouts]
+    rewards: list[list[float]] = [[] for _ in layouts]
+    values: list[list[float | None]] = [[] for _ in layouts]
+    ends: dict[int, dict[str, Any]] = {}
+    while len(batch.live):
+        chosen, q = greedy_many(arch, params, batch.observe())
+        step = batch.step(chosen)
+        for i, a, r, v, outcome, hit in zip(step.episodes.tolist(), chosen.tolist(),
+                                            step.rewards.tolist(), q.tolist(), step.outcomes,
+                                            step.collided_with):
+            actions[i].append(a)
+            rewards[i].append(r)
+            values[i].append(v)
+            if outcome is not None:
+                ends[i] = {"outcome": outcome, "collided_with": hit, "steps": batch.steps,
+                           "pose": batch.pose(i)}
+    played = []
+    for i, layout in enumerate(layouts):
+        total = 0.0
+        for r in rewards[i]:
+            total += r  # summed in order from 0.0, as play_episodes does
+        played.append(Episode(i, layout, tuple(actions[i]), tuple(rewards[i]), tuple(values[i]),
+                              total, ends[i]))
+    return played
+
+
 def obs_mode_of(arch_name: str) -> str:
     return "pixels" if arch_name in CNNS else "rays"
 
@@ -129,14 +200,21 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 
 def play(arch: ArchSpec, params: Mapping[str, np.ndarray], task: str = "source",
          episodes: int = 100, seed: int = EVAL_SEED, n_rays: int = DEFAULT_N_RAYS,
-         recorder=None) -> dict[str, object]:  # type: ignore[no-untyped-def]
+         recorder=None, batched: bool = True) -> dict[str, object]:  # type: ignore[no-untyped-def]
     """Success rate, returns, lengths and outcome counts of ``episodes`` greedy episodes of the
     network ``(arch, params)`` on layouts drawn from ``seed``; each episode goes to
-    ``recorder`` (a ``game.recording.EpisodeRecorder``) if one is given."""
-    env = CollisionAvoidanceEnv(task, obs_mode_of(arch.name), n_rays=n_rays)
+    ``recorder`` (a ``game.recording.EpisodeRecorder``) if one is given. A rays network plays
+    its episodes together unless ``batched`` is False (the one-at-a-time reference; the same
+    episodes, see the module docstring)."""
+    if batched and not arch.is_cnn:
+        played: Iterator[Episode] | list[Episode] = play_greedy(arch, params, task, episodes,
+                                                                seed, n_rays)
+    else:
+        env = CollisionAvoidanceEnv(task, obs_mode_of(arch.name), n_rays=n_rays)
+        played = play_episodes(env, greedy_policy(arch, params), episodes, seed)
     outcomes: Counter[str] = Counter()
     returns, lengths = [], []
-    for episode in play_episodes(env, greedy_policy(arch, params), episodes, seed):
+    for episode in played:
         if recorder:  # as an evaluation episode: ε 0, every step exploiting, no Q values kept
             recorder.start(episode.index, 0, "eval", episode.layout)
             for action, reward in zip(episode.actions, episode.rewards):

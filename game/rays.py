@@ -22,6 +22,7 @@ can act on the target task.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -106,3 +107,59 @@ class RayCaster:
         out[n + 1] = math.cos(bearing)
         out[n + 2] = min(math.hypot(gx, gy) / self.diagonal, 1.0)
         return out.copy()
+
+    def observe_many(self, x: np.ndarray, y: np.ndarray, theta: Sequence[float],
+                     cos: Sequence[float], sin: Sequence[float],
+                     obstacles: np.ndarray) -> np.ndarray:
+        """``observe`` of L poses at once: x, y (L,) float64, the headings with their
+        ``math.cos`` and ``math.sin``, obstacles (L, K, 3) -> (L, n_rays + 3) float32.
+
+        Row for row the same bits as ``observe`` wherever the agent's disk is clear of every
+        obstacle (every pose an episode acts from; at a contact, the last pose, it may differ).
+        The walls take one ``self._base @ rotation`` per pose (a stacked matmul: the same BLAS
+        call as ``distances`` makes), then the same divisions. The obstacles are intersected
+        with every ray instead of the few in ``distances``' angular window, with its operations
+        in its order. A ray outside that window is at least one ray step (2π / n_rays) past the
+        tangent, so it cannot hit: its b·b - d² + r² is at most -d² sin²(step) (>= 6e-4 d² for
+        n_rays <= 256), or past a right angle its b <= 0 and its d² - r² >= (r + agent radius)²
+        - r²; rounding moves these by a few ulps of d² (~1e-16 d²). The trigonometry stays with
+        ``math``, as in ``observe``.
+        """
+        n = self.n_rays
+        count = len(x)
+        cos_a, sin_a = np.asarray(cos, dtype=np.float64), np.asarray(sin, dtype=np.float64)
+        rotation = np.empty((count, 2, 2))
+        rotation[:, 0, 0], rotation[:, 0, 1] = cos_a, sin_a
+        rotation[:, 1, 0], rotation[:, 1, 1] = -sin_a, cos_a
+        dirs = np.matmul(self._base, rotation)  # (L, n, 2)
+        width, height = self.task.world_size
+        low = np.stack((-x, -y), axis=1)[:, None, :]
+        high = np.stack((width - x, height - y), axis=1)[:, None, :]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            exits = np.maximum(low / dirs, high / dirs)
+        best = np.minimum(exits[:, :, 0], exits[:, :, 1])  # (L, n)
+        if obstacles.shape[1]:
+            ox = obstacles[:, :, 0] - x[:, None]  # (L, K)
+            oy = obstacles[:, :, 1] - y[:, None]
+            d2 = ox * ox + oy * oy
+            r2 = obstacles[:, :, 2] * obstacles[:, :, 2]
+            bx, by = self._base[:, 0], self._base[:, 1]
+            ux = bx * cos_a[:, None] - by * sin_a[:, None]  # (L, n): ux c - uy s, as distances
+            uy = bx * sin_a[:, None] + by * cos_a[:, None]
+            b = ux[:, None, :] * ox[:, :, None] + uy[:, None, :] * oy[:, :, None]  # (L, K, n)
+            disc = b * b - d2[:, :, None] + r2[:, :, None]
+            hit = (disc >= 0) & (b > 0)
+            t = np.where(hit, b - np.sqrt(np.where(hit, disc, 0.0)), np.inf)
+            best = np.minimum(best, t.min(axis=1))
+            best[(d2 <= r2).any(axis=1)] = 0.0  # inside an obstacle: contact, as distances
+        out = np.empty((count, n + 3), dtype=np.float32)
+        out[:, :n] = np.minimum(best / self.max_range, 1.0)
+        goal_x, goal_y = self._goal
+        goal = []
+        for xi, yi, ti in zip(x.tolist(), y.tolist(), theta):
+            gx, gy = goal_x - xi, goal_y - yi
+            bearing = math.atan2(gy, gx) - ti
+            goal.append((math.sin(bearing), math.cos(bearing),
+                         min(math.hypot(gx, gy) / self.diagonal, 1.0)))
+        out[:, n:] = np.array(goal, dtype=np.float64).reshape(count, 3)
+        return out

@@ -212,8 +212,26 @@ def forward(arch: ArchSpec, params: Mapping[str, np.ndarray], obs: np.ndarray) -
         value_in = advantage_in = x
     value = _linear(value_in, params, "value")
     advantage = _linear(advantage_in, params, "advantage")
-    q = value + advantage - advantage.mean(axis=1, keepdims=True)
+    q = value + advantage - advantage.mean(axis=-1, keepdims=True)
     return q.astype(np.float32, copy=False)
+
+
+def forward_rows(arch: ArchSpec, params: Mapping[str, np.ndarray], obs: np.ndarray) -> np.ndarray:
+    """``forward`` of each row of a batch of MLP observations as a batch of its own, in one call:
+    row i of the result has the bits of ``forward(arch, params, obs[i:i + 1])[0]``.
+
+    A GEMM over B rows rounds differently from the GEMV a batch of one takes (in the last bits of
+    nearly every row; ``bench eval`` counts it), which can flip an argmax at a near-tie. Here
+    each layer is a stacked matmul of (1, k) rows: numpy makes for every row the GEMV call, with
+    the same arguments, that the batch of one makes; the bias, ReLU and dueling mean are
+    elementwise or per row. The rows are copied 16-byte aligned, as a fresh batch of one is.
+    """
+    if arch.is_cnn:
+        raise ValueError(f"forward_rows: MLPs only, got {arch.name}")
+    width = -(-obs.shape[1] // 4) * 4  # float32 rows padded to a multiple of 16 bytes
+    rows = np.zeros((len(obs), 1, width), dtype=np.float32)
+    rows[:, 0, :obs.shape[1]] = obs
+    return forward(arch, params, rows[:, :, :obs.shape[1]])[:, 0]
 
 
 def conv2d_nhwc(x: np.ndarray, weight: np.ndarray, bias: np.ndarray, stride: int) -> np.ndarray:
