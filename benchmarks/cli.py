@@ -79,14 +79,33 @@ def bench_pipeline(frames: int, repeats: int, profile: str) -> None:
 
 @bench.command("eval")
 @click.option("--frames", type=click.IntRange(min=10_000), default=30_000, show_default=True)
-@click.option("--repeats", type=click.IntRange(min=1), default=3, show_default=True,
-              help="Pairs of runs (evaluation on, off).")
+@click.option("--repeats", type=click.IntRange(min=1), default=None,
+              help="Pairs of runs (evaluation on, off; with --point: one at a time, in batches) "
+                   "[default: 3; with --point 7].")
 @click.option("--backend", default=DEFAULT_BACKEND, show_default=True, help="Learner backend.")
-def bench_eval(frames: int, repeats: int, backend: str) -> None:
-    """train's frames/s with the evaluator on against off, alternating (target: cost <= 10%)."""
+@click.option("--point", is_flag=True,
+              help="CPU seconds per evaluation point instead, one episode at a time against in "
+                   "batches (target: <= 1/4), on the source and target task.")
+@click.option("--checkpoint", type=click.Path(dir_okay=False, exists=True, path_type=Path),
+              default=None, help="With --point: the rays network to play (default: a network "
+                                 "fitted in about a second, benchmarks/steering_net.py).")
+def bench_eval(frames: int, repeats: int | None, backend: str, point: bool,
+               checkpoint: Path | None) -> None:
+    """train's frames/s with the evaluator on against off, alternating (target: cost <= 10%);
+    with --point, the CPU seconds of one evaluation point, old path against batched."""
+    if point:
+        from benchmarks.eval_cost import point_main
+
+        try:
+            point_main(checkpoint, repeats or 7)
+        except ValueError as exc:  # a checkpoint that does not fit a rays game
+            fail(str(exc))
+        return
+    if checkpoint is not None:
+        fail("--checkpoint goes with --point")
     from benchmarks.eval_cost import main
 
-    main(frames, repeats, backend)
+    main(frames, repeats or 3, backend)
 
 
 @bench.command("stability")

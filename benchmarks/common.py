@@ -25,3 +25,21 @@ def median_rate(work: Callable[[], int], repeats: int) -> tuple[float, list[floa
         items = work()
         rates.append(items / (time.perf_counter() - start))
     return statistics.median(rates), rates
+
+
+def cpu_model() -> str:
+    """The CPU's model name as ``lscpu`` gives it (``/proc/cpuinfo`` without lscpu): figures
+    from different CPUs do not compare."""
+    import subprocess
+
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+    except (OSError, subprocess.SubprocessError):
+        out = ""
+    if "Model name" not in out:
+        try:
+            out = open("/proc/cpuinfo", encoding="utf-8").read().replace("model name", "Model name")
+        except OSError:
+            return "unknown CPU"
+    line = next((line for line in out.splitlines() if line.startswith("Model name")), "")
+    return line.split(":", 1)[1].strip() if ":" in line else "unknown CPU"

@@ -11,7 +11,7 @@ own generator, so the layouts and the actions are separate streams.
 
 Greedy evaluation of a rays network plays its episodes together (:func:`play_greedy`): the
 layouts are drawn first, from the same stream and in the same order as :func:`play_episodes`
-draws them (an env's resets; the environment draws nothing else), then each step is one batched
+draws them (``layouts_of``: the environment draws nothing else), then each step is one batched
 forward over the live episodes and one vectorised step of them (``game.batch.EpisodeBatch``,
 bit for bit the env's game). The episodes are exactly those of the one-at-a-time loop, which stays
 as the reference (``batched=False``): same layouts, actions, outcomes, returns and lengths, so an
@@ -43,7 +43,7 @@ from game.batch import EpisodeBatch
 from game.env import CollisionAvoidanceEnv, observation_shape
 from game.policy import greedy
 from game.rays import DEFAULT_N_RAYS
-from game.world import N_ACTIONS, Layout
+from game.world import N_ACTIONS, Layout, Task, get_task, sample_layout
 from protocol.checkpoint import CheckpointError, load_weights
 from protocol.models import CNNS, ArchSpec, check_params, forward, forward_rows
 
@@ -121,14 +121,13 @@ def greedy_policy(arch: ArchSpec, params: Mapping[str, np.ndarray]) -> Policy:
     return act
 
 
-def layouts_of(env: CollisionAvoidanceEnv, episodes: int, seed: int) -> list[Layout]:
-    """The layouts :func:`play_episodes` plays on ``env`` from ``seed``, drawn by the same
-    resets (the environment draws a layout only at a reset, nothing else)."""
-    layouts = []
-    for index in range(episodes):
-        env.reset(seed=seed) if index == 0 else env.reset()
-        layouts.append(env.layout)
-    return layouts
+def layouts_of(task: str | Task, episodes: int, seed: int) -> list[Layout]:
+    """The layouts :func:`play_episodes` plays from ``seed``: ``env.reset(seed=seed)`` starts a
+    generator ``default_rng(seed)`` and each reset draws one ``sample_layout`` from it, nothing
+    else (tested against the env's resets for every task); drawn here without the observations
+    the resets would make."""
+    rng = np.random.default_rng(seed)
+    return [sample_layout(get_task(task), rng) for _ in range(episodes)]
 
 
 def greedy_many(arch: ArchSpec, params: Mapping[str, np.ndarray],
@@ -140,39 +139,39 @@ def greedy_many(arch: ArchSpec, params: Mapping[str, np.ndarray],
     return actions, q[np.arange(len(q)), actions]
 
 
-def play_greedy(arch: ArchSpec, params: Mapping[str, np.ndarray], task: str, episodes: int,
+def play_greedy(arch: ArchSpec, params: Mapping[str, np.ndarray], task: str | Task, episodes: int,
                 seed: int, n_rays: int = DEFAULT_N_RAYS) -> list[Episode]:
     """The greedy episodes ``play_episodes(env, greedy_policy(arch, params), episodes, seed)``
     plays, all together (module docstring), in index order. A rays network only."""
     check_params(arch, params)
     if arch.is_cnn:
         raise ValueError(f"play_greedy: rays networks only, got {arch.name}")
-    env = CollisionAvoidanceEnv(task, "rays", n_rays=n_rays)
-    layouts = layouts_of(env, episodes, seed)
-    batch = EpisodeBatch(env.task, layouts, n_rays)
-    actions: list[list[int]] = [[] for _ in layouts]
-    rewards: list[list[float]] = [[] for _ in layouts]
-    values: list[list[float | None]] = [[] for _ in layouts]
+    layouts = layouts_of(task, episodes, seed)
+    batch = EpisodeBatch(task, layouts, n_rays)
+    steps: list[tuple[np.ndarray, ...]] = []  # per step: episodes, actions, rewards, Q values
     ends: dict[int, dict[str, Any]] = {}
     while len(batch.live):
         chosen, q = greedy_many(arch, params, batch.observe())
         step = batch.step(chosen)
-        for i, a, r, v, outcome, hit in zip(step.episodes.tolist(), chosen.tolist(),
-                                            step.rewards.tolist(), q.tolist(), step.outcomes,
-                                            step.collided_with):
-            actions[i].append(a)
-            rewards[i].append(r)
-            values[i].append(v)
+        steps.append((step.episodes, chosen, step.rewards, q))
+        for j, outcome in enumerate(step.outcomes):
             if outcome is not None:
-                ends[i] = {"outcome": outcome, "collided_with": hit, "steps": batch.steps,
-                           "pose": batch.pose(i)}
+                i = int(step.episodes[j])
+                ends[i] = {"outcome": outcome, "collided_with": step.collided_with[j],
+                           "steps": batch.steps, "pose": batch.poses[i]}
+    which, actions, rewards, values = (np.concatenate(column) if steps else np.zeros(0)
+                                       for column in zip(*steps))
+    order = np.argsort(which, kind="stable")  # by episode, each in step order
+    bounds = np.cumsum(np.bincount(which.astype(int), minlength=len(layouts))).tolist()
+    actions, rewards, values = (column[order].tolist() for column in (actions, rewards, values))
     played = []
     for i, layout in enumerate(layouts):
+        first, last = (bounds[i - 1] if i else 0), bounds[i]
         total = 0.0
-        for r in rewards[i]:
+        for r in rewards[first:last]:
             total += r  # summed in order from 0.0, as play_episodes does
-        played.append(Episode(i, layout, tuple(actions[i]), tuple(rewards[i]), tuple(values[i]),
-                              total, ends[i]))
+        played.append(Episode(i, layout, tuple(actions[first:last]), tuple(rewards[first:last]),
+                              tuple(values[first:last]), total, ends[i]))
     return played
 
 

@@ -22,7 +22,6 @@ can act on the target task.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 
 import numpy as np
 
@@ -108,11 +107,10 @@ class RayCaster:
         out[n + 2] = min(math.hypot(gx, gy) / self.diagonal, 1.0)
         return out.copy()
 
-    def observe_many(self, x: np.ndarray, y: np.ndarray, theta: Sequence[float],
-                     cos: Sequence[float], sin: Sequence[float],
-                     obstacles: np.ndarray) -> np.ndarray:
-        """``observe`` of L poses at once: x, y (L,) float64, the headings with their
-        ``math.cos`` and ``math.sin``, obstacles (L, K, 3) -> (L, n_rays + 3) float32.
+    def observe_many(self, x: np.ndarray, y: np.ndarray, theta: np.ndarray, cos: np.ndarray,
+                     sin: np.ndarray, obstacles: np.ndarray) -> np.ndarray:
+        """``observe`` of L poses at once: x, y, theta (L,) float64, the headings' ``math.cos``
+        and ``math.sin`` (L,), obstacles (L, K, 3) -> (L, n_rays + 3) float32.
 
         Row for row the same bits as ``observe`` wherever the agent's disk is clear of every
         obstacle (every pose an episode acts from; at a contact, the last pose, it may differ).
@@ -127,25 +125,23 @@ class RayCaster:
         """
         n = self.n_rays
         count = len(x)
-        cos_a, sin_a = np.asarray(cos, dtype=np.float64), np.asarray(sin, dtype=np.float64)
         rotation = np.empty((count, 2, 2))
-        rotation[:, 0, 0], rotation[:, 0, 1] = cos_a, sin_a
-        rotation[:, 1, 0], rotation[:, 1, 1] = -sin_a, cos_a
+        rotation[:, 0, 0], rotation[:, 0, 1] = cos, sin
+        rotation[:, 1, 0], rotation[:, 1, 1] = -sin, cos
         dirs = np.matmul(self._base, rotation)  # (L, n, 2)
         width, height = self.task.world_size
-        low = np.stack((-x, -y), axis=1)[:, None, :]
-        high = np.stack((width - x, height - y), axis=1)[:, None, :]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            exits = np.maximum(low / dirs, high / dirs)
-        best = np.minimum(exits[:, :, 0], exits[:, :, 1])  # (L, n)
+        dx, dy = dirs[:, :, 0], dirs[:, :, 1]
+        with np.errstate(divide="ignore", invalid="ignore"):  # the slabs of distances, per axis
+            best = np.minimum(np.maximum((-x)[:, None] / dx, (width - x)[:, None] / dx),
+                              np.maximum((-y)[:, None] / dy, (height - y)[:, None] / dy))  # (L, n)
         if obstacles.shape[1]:
             ox = obstacles[:, :, 0] - x[:, None]  # (L, K)
             oy = obstacles[:, :, 1] - y[:, None]
             d2 = ox * ox + oy * oy
             r2 = obstacles[:, :, 2] * obstacles[:, :, 2]
             bx, by = self._base[:, 0], self._base[:, 1]
-            ux = bx * cos_a[:, None] - by * sin_a[:, None]  # (L, n): ux c - uy s, as distances
-            uy = bx * sin_a[:, None] + by * cos_a[:, None]
+            ux = bx * cos[:, None] - by * sin[:, None]  # (L, n): ux c - uy s, as distances
+            uy = bx * sin[:, None] + by * cos[:, None]
             b = ux[:, None, :] * ox[:, :, None] + uy[:, None, :] * oy[:, :, None]  # (L, K, n)
             disc = b * b - d2[:, :, None] + r2[:, :, None]
             hit = (disc >= 0) & (b > 0)
@@ -155,11 +151,9 @@ class RayCaster:
         out = np.empty((count, n + 3), dtype=np.float32)
         out[:, :n] = np.minimum(best / self.max_range, 1.0)
         goal_x, goal_y = self._goal
-        goal = []
-        for xi, yi, ti in zip(x.tolist(), y.tolist(), theta):
-            gx, gy = goal_x - xi, goal_y - yi
-            bearing = math.atan2(gy, gx) - ti
-            goal.append((math.sin(bearing), math.cos(bearing),
-                         min(math.hypot(gx, gy) / self.diagonal, 1.0)))
-        out[:, n:] = np.array(goal, dtype=np.float64).reshape(count, 3)
+        gx, gy = (goal_x - x).tolist(), (goal_y - y).tolist()
+        bearing = (np.array(list(map(math.atan2, gy, gx))) - theta).tolist()
+        out[:, n] = list(map(math.sin, bearing))
+        out[:, n + 1] = list(map(math.cos, bearing))
+        out[:, n + 2] = np.minimum(np.array(list(map(math.hypot, gx, gy))) / self.diagonal, 1.0)
         return out
