@@ -14,7 +14,9 @@ the expert's driving) nor by where it happens to stop. The roles (Acme's evaluat
   lower CPU priority than the game and the learner, or by hand with ``launch.py evaluator``)
   takes the snapshots in frame order. Each is played greedily for ``eval.episodes`` episodes on
   the task's evaluation layouts, drawn from ``eval.layout_seed``: the same layouts at every point
-  and for every run of that task. One line per point goes to ``RUN_DIR/eval.jsonl``:
+  and for every run of that task, all episodes together (``experiment/evaluate.py``: exactly
+  the episodes of one at a time, at about a fifth of the CPU time). One line per point goes to
+  ``RUN_DIR/eval.jsonl``:
 
   ``frame``, ``updates``, ``success_rate``, ``mean_return``, ``mean_length``, ``outcomes`` (counts
   per outcome), ``episodes``, ``weights_sha256`` (of the parameters). No timings: the same run

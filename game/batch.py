@@ -14,8 +14,8 @@ policy takes the same actions (tested against the env). How each part stays iden
   scalar code calls them (a few per episode and step). The heading's wrap (``math.remainder``)
   is exact, and so is :func:`wrap_angles`, its vectorised form.
 * The obstacle test compares numpy's ``dx * dx`` against the scalar code's ``dx ** 2`` (the C
-  library's ``pow``, within an ulp of it): a distance within 1e-9 of the contact distance is
-  decided by the scalar ``collision`` itself.
+  library's ``pow``, within an ulp of it): a squared distance within 1e-9 (relative) of the
+  squared contact distance is decided by the scalar ``collision`` itself.
 * The ray cast is ``RayCaster.observe_many`` (its docstring says why it equals ``observe``).
 
 Only the observations the policy acts on are made: a finished episode's last observation is not

@@ -179,3 +179,20 @@ def test_recorded_evaluation_episodes_are_the_reference_ones_and_replay(weight_s
     assert len(batched) == 12 and batched == reference
     for recording in batched:
         assert resimulate(recording).returns[-1] == recording.episode_return
+
+
+def test_bench_eval_point_prints_the_cpu_the_ratio_and_that_the_results_agree(tmp_path):
+    from click.testing import CliRunner
+
+    from benchmarks.cli import bench
+
+    result = CliRunner().invoke(bench, ["eval", "--point", "--repeats", "1"])
+    assert result.exit_code == 0, result.output
+    assert "CPU: " in result.output and "steering_net.py" in result.output
+    for task in ("source", "target"):
+        line = next(line for line in result.output.splitlines() if line.strip().startswith(task))
+        assert "results identical: True" in line and "ratio " in line
+    assert result.output.count("forward_rows: 0 rows differ") == 2
+    (tmp_path / "x.safetensors").write_bytes(b"")
+    wrong = CliRunner().invoke(bench, ["eval", "--checkpoint", str(tmp_path / "x.safetensors")])
+    assert wrong.exit_code != 0 and "--checkpoint goes with --point" in wrong.output
