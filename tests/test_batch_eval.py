@@ -21,6 +21,7 @@ from experiment.evaluate import evaluate, greedy_many, layouts_of, play, play_gr
 from experiment.evaluator import EVAL_LOG, Evaluator, snapshot_path
 from game.batch import EpisodeBatch, wrap_angles
 from game.env import CollisionAvoidanceEnv
+from game.rays import RayCaster
 from game.recording import EpisodeRecorder, load_recordings, resimulate
 from game.world import TASKS, Layout, collision, wrap_angle
 from protocol.checkpoint import save_weights
@@ -77,13 +78,14 @@ def test_collisions_next_to_contact_are_those_of_the_scalar_test():
     assert "obstacle" in want and None in want  # both sides of contact were tried
 
 
-@pytest.mark.parametrize("task", sorted(TASKS))
-def test_a_batch_plays_the_envs_game_bit_for_bit(task):
+@pytest.mark.parametrize("task, n_rays", [(task, 24) for task in sorted(TASKS)]
+                         + [("clutter", 4), ("target", 9), ("clutter", 64)])
+def test_a_batch_plays_the_envs_game_bit_for_bit(task, n_rays):
     """Random actions (so that walls, obstacles, goals and turns all come up), one plan per
     episode: the same observations, rewards, outcomes, lengths and last poses as the env."""
     layouts = layouts_of(task, 60, 7)
     plans = np.random.default_rng(3).integers(7, size=(60, TASKS[task].step_limit))
-    env = CollisionAvoidanceEnv(task, "rays")
+    env = CollisionAvoidanceEnv(task, "rays", n_rays=n_rays)
     want = []
     for layout, plan in zip(layouts, plans):
         observation, _ = env.reset(options={"layout": layout})
@@ -95,7 +97,7 @@ def test_a_batch_plays_the_envs_game_bit_for_bit(task):
             seen.append(observation)
         want.append((np.array(seen[:-1]).tobytes(), rewards, info["outcome"],
                      info["collided_with"], info["steps"], info["pose"].tobytes()))
-    batch = EpisodeBatch(task, layouts)
+    batch = EpisodeBatch(task, layouts, n_rays)
     seen_b = {i: [] for i in range(60)}
     rewards_b = {i: [] for i in range(60)}
     got = {}
@@ -110,6 +112,37 @@ def test_a_batch_plays_the_envs_game_bit_for_bit(task):
                           step.collided_with[j], batch.steps, batch.poses[i].tobytes())
     assert [got[i] for i in range(60)] == want
     assert {w[2] for w in want} >= {"collision", "goal"}
+
+
+@pytest.mark.parametrize("task, n_rays", [("source", 24), ("clutter", 24), ("target", 256),
+                                          ("clutter", 5)])
+def test_ray_casts_of_many_poses_have_the_bits_of_observe(task, n_rays):
+    """Poses anywhere clear of contact, and poses just clear of an obstacle (grazing rays, the
+    case where casting every ray instead of observe's window could matter), any heading."""
+    spec = TASKS[task]
+    rng = np.random.default_rng(n_rays)
+    layouts = layouts_of(task, 40, 11)
+    caster = RayCaster(spec, n_rays)
+    poses, which = [], []
+    for k, layout in enumerate(layouts):
+        cx, cy, r = layout.obstacles[0]
+        for _ in range(60):
+            gap = spec.agent_radius * (1 + rng.choice([1e-12, 1e-6, 0.01, 0.5, 3.0]))
+            phi = rng.uniform(0, 2 * math.pi)
+            pose = (cx + (r + gap) * math.cos(phi), cy + (r + gap) * math.sin(phi))
+            if rng.random() < 0.5:
+                pose = tuple(rng.uniform(spec.agent_radius, 400 - spec.agent_radius, 2))
+            if collision(spec, layout, *pose) is None:
+                poses.append((*pose, float(rng.uniform(-math.pi, math.pi))))
+                which.append(k)
+    poses_a = np.array(poses)
+    theta = poses_a[:, 2]
+    got = caster.observe_many(poses_a[:, 0], poses_a[:, 1], theta,
+                              np.array([math.cos(t) for t in theta]),
+                              np.array([math.sin(t) for t in theta]),
+                              np.stack([layouts[k].obstacles for k in which]))
+    want = np.array([caster.observe(np.array(p), layouts[k]) for p, k in zip(poses, which)])
+    assert len(poses) > 1000 and got.tobytes() == want.tobytes()
 
 
 @pytest.mark.parametrize("hidden", [(256, 256), (32, 32), (64,)])
