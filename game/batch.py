@@ -99,8 +99,8 @@ class EpisodeBatch:
         y = self.y = self.y + v * self._sin
         self.theta = wrap_angles(self.theta + omega)
         listed = self.theta.tolist()
-        self._cos = np.array(list(map(math.cos, listed)))
-        self._sin = np.array(list(map(math.sin, listed)))
+        self._cos = np.fromiter(map(math.cos, listed), np.float64, len(listed))
+        self._sin = np.fromiter(map(math.sin, listed), np.float64, len(listed))
         self.steps += 1
         hit = self.collisions(x, y)
         goal_x0, goal_y0, goal_x1, goal_y1 = self.task.goal_area

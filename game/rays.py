@@ -22,6 +22,7 @@ can act on the target task.
 from __future__ import annotations
 
 import math
+import operator
 
 import numpy as np
 
@@ -125,9 +126,7 @@ class RayCaster:
         """
         n = self.n_rays
         count = len(x)
-        rotation = np.empty((count, 2, 2))
-        rotation[:, 0, 0], rotation[:, 0, 1] = cos, sin
-        rotation[:, 1, 0], rotation[:, 1, 1] = -sin, cos
+        rotation = np.stack((cos, sin, -sin, cos), axis=1).reshape(count, 2, 2)  # C order
         dirs = np.matmul(self._base, rotation)  # (L, n, 2)
         width, height = self.task.world_size
         dx, dy = dirs[:, :, 0], dirs[:, :, 1]
@@ -152,8 +151,8 @@ class RayCaster:
         out[:, :n] = np.minimum(best / self.max_range, 1.0)
         goal_x, goal_y = self._goal
         gx, gy = (goal_x - x).tolist(), (goal_y - y).tolist()
-        bearing = (np.array(list(map(math.atan2, gy, gx))) - theta).tolist()
-        out[:, n] = list(map(math.sin, bearing))
-        out[:, n + 1] = list(map(math.cos, bearing))
-        out[:, n + 2] = np.minimum(np.array(list(map(math.hypot, gx, gy))) / self.diagonal, 1.0)
+        bearing = list(map(operator.sub, map(math.atan2, gy, gx), theta.tolist()))
+        diagonal = self.diagonal
+        out[:, n:] = np.array([list(map(math.sin, bearing)), list(map(math.cos, bearing)),
+                               [min(h / diagonal, 1.0) for h in map(math.hypot, gx, gy)]]).T
         return out
