@@ -16,10 +16,12 @@ forward over the live episodes and one vectorised step of them (``game.batch.Epi
 bit for bit the env's game). The episodes are exactly those of the one-at-a-time loop, which stays
 as the reference (``batched=False``): same layouts, actions, outcomes, returns and lengths, so an
 ``eval.jsonl`` is byte-identical. The one risk is the forward: a GEMM over the live rows rounds
-differently from the batch-of-one GEMV in the last bits (nearly every row, by up to ~1e-5 on a
-trained network, where actions can lead by as little as ~1e-5), which could flip an argmax at a
-near-tie. So the batched forward is ``protocol.models.forward_rows``: one call, but for each row
-the same GEMV, with the same arguments, as the reference's batch of one, hence the same bits.
+differently from the batch-of-one GEMV in the last bits (measured over 194,000 greedy steps of
+five weight sets on three tasks: 99% of the rows, by up to 1.5e-5 on a trained network, where the
+best action led by as little as 5e-6; no flip seen, but nothing rules one out), which could flip
+an argmax at a near-tie. So the batched forward is ``protocol.models.forward_rows``: one call,
+but for each row the same GEMV, with the same arguments, as the reference's batch of one, hence
+the same bits (so ``Episode.values`` are the same too).
 (A certified alternative, a GEMM with a rigorous rounding bound and the reference's forward for
 the rows it cannot decide, was tried: the bound is ~2,000 times the actual differences, and
 left ~40% of a trained network's rows undecided.) Pixels networks play one episode at a time.
