@@ -1,5 +1,5 @@
 """Playing episodes outside training, with numpy only (no learner, no torch): the one episode
-loop, and greedy evaluation of a network.
+loop, and greedy evaluation of a network, one episode at a time or all together.
 
 :func:`play_episodes` is the loop that ``demo``, a task's levels (a uniform-random and a
 straight-ahead policy, ``experiment/levels.py``), greedy evaluation (:func:`play`) and a fresh
@@ -8,6 +8,23 @@ before each further episode, and step a policy until the episode is terminated o
 Layouts are drawn from ``seed``: the same seed gives the same layouts, whatever the policy does
 (the environment draws a layout only at a reset). A policy that draws random actions takes its
 own generator, so the layouts and the actions are separate streams.
+
+Greedy evaluation of a rays network plays its episodes together (:func:`play_greedy`): the
+layouts are drawn first, from the same stream and in the same order as :func:`play_episodes`
+draws them (``layouts_of``: the environment draws nothing else), then each step is one batched
+forward over the live episodes and one vectorised step of them (``game.batch.EpisodeBatch``,
+bit for bit the env's game). The episodes are exactly those of the one-at-a-time loop, which stays
+as the reference (``batched=False``): same layouts, actions, outcomes, returns and lengths, so an
+``eval.jsonl`` is byte-identical. The one risk is the forward: a GEMM over the live rows rounds
+differently from the batch-of-one GEMV in the last bits (measured over 194,000 greedy steps of
+five weight sets on three tasks: 99% of the rows, by up to 1.5e-5 on a trained network, where the
+best action led by as little as 5e-6; no flip seen, but nothing rules one out), which could flip
+an argmax at a near-tie. So the batched forward is ``protocol.models.forward_rows``: one call,
+but for each row the same GEMV, with the same arguments, as the reference's batch of one, hence
+the same bits (so ``Episode.values`` are the same too).
+(A certified alternative, a GEMM with a rigorous rounding bound and the reference's forward for
+the rows it cannot decide, was tried: the bound is ~2,000 times the actual differences, and
+left ~40% of a trained network's rows undecided.) Pixels networks play one episode at a time.
 
 The checkpoint's architecture must fit the environment: a pixels network on a pixels game, a
 rays network on a rays game with the same number of rays; anything else is a clear error.
@@ -24,12 +41,13 @@ from typing import Any
 
 import numpy as np
 
+from game.batch import EpisodeBatch
 from game.env import CollisionAvoidanceEnv, observation_shape
 from game.policy import greedy
 from game.rays import DEFAULT_N_RAYS
-from game.world import N_ACTIONS, Layout
+from game.world import N_ACTIONS, Layout, Task, get_task, sample_layout
 from protocol.checkpoint import CheckpointError, load_weights
-from protocol.models import CNNS, ArchSpec, check_params, forward
+from protocol.models import CNNS, ArchSpec, check_params, forward, forward_rows
 
 # Layouts of a greedy evaluation unless told; a run's final one plays on its seed plus this.
 EVAL_SEED = 1_000_003
@@ -105,6 +123,60 @@ def greedy_policy(arch: ArchSpec, params: Mapping[str, np.ndarray]) -> Policy:
     return act
 
 
+def layouts_of(task: str | Task, episodes: int, seed: int) -> list[Layout]:
+    """The layouts :func:`play_episodes` plays from ``seed``: ``env.reset(seed=seed)`` starts a
+    generator ``default_rng(seed)`` and each reset draws one ``sample_layout`` from it, nothing
+    else (tested against the env's resets for every task); drawn here without the observations
+    the resets would make."""
+    rng = np.random.default_rng(seed)
+    return [sample_layout(get_task(task), rng) for _ in range(episodes)]
+
+
+def greedy_many(arch: ArchSpec, params: Mapping[str, np.ndarray],
+                obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(actions (B,), their Q values (B,)) of a batch of ray observations: on each row what
+    ``greedy_policy`` gives on that row alone, bit for bit (``forward_rows``)."""
+    q = forward_rows(arch, params, obs)
+    actions = q.argmax(axis=1)  # the lowest index on ties, as game.policy.greedy
+    return actions, q[np.arange(len(q)), actions]
+
+
+def play_greedy(arch: ArchSpec, params: Mapping[str, np.ndarray], task: str | Task, episodes: int,
+                seed: int, n_rays: int = DEFAULT_N_RAYS) -> list[Episode]:
+    """The greedy episodes ``play_episodes(env, greedy_policy(arch, params), episodes, seed)``
+    plays, all together (module docstring), in index order. A rays network only."""
+    check_params(arch, params)
+    if arch.is_cnn:
+        raise ValueError(f"play_greedy: rays networks only, got {arch.name}")
+    layouts = layouts_of(task, episodes, seed)
+    batch = EpisodeBatch(task, layouts, n_rays)
+    steps: list[tuple[np.ndarray, ...]] = []  # per step: episodes, actions, rewards, Q values
+    ends: dict[int, dict[str, Any]] = {}
+    while len(batch.live):
+        chosen, q = greedy_many(arch, params, batch.observe())
+        step = batch.step(chosen)
+        steps.append((step.episodes, chosen, step.rewards, q))
+        for j, outcome in enumerate(step.outcomes):
+            if outcome is not None:
+                i = int(step.episodes[j])
+                ends[i] = {"outcome": outcome, "collided_with": step.collided_with[j],
+                           "steps": batch.steps, "pose": batch.poses[i]}
+    which, actions, rewards, values = (np.concatenate(column) if steps else np.zeros(0)
+                                       for column in zip(*steps))
+    order = np.argsort(which, kind="stable")  # by episode, each in step order
+    bounds = np.cumsum(np.bincount(which.astype(int), minlength=len(layouts))).tolist()
+    actions, rewards, values = (column[order].tolist() for column in (actions, rewards, values))
+    played = []
+    for i, layout in enumerate(layouts):
+        first, last = (bounds[i - 1] if i else 0), bounds[i]
+        total = 0.0
+        for r in rewards[first:last]:
+            total += r  # summed in order from 0.0, as play_episodes does
+        played.append(Episode(i, layout, tuple(actions[first:last]), tuple(rewards[first:last]),
+                              tuple(values[first:last]), total, ends[i]))
+    return played
+
+
 def obs_mode_of(arch_name: str) -> str:
     return "pixels" if arch_name in CNNS else "rays"
 
@@ -129,14 +201,21 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 
 def play(arch: ArchSpec, params: Mapping[str, np.ndarray], task: str = "source",
          episodes: int = 100, seed: int = EVAL_SEED, n_rays: int = DEFAULT_N_RAYS,
-         recorder=None) -> dict[str, object]:  # type: ignore[no-untyped-def]
+         recorder=None, batched: bool = True) -> dict[str, object]:  # type: ignore[no-untyped-def]
     """Success rate, returns, lengths and outcome counts of ``episodes`` greedy episodes of the
     network ``(arch, params)`` on layouts drawn from ``seed``; each episode goes to
-    ``recorder`` (a ``game.recording.EpisodeRecorder``) if one is given."""
-    env = CollisionAvoidanceEnv(task, obs_mode_of(arch.name), n_rays=n_rays)
+    ``recorder`` (a ``game.recording.EpisodeRecorder``) if one is given. A rays network plays
+    its episodes together unless ``batched`` is False (the one-at-a-time reference; the same
+    episodes, see the module docstring)."""
+    if batched and not arch.is_cnn:
+        played: Iterator[Episode] | list[Episode] = play_greedy(arch, params, task, episodes,
+                                                                seed, n_rays)
+    else:
+        env = CollisionAvoidanceEnv(task, obs_mode_of(arch.name), n_rays=n_rays)
+        played = play_episodes(env, greedy_policy(arch, params), episodes, seed)
     outcomes: Counter[str] = Counter()
     returns, lengths = [], []
-    for episode in play_episodes(env, greedy_policy(arch, params), episodes, seed):
+    for episode in played:
         if recorder:  # as an evaluation episode: ε 0, every step exploiting, no Q values kept
             recorder.start(episode.index, 0, "eval", episode.layout)
             for action, reward in zip(episode.actions, episode.rewards):

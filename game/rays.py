@@ -22,6 +22,7 @@ can act on the target task.
 from __future__ import annotations
 
 import math
+import operator
 
 import numpy as np
 
@@ -106,3 +107,52 @@ class RayCaster:
         out[n + 1] = math.cos(bearing)
         out[n + 2] = min(math.hypot(gx, gy) / self.diagonal, 1.0)
         return out.copy()
+
+    def observe_many(self, x: np.ndarray, y: np.ndarray, theta: np.ndarray, cos: np.ndarray,
+                     sin: np.ndarray, obstacles: np.ndarray) -> np.ndarray:
+        """``observe`` of L poses at once: x, y, theta (L,) float64, the headings' ``math.cos``
+        and ``math.sin`` (L,), obstacles (L, K, 3) -> (L, n_rays + 3) float32.
+
+        Row for row the same bits as ``observe`` wherever the agent's disk is clear of every
+        obstacle (every pose an episode acts from; at a contact, the last pose, it may differ).
+        The walls take one ``self._base @ rotation`` per pose (a stacked matmul: the same BLAS
+        call as ``distances`` makes), then the same divisions. The obstacles are intersected
+        with every ray instead of the few in ``distances``' angular window, with its operations
+        in its order. A ray outside that window is at least one ray step (2π / n_rays) past the
+        tangent, so it cannot hit: its b·b - d² + r² is at most -d² sin²(step) (>= 6e-4 d² for
+        n_rays <= 256), or past a right angle its b <= 0 and its d² - r² >= (r + agent radius)²
+        - r²; rounding moves these by a few ulps of d² (~1e-16 d²). The trigonometry stays with
+        ``math``, as in ``observe``.
+        """
+        n = self.n_rays
+        count = len(x)
+        rotation = np.stack((cos, sin, -sin, cos), axis=1).reshape(count, 2, 2)  # C order
+        dirs = np.matmul(self._base, rotation)  # (L, n, 2)
+        width, height = self.task.world_size
+        dx, dy = dirs[:, :, 0], dirs[:, :, 1]
+        with np.errstate(divide="ignore", invalid="ignore"):  # the slabs of distances, per axis
+            best = np.minimum(np.maximum((-x)[:, None] / dx, (width - x)[:, None] / dx),
+                              np.maximum((-y)[:, None] / dy, (height - y)[:, None] / dy))  # (L, n)
+        if obstacles.shape[1]:
+            ox = obstacles[:, :, 0] - x[:, None]  # (L, K)
+            oy = obstacles[:, :, 1] - y[:, None]
+            d2 = ox * ox + oy * oy
+            r2 = obstacles[:, :, 2] * obstacles[:, :, 2]
+            bx, by = self._base[:, 0], self._base[:, 1]
+            ux = bx * cos[:, None] - by * sin[:, None]  # (L, n): ux c - uy s, as distances
+            uy = bx * sin[:, None] + by * cos[:, None]
+            b = ux[:, None, :] * ox[:, :, None] + uy[:, None, :] * oy[:, :, None]  # (L, K, n)
+            disc = b * b - d2[:, :, None] + r2[:, :, None]
+            hit = (disc >= 0) & (b > 0)
+            t = np.where(hit, b - np.sqrt(np.where(hit, disc, 0.0)), np.inf)
+            best = np.minimum(best, t.min(axis=1))
+            best[(d2 <= r2).any(axis=1)] = 0.0  # inside an obstacle: contact, as distances
+        out = np.empty((count, n + 3), dtype=np.float32)
+        out[:, :n] = np.minimum(best / self.max_range, 1.0)
+        goal_x, goal_y = self._goal
+        gx, gy = (goal_x - x).tolist(), (goal_y - y).tolist()
+        bearing = list(map(operator.sub, map(math.atan2, gy, gx), theta.tolist()))
+        diagonal = self.diagonal
+        out[:, n:] = np.array([list(map(math.sin, bearing)), list(map(math.cos, bearing)),
+                               [min(h / diagonal, 1.0) for h in map(math.hypot, gx, gy)]]).T
+        return out
