@@ -157,7 +157,8 @@ def alternate(named: dict[str, tuple[Callable[[], None], int]], repeats: int,
     return {name: statistics.median(values) for name, values in rates.items()}
 
 
-def rays_rows(config, repeats: int, updates: int = 300) -> list[dict[str, object]]:  # type: ignore[no-untyped-def]
+def rays_rows(config, repeats: int, updates: int = 300,  # type: ignore[no-untyped-def]
+              warm: int = 1500) -> list[dict[str, object]]:
     """One row per backend: updates/s, MFLOP, the bare rates and the fraction of the limit."""
     from benchmarks.learner_speed import filled_replay
     from game.config import EnvConfig, env_spec
@@ -168,13 +169,18 @@ def rays_rows(config, repeats: int, updates: int = 300) -> list[dict[str, object
     arch = arch_for(env_spec(EnvConfig(obs="rays")), config.hidden, "auto")
     replay = filled_replay("rays", 3000)
     rng = np.random.default_rng(0)
-    batches = [replay.sample(config.batch_size, rng) for _ in range(updates)]
+    batches = [replay.sample(config.batch_size, rng, config.n_step, config.gamma)
+               for _ in range(updates)]
     shapes = mlp_gemms(arch, config, config.batch_size)
     work = flops(shapes)
     backends = {"numpy-dqn": NumpyDQN(arch, config, seed=0),
                 "torch-dqn": TorchDQN(arch, config, seed=0)}
     calls: dict[str, tuple[Callable[[], None], int]] = {}
     for name, backend in backends.items():
+        # Trained first: after ~1,000 updates dead units' Adam moments have decayed to where
+        # the arithmetic is slow unless flushed (learner/backends/flush.py), as in a real run.
+        for k in range(warm):
+            backend.update(batches[k % len(batches)])
         it = iter(batches * (repeats + 2))  # a fresh batch per call, the same ones for both
         calls[name] = (lambda b=backend, it=it: b.update(next(it)), updates)
     calls["bare numpy"] = (numpy_bare(shapes), updates)
@@ -225,7 +231,8 @@ def main(repeats: int = 5, device: str = "cpu") -> list[dict[str, object]]:
     torch.set_num_threads(1)
     rays_cfg, pixel_cfg = quick_profile().learner.dqn, pixels_profile().learner.dqn
     print(f"how near its arithmetic one update runs ({cpu_model()}, 1 thread, {device}); "
-          f"medians of {repeats} alternating rounds; batch {rays_cfg.batch_size}")
+          f"medians of {repeats} alternating rounds; batch {rays_cfg.batch_size}; rays after "
+          "1,500 updates of training")
     rows = rays_rows(rays_cfg, repeats) if device == "cpu" else []
     for row in rows:
         print(f"  rays   {row['backend']:9s} {row['updates_per_s']:7.0f} updates/s  "

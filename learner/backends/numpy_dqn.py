@@ -41,24 +41,15 @@ BLAS thread count; thread count is the caller's business).
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Protocol
 
 import numpy as np
 
 from learner.backends import check_finite
+from learner.backends.flush import flush_denormals
 from learner.config import DQNConfig
 from learner.replay import Batch
 from learner.targets import munchausen_target, td_target
-from protocol.models import init_params, param_shapes
-
-
-class ArchLike(Protocol):
-    """What the backend reads of `protocol.models.ArchSpec` (torch_dqn's, without torch)."""
-
-    name: str
-    in_shape: tuple[int, ...]
-    n_actions: int
-    hidden: tuple[int, ...]
+from protocol.models import ArchSpec, init_params, param_shapes
 
 
 Layer = tuple[np.ndarray, np.ndarray]
@@ -155,7 +146,7 @@ def backward(layers: Layers, grads: Layers, x: np.ndarray, acts: Sequence[np.nda
             upstream = d_out
 
 
-def flat_layout(arch: ArchLike) -> list[tuple[int, ...]]:
+def flat_layout(arch: ArchSpec) -> list[tuple[int, ...]]:
     """Shapes of [W_1, b_1, ..., W_L, b_L, H, c] in the flat vector."""
     sizes = (arch.in_shape[0], *arch.hidden)
     shapes: list[tuple[int, ...]] = []
@@ -197,7 +188,7 @@ class NumpyDQN:
         device: "cpu" or "auto" (which is cpu here).
     """
 
-    def __init__(self, arch: ArchLike, config: DQNConfig, seed: int, device: str = "cpu") -> None:
+    def __init__(self, arch: ArchSpec, config: DQNConfig, seed: int, device: str = "cpu") -> None:
         if device not in _DEVICES:
             raise ValueError(f"device: the numpy backend runs on the CPU only; use 'cpu' or 'auto' "
                              f"(or torch-dqn for {device!r}), got {device!r}")
@@ -223,7 +214,13 @@ class NumpyDQN:
         self.td_errors = np.zeros(0, np.float32)  # [scaled] |y - Q(s, a)| of the last update
 
     def update(self, batch: Batch) -> dict[str, float]:
-        """One Adam step on the batch; returns loss [scaled], q_mean [reward units], grad_norm."""
+        """One Adam step on the batch; returns loss [scaled], q_mean [reward units], grad_norm.
+        Runs with subnormals flushed to zero (`learner.backends.flush`: Adam's decayed moments
+        cost 4x the step otherwise)."""
+        with flush_denormals():
+            return self._update(batch)
+
+    def _update(self, batch: Batch) -> dict[str, float]:
         batch.check_fits(tuple(self.arch.in_shape), self.arch.n_actions, np.float32)
         cfg = self.config
         n = batch.batch_size

@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from typing import Protocol
 
 import numpy as np
 import torch
@@ -51,20 +50,12 @@ import torch.nn.functional as F
 from torch import nn
 
 from learner.backends import check_finite
+from learner.backends.flush import flush_denormals
 from learner.backends.torch_mlp import FlatMLPUpdate
 from learner.backends.torch_targets import munchausen_target, td_target  # noqa: F401 (re-exported)
 from learner.config import DEVICES, DQNConfig
 from learner.replay import Batch
-from protocol.models import CNNS, conv_output_shape, init_params, param_shapes
-
-
-class ArchLike(Protocol):
-    """What the backend reads of `protocol.models.ArchSpec`."""
-
-    name: str
-    in_shape: tuple[int, ...]
-    n_actions: int
-    hidden: tuple[int, ...]
+from protocol.models import ArchSpec, CNNS, conv_output_shape, init_params, param_shapes
 
 
 def _dueling(value: torch.Tensor, advantage: torch.Tensor) -> torch.Tensor:
@@ -136,7 +127,7 @@ class DuelingCNN(nn.Module):
         return self.body(self.prepare(obs))
 
 
-def build_network(arch: ArchLike, rng: np.random.Generator | None = None,
+def build_network(arch: ArchSpec, rng: np.random.Generator | None = None,
                   device: torch.device | str = "cpu") -> nn.Module:
     """The torch network for `arch`, with `protocol.models.init_params(arch, rng)` weights.
 
@@ -214,7 +205,7 @@ class TorchDQN:
         device: "auto", "cpu" or "cuda".
     """
 
-    def __init__(self, arch: ArchLike, config: DQNConfig, seed: int, device: str = "cpu",
+    def __init__(self, arch: ArchSpec, config: DQNConfig, seed: int, device: str = "cpu",
                  autograd: bool = False) -> None:
         self.arch = arch
         self.config = config
@@ -237,7 +228,12 @@ class TorchDQN:
         self.td_errors = np.zeros(0, np.float32)  # [scaled] |y - Q(s, a)| of the last update
 
     def update(self, batch: Batch) -> dict[str, float]:
-        """One Adam step on the batch; returns loss [scaled], q_mean [reward units], grad_norm."""
+        """One Adam step on the batch; returns loss [scaled], q_mean [reward units], grad_norm.
+        On the CPU, with subnormals flushed to zero (`learner.backends.flush`)."""
+        with flush_denormals():
+            return self._update(batch)
+
+    def _update(self, batch: Batch) -> dict[str, float]:
         batch.check_fits(tuple(self.arch.in_shape), self.arch.n_actions, self._obs_dtype)
         cfg = self.config
         online, target_net = self.online, self.target
