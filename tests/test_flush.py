@@ -14,29 +14,30 @@ from learner.replay import Batch
 from protocol.models import ArchSpec
 
 TINY = np.finfo(np.float32).tiny
+CONTROL = ~0x3F  # MXCSR without its exception flags (bits 0-5), which any arithmetic may raise
 DENORM_MIN = np.float32(1e-45)
 needs_x86 = pytest.mark.skipif(not flush.ACTIVE, reason="flush-to-zero is x86-64 glibc only")
 
 
 @needs_x86
 def test_subnormals_flush_inside_and_the_callers_register_comes_back() -> None:
-    before = flush.mxcsr()
+    before = flush.mxcsr() & CONTROL
     assert DENORM_MIN * np.float32(0.9) == DENORM_MIN  # IEEE: the decay is stuck there
     with flush_denormals():
         assert flush.mxcsr() & 0x8040 == 0x8040
         assert DENORM_MIN * np.float32(0.9) == 0  # FTZ
         assert np.float32(TINY) * np.float32(0.5) == 0
         assert np.float32(2 * TINY) * np.float32(0.75) == np.float32(1.5 * TINY)  # normals stay
-    assert flush.mxcsr() == before
+    assert flush.mxcsr() & CONTROL == before
     assert DENORM_MIN * np.float32(0.9) == DENORM_MIN
 
 
 @needs_x86
 def test_an_exception_inside_still_restores_the_register() -> None:
-    before = flush.mxcsr()
+    before = flush.mxcsr() & CONTROL
     with pytest.raises(ZeroDivisionError), flush_denormals():
         1 / 0  # noqa: B018
-    assert flush.mxcsr() == before
+    assert flush.mxcsr() & CONTROL == before
 
 
 def batch(rng: np.random.Generator, n: int = 16) -> Batch:
