@@ -54,7 +54,9 @@ class RunCost:
 # a run in the other three), so the least squeezed is the nearest to what a run asks for.
 # resident: the largest process's peak (the learner's 61 MiB, its replay included).
 MEASURED = {
-    "rays": RunCost(learner=0.64, game=0.10, evaluator=0.39, train=0.07, resident=64 * 2**20,
+    # one quick run of 10,000 frames alone, after the batched evaluator and the flushed update
+    # (`bench pipeline --frames 10000 --repeats 1`, a quiet 2-core Xeon)
+    "rays": RunCost(learner=0.83, game=0.17, evaluator=0.19, train=0.07, resident=64 * 2**20,
                     measured="bench pipeline, issue 25, 2-core Xeon"),
 }
 
