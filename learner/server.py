@@ -63,7 +63,6 @@ Faults (PROTOCOL.md, section 11):
 
 from __future__ import annotations
 
-import json
 import signal
 import sys
 import threading
@@ -73,29 +72,26 @@ from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 
-
 from learner.accounting import Accounting
 from learner.backends import Backend
 from learner.config import LearnerConfig
 from learner.lock import LOCK_FILE, RunLock
 from learner.metrics import EpisodeLog
-from learner.sharded import ShardedReplay
 from learner.output import Output
-from learner.resume import Durability, Parts, capture, open_run, readable_state, restore
+from learner.persist import Persistence
+from learner.replies import Replies
+from learner.resume import Durability, open_run, readable_state
 from learner.sessions import (
-    Session, Stream, Terms, admit, all_finished, check_sender, due_probe, not_back, owes,
-    round_ready, silence,
+    Session, Stream, Terms, all_finished, check_sender, due_probe, not_back, owes, round_ready,
+    silence,
 )
-from learner.state import (
-    completion, refuse_start, refuse_unwritable, save_state,
-)
+from learner.sharded import ShardedReplay
+from learner.state import refuse_start, refuse_unwritable
 from learner.trainer import LearnerStopped, Trainer
-from learner.weights import Send, WeightBook, reached
-from protocol.checkpoint import snapshots
+from learner.weights import WeightBook
 from protocol.fields import ProtocolError
 from protocol.messages import (
-    Ack, Bye, EnvSpec, Error, GetWeights, Hello, Message, Transitions, Weights,
-    WeightsMsg, Welcome,
+    Ack, Bye, EnvSpec, Error, GetWeights, Hello, Message, Transitions,
 )
 from protocol.models import ArchSpec
 from protocol.schedule import WeightSchedule
@@ -105,8 +101,9 @@ from protocol.transport import LearnerChannel
 WAIT_NOTICE = 15.0  # [s] a learner waiting for its games says so this often
 
 
-class LearnerServer:
-    """Serves ``config.games`` games; see the module docstring."""
+class LearnerServer(Replies, Persistence):
+    """Serves ``config.games`` games; see the module docstring. The handshake and the weights
+    replies are ``learner/replies.py``'s, states and the run's end ``learner/persist.py``'s."""
 
     def __init__(self, config: LearnerConfig, spec: EnvSpec, arch: ArchSpec, backend: Backend, *,
                  seed: int, config_hash: str, run_dir: Path, endpoint: str, weight_period: int,
@@ -279,56 +276,6 @@ class LearnerServer:
         else:
             raise ProtocolError("unknown_kind", f"a learner does not accept {msg.kind!r}", msg.kind)
 
-    # ------------------------------------------------------------------------------- handshake
-    def _hello(self, identity: bytes, hello: Hello) -> None:
-        admission = admit(self.terms, hello, self.streams)
-        game, held = admission.game_id, admission.held
-        for old in [s for s in self.sessions.values() if s.game_id == game]:
-            self._say(f"game {game} connected again: its previous connection is dropped")
-            # Its stream stays active, so no round moves on without it and a deterministic run
-            # stays the same; its received but unprocessed messages go with the old session
-            # (the Welcome's resume_seq asks for them again).
-            del self.sessions[old.identity]
-            self.book.forget(old.identity)
-        shard = self.replay.shard(game)
-        stream = self.streams.setdefault(game, Stream())
-        if admission.rejoin:
-            self._say(f"game {game} came back as a new process: it goes on from transition "
-                      f"{held:,}" + (" and its unfinished episode is dropped"
-                                     if stream.episode_open else ""))
-            stream.episode_open = False  # its next batch starts an episode (ends the open one)
-            self._degrade(f"game {game} came back as a new process")
-        # A finished game may come back too (its last Ack was lost): it says Bye again.
-        stream.status, stream.since = "active", time.monotonic()
-        credit = held + self.config.credit_window
-        self.sessions[identity] = Session(identity, game, shard, stream, received_seq=held,
-                                          episode_open=stream.episode_open
-                                          and not admission.rejoin, credit=credit)
-        self.accounting.game(game).frames = held
-        self.channel.send(identity, Welcome(
-            run_id=self.trainer.run_id, arch=self.arch,
-            weights=self.book.welcome(held, self.frames, self.backend.params),
-            weight_period=self.schedule.period, weight_lag=self.schedule.lag, credit=credit,
-            resume_seq=held))
-        if admission.rejoin and self.config.state_period:
-            # The new process holds nothing below `held`: a state there keeps it resumable
-            # (the work writes it first).
-            self._state_wanted = True
-
-    @property
-    def _lockstep(self) -> bool:
-        return self.mode == "deterministic" and self.config.games > 1 and not self.book.degraded
-
-    def _degrade(self, why: str) -> None:
-        """Lockstep rounds end for good: a game is gone or came back as a new process, so the
-        run is no longer reproducible, and the others go on with messages taken as they come."""
-        if self._lockstep:
-            self._say(f"{why}: the deterministic rounds end here; the other games go on, their "
-                      "messages processed as they arrive (this run is no longer reproducible)")
-            # Versions the rounds would have made: from what there is. Without rounds the run
-            # has reached all the frames processed.
-            self._send_all(self.book.degrade(self.frames, self.backend.params))
-
     # ------------------------------------------------------------------------------- the work
     def _work(self) -> None:
         """The one place the learner ingests and updates: what may be ingested now, in the
@@ -384,13 +331,6 @@ class LearnerServer:
         durable = stream.durable_seq if self.config.state_period else stream.next_seq
         return Ack(next_seq=stream.next_seq, credit=stream.next_seq + credit, durable_seq=durable)
 
-    def _version(self) -> int:
-        """The version the run has reached (``learner/weights.py``'s version rule)."""
-        return reached(self.frames, self.streams.values(), self._lockstep)
-
-    def _snapshot_if_due(self) -> None:
-        self._send_all(self.book.snapshot(self._version(), self.backend.params))
-
     # ------------------------------------------------------------------------------- endings
     def _end(self, identity: bytes, finished: bool) -> None:
         """Close a session: the game finished, or it is gone (dropped; it may come back). Never
@@ -400,6 +340,7 @@ class LearnerServer:
             session.stream.status, session.stream.since = "dropped", time.monotonic()
             self._degrade(f"game {session.game_id} is gone")
         self.book.forget(identity)
+        self.channel.release(identity)  # its connection, if still open, is a stranger's now
         if all_finished(self.streams, self.config.games):
             self.done = True
 
@@ -428,21 +369,6 @@ class LearnerServer:
             self._say(f"game {game} has not come back within {limit:g} s; the others go on")
             self._degrade(f"game {game} did not come back")
 
-    # ------------------------------------------------------------------------------- weights
-    def _get_weights(self, session: Session, version: int) -> None:
-        self._send_all(self.book.request(session.identity, version, session.received_seq,
-                                         self.frames, self._version(), self.backend.params))
-
-    def _send_all(self, sends: list[Send]) -> None:
-        for identity, weights in sends:
-            self._send_weights(identity, weights)
-
-    def _send_weights(self, identity: bytes, weights: Weights) -> None:
-        session = self.sessions.get(identity)
-        if session:
-            self.accounting.game(session.game_id).served_version = weights.version
-        self.channel.send(identity, WeightsMsg(weights=weights))
-
     # ------------------------------------------------------------------------------- output
     def _say(self, text: str) -> None:
         self.output.say(text)
@@ -452,80 +378,7 @@ class LearnerServer:
         self._say(f"rejected a message: {exc.code}: {exc.message}")
         self.channel.send(identity, Error.about(exc))
 
-    def resume_command(self) -> str:
-        """The command that goes on from this learner's state, with every option the games need
-        to find it again (its endpoint; the key options, if it had any)."""
-        keys = self.security.keys if self.security else None
-        own = keys is not None and Path(keys.secret_file).parent == self.run_dir / "keys"
-        keys = ("" if own else " and the same --keys/--allow-keys options" if keys
-                else " --insecure" if self.security and self.security.insecure
-                else " --no-authentication")
-        return (f"launch.py learner --resume {self.run_dir} --endpoint {self.endpoint}"
-                f"{keys}")
-
     def _show_progress(self, force: bool = False) -> None:
         self.output.show(self.accounting, self.frames, self.backend.n_updates, self.episodes,
                          self.channel.bytes_in, self.channel.bytes_out,
                          self.trainer.last_update, force)
-
-    # ------------------------------------------------------------------------------- state
-    def _parts(self) -> Parts:
-        """This learner's state, part by part (``learner/resume.py``)."""
-        return Parts(arch=self.arch, run_id=self.trainer.run_id, config_hash=self.config_hash,
-                     backend_name=self.backend_name, frames=self.frames,
-                     errors_sent=self.errors_sent, degraded=self.book.degraded,
-                     bytes_in=self.channel.bytes_in, bytes_out=self.channel.bytes_out,
-                     snapshots=self.book.snapshots, streams=self.streams, backend=self.backend,
-                     replay=self.replay, rng=self.trainer.rng, episodes=self.episodes,
-                     accounting=self.accounting)
-
-    def _save_state_if_due(self) -> None:
-        if self.durable.due(self.frames, self.config.state_period):
-            self._save_state()
-
-    def _save_state(self) -> Path:
-        """Write the whole learner state (``learner/resume.py``); what it holds becomes durable."""
-        arrays, state = capture(self._parts(), self.run_dir,
-                                (self.episodes.file, self.output.metrics_file))
-        path = save_state(self.run_dir, self.frames, arrays, state, keep=self.config.states_kept)
-        self.durable.wrote(path, self.frames, self.streams)
-        return path
-
-    def _restore(self, path: Path, arrays: dict, state: dict) -> None:  # type: ignore[type-arg]
-        parts = self._parts()
-        restore(parts, arrays, state)
-        self.trainer.run_id, self.trainer.frames = parts.run_id, parts.frames
-        self.errors_sent = parts.errors_sent
-        self.book.snapshots, self.book.degraded = parts.snapshots, parts.degraded
-        self.channel.bytes_in, self.channel.bytes_out = parts.bytes_in, parts.bytes_out
-        # Snapshots past the state are the dead learner's: this one writes its own (the same
-        # weights if its games are the same processes; the evaluator tells).
-        for frame, snapshot in snapshots(self.run_dir):
-            if frame > self.frames:
-                snapshot.unlink(missing_ok=True)
-        self.durable.resumed(path, self.frames, self.streams)
-        self._say(f"resumed from {path}: {self.frames:,} frames, {self.backend.n_updates:,} "
-                  f"updates, {self.episodes.episodes:,} episodes; waiting for the game(s) at "
-                  f"{self.endpoint}")
-
-    def _finish(self) -> None:
-        self._show_progress(force=True)
-        if self.frames != self.durable.frames or self.durable.path is None:
-            self._save_state()  # an incomplete run too can go on with --resume
-        path = self.trainer.finish()
-        elapsed = time.monotonic() - self.accounting.started
-        summary = {"frames": self.frames, "updates": self.backend.n_updates,
-                   "episodes": self.episodes.episodes, "seconds": round(elapsed, 3),
-                   "success_rate_last_100": self.episodes.success_rate,
-                   "replay_bytes": self.replay.nbytes, "errors_sent": self.errors_sent,
-                   "bytes_in": self.channel.bytes_in, "bytes_out": self.channel.bytes_out,
-                   "games": len(self.streams),
-                   "games_finished": sum(s.status == "finished" for s in self.streams.values()),
-                   "final_checkpoint": str(path.relative_to(self.run_dir)),
-                   "state": str(self.state_path.relative_to(self.run_dir))
-                   if self.state_path else None}
-        # Whether the run got its budget (learner/state.py): an incomplete one says why and how
-        # to go on, and the learner's command exits non-zero.
-        summary.update(completion(self.frames, self.total_frames, summary["games_finished"],
-                                  self._refused, self.resume_command()))
-        (self.run_dir / "learner_summary.json").write_text(json.dumps(summary, indent=2) + "\n")

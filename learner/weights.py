@@ -21,6 +21,8 @@ degraded, v reached, no snapshot            the nearest newer snapshot's weights
 otherwise                                   pending until a snapshot of v is taken
 the same request again in one session       coalesced: no second reply (v pending or sent,
                                             or -1 at a version this session was sent)
+-1 when this session was sent -1 replies    coalesced: no reply (a game asks once per K of its
+2 + sent // K times                         transitions; the 2 cover a request before a flush)
 a snapshot of v (v > 0, a multiple of K)    taken once, when v is reached; snapshots below
                                             ``schedule.oldest_kept(v)`` are pruned (never 0)
 ==========================================  =================================================
@@ -86,6 +88,10 @@ class WeightBook:
         if version == LATEST:
             if (LATEST, frames) in served:
                 return []  # coalesced: the same version was sent to this session already
+            if sum(asked == LATEST for asked, _ in served) >= sent // self.schedule.period + 2:
+                # A game asks once per K of its transitions: more is a flood, each reply the
+                # network's size; coalesced (PROTOCOL.md section 9's bound per connection).
+                return []
             served.add((LATEST, frames))
             return [(identity, self.weights(frames, params))]
         if not self.schedule.is_request(version):

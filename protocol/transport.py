@@ -12,6 +12,7 @@ import zmq
 
 from protocol.codec import decode, encode
 from protocol.fields import DEFAULT_MAX_MESSAGE_BYTES, ProtocolError, printable
+from protocol.gate import ConnectionGate
 from protocol.messages import Error, Message
 from protocol.monitor import HandshakeWatch
 from protocol.security import Security, check_endpoint, secure_client, secure_server
@@ -36,6 +37,17 @@ class RemoteError(RuntimeError):
 
 
 HANDSHAKE_DEADLINE = 10.0  # [s] a learner closes a connection that has not completed its handshake
+SEND_QUEUE = 1000  # [messages] a learner queues at most this many replies per connection
+
+
+def _local_address(endpoint: str) -> tuple[str, int] | str:
+    """What getsockname(2) gives for a connection accepted on ``endpoint``: (host, port) for
+    tcp://, the path for ipc://."""
+    scheme, _, rest = endpoint.partition("://")
+    if scheme == "ipc":
+        return rest
+    host, _, port = rest.rpartition(":")
+    return host.strip("[]"), int(port)
 
 
 def _socket(kind: int, max_bytes: int, context: zmq.Context | None = None) -> zmq.Socket:
@@ -67,13 +79,21 @@ class LearnerChannel:
         # without a run's key never completes) within this is closed: an idle or unauthenticated
         # connection holds a descriptor for at most HANDSHAKE_DEADLINE.
         self.sock.setsockopt(zmq.HANDSHAKE_IVL, int(HANDSHAKE_DEADLINE * 1000))
+        # Stated, not left to the default: what one connection can have queued is at most this
+        # many messages (PROTOCOL.md section 9); past it a reply is dropped, never blocking.
+        self.sock.setsockopt(zmq.SNDHWM, SEND_QUEUE)
+        self.gate: ConnectionGate | None = None
+        self.last_fd = -1  # the descriptor of the connection the last message came on
         try:
+            # Before bind, so that it hears of every connection (protocol/gate.py).
+            self.gate = ConnectionGate(self.sock)
             self._auth = secure_server(self.sock, endpoint, security)  # before any peer can come
             self.sock.bind(endpoint)
         except BaseException:
             self.close()
             raise
         self.endpoint = self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.gate.bound(_local_address(self.endpoint))
         self.bytes_in = 0
         self.bytes_out = 0
         self.gone = False  # the last send failed because no connection has that routing id
@@ -83,7 +103,9 @@ class LearnerChannel:
 
     def recv(self) -> tuple[bytes, Message | ProtocolError]:
         """(routing id, the decoded message or the ProtocolError that decoding raised)."""
-        frames = self.sock.recv_multipart(copy=True)
+        parts = self.sock.recv_multipart(copy=False)
+        self.last_fd = parts[-1].get(zmq.SRCFD)
+        frames = [part.bytes for part in parts]
         identity, payload = frames[0], b"".join(frames[1:])
         self.bytes_in += len(payload)
         if len(frames) != 2:
@@ -111,7 +133,25 @@ class LearnerChannel:
         self.bytes_out += len(data)
         return True
 
+    def admit(self, identity: bytes) -> None:
+        """The last message's connection carries the session ``identity`` (its Welcome was sent):
+        the gate keeps it (``protocol/gate.py``)."""
+        if self.gate is not None:
+            self.gate.admit(identity, self.last_fd)
+
+    def welcomes(self) -> int:
+        """The Welcomes sent so far on the last message's connection."""
+        return self.gate.welcomes(self.last_fd) if self.gate is not None else 0
+
+    def release(self, identity: bytes) -> None:
+        """The session ``identity`` ended: its connection, if open, counts as pending again."""
+        if self.gate is not None:
+            self.gate.release(identity)
+
     def close(self) -> None:
+        if self.gate is not None:  # its thread stops before the socket it watches closes
+            self.gate.close()
+            self.gate = None
         # Replies still queued (a game's final Ack) get up to CLOSE_LINGER_MS to leave; a dead
         # game cannot hold the close up longer than that.
         self.sock.close(linger=CLOSE_LINGER_MS)

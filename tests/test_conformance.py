@@ -22,8 +22,8 @@ BROKEN_LEARNERS = {
     # Serves every version at once, whatever the other games have sent: no lockstep.
     "no-lockstep": "S.LearnerServer._lockstep = property(lambda self: False)",
     # Forgets what it holds of a game that comes back: resume_seq 0 in every Welcome.
-    "no-resume": "import protocol.messages as M; W = S.Welcome; "
-                 "S.Welcome = lambda **kw: W(**{**kw, 'resume_seq': 0})",
+    "no-resume": "import learner.replies as R; W = R.Welcome; "
+                 "R.Welcome = lambda **kw: W(**{**kw, 'resume_seq': 0})",
     # Answers GetWeights(-1) with the initial weights rather than the current ones.
     "stale-latest": "g = S.LearnerServer._get_weights; S.LearnerServer._get_weights = "
                     "lambda self, s, v: self._send_weights(s.identity, self.book.snapshots[0]) "

@@ -69,6 +69,7 @@ PROTOCOL_LAYERS = (
     "protocol",              # the package: re-exports the layers above
     "protocol.security",     # who may connect: endpoints, loopback, CURVE keys
     "protocol.monitor",      # connection liveness: refused handshakes, a broken connection
+    "protocol.gate",         # the learner's bound on connections not admitted
     "protocol.transport",    # the ZeroMQ sockets
     "protocol.checkpoint",   # network files (safetensors)
     "protocol.progress",     # the live progress line

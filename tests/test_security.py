@@ -133,7 +133,8 @@ def test_closing_a_curve_learner_stops_its_authenticator(keys):
     before = threading.active_count()
     channel = LearnerChannel(free_endpoint(), security=Security(
         ServerKeys(keys["learner"][1], (keys["game"][0],))))
-    assert threading.active_count() == before + 1
+    # The authenticator and the connection gate (protocol/gate.py): both stop on close.
+    assert threading.active_count() == before + 2
     channel.close()
     assert threading.active_count() == before
 
