@@ -141,3 +141,16 @@ def test_the_welcome_carries_the_initial_weights_only_for_a_game_from_zero(
     weights = b.welcome(held, frames, net.params)
     assert (weights.version, float(weights.params["w"][0])) == ((0, want) if held == 0
                                                                 else (frames, want))
+
+
+def test_latest_replies_are_bounded_by_the_transitions_a_session_sent() -> None:
+    """A flood of GetWeights(-1) while training goes on (a new version each time) gets at most
+    2 + sent // K replies, each the network's size; a game asking once per K frames gets all."""
+    net, b = Net(), book(period=100)
+    flood = [b.request(b"f", LATEST, 0, frames, 0, net.params) for frames in range(1, 50)]
+    assert sum(len(s) for s in flood) == 2
+    game = [b.request(b"g", LATEST, sent_, sent_ + 1, 0, net.params)
+            for sent_ in range(0, 1000, 100)]  # asked at each K, sent just before it
+    assert [len(s) for s in game] == [1] * 10
+    b.forget(b"f")  # a new session starts afresh
+    assert len(b.request(b"f", LATEST, 0, 99, 0, net.params)) == 1
