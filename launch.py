@@ -282,7 +282,7 @@ def game(choice: ConfigChoice, connect: str, index: int, record_dir: Path | None
     """Start the game process: play, stream transitions to the learner, act with its weights.
 
     Without --keys it connects with the run's own keys: game-INDEX's in RUN_DIR/keys, made by
-    the learner (waiting up to a minute for a learner that is starting)."""
+    the learner (waiting up to five minutes for a learner that is starting)."""
     from experiment.keys import KEYS_DIR, KEYS_WAIT, game_keys
     from experiment.run import run_game, watch_parent
     from protocol.fields import ProtocolError

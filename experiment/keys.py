@@ -45,7 +45,9 @@ def run_keys(run_dir: Path, games: int) -> tuple[list[str], list[list[str]]]:
     return ["--keys", str(keys / "learner.key_secret"), "--allow-keys", str(allowed)], games_args
 
 
-KEYS_WAIT = 60.0  # [s] a game waits this long for a starting learner to write the run's keys
+# [s] a game waits this long for a starting learner to write the run's keys (as long as for its
+# Welcome, game.client.HANDSHAKE_WAIT: a loaded machine can take minutes to start a learner)
+KEYS_WAIT = 300.0
 
 
 def game_keys(run_dir: Path, index: int, wait: float = KEYS_WAIT) -> Any:

@@ -44,11 +44,18 @@ from protocol.security import Security
 from protocol.transport import GameChannel
 
 
+# [s] a game waits this long for its learner's Welcome. Generous: on a loaded machine a learner
+# can take minutes to import its framework and bind, and a game that gives up fails its run.
+# A real failure does not wait this long under ``train``, which stops the games as soon as the
+# learner exits; a hand-started game with no learner says every WAIT_NOTICE s how long it waits.
+HANDSHAKE_WAIT = 300.0
+
+
 class GameClient:
     """Plays ``total_frames`` frames against a learner at ``endpoint``."""
 
     def __init__(self, env_config: EnvConfig, acting: ActingConfig, *, seed: int, config_hash: str,
-                 endpoint: str, game_id: str = "game-0", handshake_timeout: float = 60.0,
+                 endpoint: str, game_id: str = "game-0", handshake_timeout: float = HANDSHAKE_WAIT,
                  reply_timeout: float = 120.0, progress: bool = True,
                  recorder: EpisodeRecorder | None = None, security: Security | None = None) -> None:
         self.acting = acting

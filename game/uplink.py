@@ -123,6 +123,7 @@ class Uplink:
         self.resent = 0  # [frames] transitions sent again after reconnecting
         self._lost: PeerLost | None = None  # what broke the connection (state LOST)
         self._deadline = 0.0  # [monotonic s] of the handshake going on
+        self._began = 0.0  # [monotonic s] when the handshake going on began
         self._resumed_from = 0  # the last Welcome's resume_seq
         self._announce = False  # say that the learner is back once RESUMING is done
         self._start: Network | None = None  # the weights of the Welcome that started this game
@@ -266,6 +267,7 @@ class Uplink:
         """Hello and Welcome, again on a new connection whenever the learner is lost before its
         Welcome (it died, or restarted, during the handshake), until ``deadline``."""
         self._deadline = deadline
+        self._began = time.monotonic()  # the waits it prints count from here, to the deadline
         while True:
             try:
                 self._handshake(max(deadline - time.monotonic(), 0.0))
@@ -332,17 +334,20 @@ class Uplink:
     def _welcome(self, timeout: float) -> Welcome:
         """The Welcome, within ``timeout``, saying every WAIT_NOTICE s that the game waits."""
         deadline = time.monotonic() + timeout
-        waited = 0.0
+        began = self._began
         while True:
             left = max(deadline - time.monotonic(), 0.0)
             if left > WAIT_NOTICE:  # say so every WAIT_NOTICE s, rather than wait in silence
                 try:
                     welcome = self._recv(WAIT_NOTICE, "the learner's welcome")
                 except PeerTimeout:
-                    waited += WAIT_NOTICE
+                    # The whole wait, as the deadline counts it: the same total however many
+                    # handshakes it took (a retried one does not start the count again).
+                    now = time.monotonic()
                     self.progress.close()
                     print(f"game {self.game_id}: waiting for the learner at {self.endpoint} "
-                          f"({waited:.0f} of {round(timeout, 1):g} s)", file=sys.stderr, flush=True)
+                          f"({now - began:.0f} of {deadline - began:.0f} s)", file=sys.stderr,
+                          flush=True)
                     continue
             else:
                 welcome = self._recv(left, "the learner's welcome")
