@@ -134,27 +134,9 @@ def train(choice: ConfigChoice, run_dir: Path | None, endpoint: str | None, devi
                             start_game=games_on_ray)
     except RunFailed as exc:
         fail(str(exc))
-    click.echo(f"trained {summary['frames']:,} frames, {summary['updates']:,} updates, "
-               f"{summary['episodes']:,} episodes in {summary['seconds']:.0f} s")
-    _say_curve(run_dir)
-    if "eval" in summary:
-        ev = summary["eval"]
-        click.echo(f"greedy evaluation: {ev['success_rate']:.0%} success over {ev['episodes']} "
-                   f"episodes on the {ev['task']} task (mean return {ev['mean_return']:.1f}); "
-                   f"network: {run_dir / summary['final_checkpoint']}")
+    from experiment.headline import train_headline
 
-
-def _say_curve(run_dir: Path) -> None:
-    """The evaluation curve in one line: its best point and file, and whether it collapsed."""
-    from experiment.evaluator import BEST, EVAL_LOG, read_points
-    from experiment.holding import fall, holding
-
-    points = read_points(run_dir / EVAL_LOG)
-    if not points:
-        return
-    fig = holding(points)
-    click.echo(f"evaluation curve: {fig.points} points, best {fig.best:.0%} at frame "
-               f"{fig.best_frame:,} ({run_dir / BEST}), {fall(fig)}")
+    click.echo("\n".join(train_headline(summary, run_dir)))
 
 
 @cli.command()

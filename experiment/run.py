@@ -5,7 +5,9 @@
 ``config.eval.period`` > 0; ``experiment/evaluator.py``), and waits. If a child fails, the others
 are stopped and the failure is reported plainly; Ctrl-C stops them all. Children watch their
 parent and exit if it disappears, so no orphan outlives a killed ``train``. After training, the
-final network is evaluated greedily and the result written to ``eval.json``.
+final network is evaluated greedily, and the best point's network (the evaluator's) on the same
+layouts, into ``eval.json`` (:func:`final_evaluation`). While only the evaluator is left, the
+progress line says so (``experiment/waiting.py``).
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from experiment.settings import ProcessSettings
 from learner.backends import DEFAULT_BACKEND
 from learner.config import DEFAULT_DEVICE
 from protocol.checkpoint import CheckpointError, clear_evaluation
+from protocol.progress import ProgressLine
 from protocol.provenance import record
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -285,6 +288,27 @@ def train(config: RunConfig, run_dir: Path, settings: ProcessSettings | None = N
         lock.release()
 
 
+def final_evaluation(config: RunConfig, run_dir: Path, final: str) -> dict:  # type: ignore[type-arg]
+    """``{"eval": ...}``: the final weights played greedily on the run's final layouts (recorded
+    as "eval" replays), and, where the evaluator kept a best point, ``"eval_best"``: its weights
+    on the same layouts, so that the two are compared like for like. Both go to eval.json (the
+    final's as before, best's under ``"best"``)."""
+    from experiment.evaluate import EVAL_SEED, evaluate
+    from experiment.evaluator import BEST
+
+    def play(path: Path, record: bool) -> dict:  # type: ignore[type-arg]
+        return evaluate(path, task=config.env.task, episodes=config.eval.final_episodes,
+                        seed=config.seed + EVAL_SEED, n_rays=config.env.n_rays,
+                        record_dir=run_dir if record else None)
+
+    found = {"eval": play(run_dir / final, True)}
+    if (run_dir / BEST).is_file():
+        found["eval_best"] = play(run_dir / BEST, False)
+    written = {**found["eval"], **({"best": found["eval_best"]} if "eval_best" in found else {})}
+    (run_dir / "eval.json").write_text(json.dumps(written, indent=2) + "\n")
+    return found
+
+
 def _refuse(run_dir: Path, resume: bool) -> None:
     """RunFailed where ``train`` must not start: a new run over another's files, or a resume of
     a directory that cannot be written or holds a finished run."""
@@ -340,21 +364,11 @@ def _train(config: RunConfig, run_dir: Path, settings: ProcessSettings, lock: An
         # No idle limit: train watches its children (and they their parent).
         procs["evaluator"] = launch_child(["evaluator", str(run_dir), "--nice", "10",
                                      "--idle-timeout", "0"])
-    failure = ""
+    from experiment.waiting import Wall, wait_for
+
+    failure, wall = "", Wall()
     try:
-        # Until every child has exited (each has timeouts of its own, so this ends), stopping
-        # the others as soon as one fails.
-        while True:
-            codes = {name: p.poll() for name, p in procs.items()}
-            failed = {name: code for name, code in codes.items() if code not in (None, 0)}
-            if failed:
-                name, code = next(iter(failed.items()))
-                failure = (f"the {name} process exited with code {code} (its messages are "
-                           f"above); the other processes were stopped")
-                break
-            if all(code == 0 for code in codes.values()):
-                break
-            time.sleep(0.1)
+        failure, wall = wait_for(procs, run_dir, ProgressLine(settings.progress))
     except KeyboardInterrupt:
         failure = "interrupted; the processes were stopped"
     finally:
@@ -364,14 +378,9 @@ def _train(config: RunConfig, run_dir: Path, settings: ProcessSettings, lock: An
     if failure:
         raise RunFailed(f"{failure}. Run directory: {run_dir}{_resume_hint(run_dir, settings.backend)}")
     summary = json.loads((run_dir / "learner_summary.json").read_text())
+    summary["wall"] = {"training_s": wall.training, "evaluator_after_s": wall.evaluator_after}
     if evaluate_after and config.eval.final_episodes:
-        from experiment.evaluate import EVAL_SEED, evaluate
-
-        result = evaluate(run_dir / summary["final_checkpoint"], task=config.env.task,
-                          episodes=config.eval.final_episodes, seed=config.seed + EVAL_SEED,
-                          n_rays=config.env.n_rays, record_dir=run_dir)
-        (run_dir / "eval.json").write_text(json.dumps(result, indent=2) + "\n")
-        summary["eval"] = result
+        summary.update(final_evaluation(config, run_dir, summary["final_checkpoint"]))
     # Written last: a run directory with DONE is complete (experiments skip it when resumed).
     (run_dir / DONE).write_text(json.dumps({"config_hash": config_hash(config),
                                             "backend": settings.backend}) + "\n")

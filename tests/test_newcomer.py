@@ -32,3 +32,88 @@ def test_a_game_without_its_learner_counts_the_whole_wait_to_the_deadline_it_kee
     assert all(line.endswith("of 2 s)") for line in lines), lines
     waited = [float(line.rsplit("(", 1)[1].split()[0]) for line in lines]
     assert waited == sorted(waited) and waited[-1] <= 2
+
+
+# --------------------------------------------------------------------- train waits for the evaluator
+class FakeChild:
+    """A child process that exits with ``code`` once ``until()`` is true."""
+
+    def __init__(self, until, code: int = 0) -> None:  # type: ignore[no-untyped-def]
+        self.until, self.code = until, code
+
+    def poll(self) -> int | None:
+        return self.code if self.until() else None
+
+
+def test_train_says_it_waits_for_the_evaluator_and_keeps_that_time_apart(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import io
+    import time
+
+    from experiment.waiting import wait_for
+    from protocol.checkpoint import snapshot_path
+    from protocol.progress import ProgressLine
+
+    run = tmp_path / "run"
+    (run / "eval").mkdir(parents=True)
+    for frame in (2_500, 5_000, 7_500):
+        snapshot_path(run, frame).write_bytes(b"")
+    (run / "eval" / ".playing-frames_000001000.safetensors").write_bytes(b"")
+    t0 = time.monotonic()
+    trained = lambda: time.monotonic() - t0 > 0.3  # noqa: E731
+    evaluated = lambda: time.monotonic() - t0 > 2.0  # noqa: E731
+    out = io.StringIO()
+    failure, wall = wait_for({"learner": FakeChild(trained), "game": FakeChild(trained),
+                              "evaluator": FakeChild(evaluated)}, run,
+                             ProgressLine(stream=out, log_interval=10.0), poll=0.05)
+    assert failure == ""
+    assert 0.3 <= wall.training < 1.0 and 1.0 <= wall.evaluator_after < 2.5
+    said = out.getvalue()
+    assert "waiting for the evaluator: 4 snapshots left" in said, said
+
+
+def test_a_failed_child_is_named_at_once(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from experiment.waiting import wait_for
+    from protocol.progress import ProgressLine
+
+    failure, _ = wait_for({"learner": FakeChild(lambda: False), "game": FakeChild(lambda: True, 3),
+                           "evaluator": FakeChild(lambda: False)}, tmp_path, ProgressLine(False))
+    assert failure.startswith("the game process exited with code 3")
+
+
+def test_the_evaluator_line_gives_a_pace_once_a_point_was_played_in_the_wait() -> None:
+    from experiment.waiting import evaluator_line
+
+    assert "~" not in evaluator_line(9, 30.0, 0)
+    assert "9 snapshots left, ~90 s more" in evaluator_line(9, 30.0, 3)
+    assert "1 snapshot left" in evaluator_line(1, 5.0, 0)
+
+
+# --------------------------------------------------------------------- the end-of-train headline
+def _summary(final: float, best: float | None, after: float = 0.0) -> dict:  # type: ignore[type-arg]
+    ev = lambda rate: {"success_rate": rate, "episodes": 100, "task": "source",  # noqa: E731
+                       "mean_return": 100 * rate}
+    return {"frames": 20_000, "updates": 4_000, "episodes": 90, "seconds": 238.0,
+            "final_checkpoint": "checkpoints/final.safetensors",
+            "wall": {"training_s": 250.0, "evaluator_after_s": after}, "eval": ev(final),
+            **({"eval_best": ev(best)} if best is not None else {})}
+
+
+def test_the_headline_names_best_when_it_beat_the_final_weights(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from experiment.headline import train_headline
+
+    lines = train_headline(_summary(0.0, 1.0), tmp_path)
+    assert "final weights: 0% success" in lines[-2]
+    assert "did better" in lines[-1] and "100% success" in lines[-1]
+    assert str(tmp_path / "checkpoints" / "best.safetensors") in lines[-1]
+    # Not when best was no better (the final weights are the best point, say).
+    assert not any("did better" in line for line in train_headline(_summary(1.0, 1.0), tmp_path))
+    assert not any("did better" in line for line in train_headline(_summary(0.5, None), tmp_path))
+
+
+def test_the_headline_does_not_count_the_evaluators_wait_as_training(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from experiment.headline import train_headline
+
+    first = train_headline(_summary(1.0, None, after=183.0), tmp_path)[0]
+    assert "in 238 s; the evaluator finished 183 s after the training" in first
+    assert "433 s in all" in first
+    assert "evaluator" not in train_headline(_summary(1.0, None, after=0.2), tmp_path)[0]
