@@ -17,6 +17,7 @@ from experiment.config import config_hash, save_config
 from experiment.design import Run
 from experiment.run import DONE, ROOT
 from protocol.checkpoint import foreign_entries
+from experiment.tally import Overall, frames_done, run_frames
 from protocol.progress import ProgressLine
 
 class ExperimentRefused(RuntimeError):
@@ -96,46 +97,40 @@ def _start(run: Run, on_ray: OnRay | None = None):  # type: ignore[no-untyped-de
 
 
 def execute(runs: list[Run], parallel: int, progress: ProgressLine,
-            on_ray: OnRay | None = None) -> list[str]:
+            on_ray: OnRay | None = None, overall: Overall | None = None) -> list[str]:
     """Run every run not yet complete, ``parallel`` at a time (here, or as Ray tasks with
     ``on_ray``); returns the names that failed. ExperimentRefused first if that would destroy
-    anything that is not an incomplete run's."""
+    anything that is not an incomplete run's. ``overall``: the experiment's phases, ``runs``
+    one of them, for a count and an ETA over all of them (``experiment/tally.py``)."""
     check_safe(runs)
+    overall = overall or Overall([("runs", runs)])
     todo = [run for run in runs if not run.done]
-    total, skipped = len(runs), len(runs) - len(todo)
     running: dict[str, tuple[Run, subprocess.Popen, float]] = {}
-    durations: list[float] = []
+    began: dict[str, float] = {}  # [wall s] each run's start, to time it by its learner's files
     failed: list[str] = []
-    started = time.monotonic()
     try:
         while todo or running:
             while todo and len(running) < parallel:
                 run = todo.pop(0)
                 running[run.name] = (run, _start(run, on_ray), time.monotonic())
+                began[run.name] = time.time()
             for name, (run, proc, t0) in list(running.items()):
                 if proc.poll() is not None:
                     del running[name]
                     if proc.returncode == 0 and run.done:
-                        durations.append(time.monotonic() - t0)
+                        overall.complete(run, began[name])
                         # A complete run is never resumed: its learner states (two replays'
                         # worth) would only fill the disk, 31 runs over.
                         shutil.rmtree(run.run_dir / "state", ignore_errors=True)
                     else:
                         failed.append(name)
+                        overall.failed += 1
                         progress.close()
                         why = getattr(proc, "error", "")  # a Ray task's own failure
                         print(f"experiment: run {name} failed (exit {proc.returncode}); "
                               f"see {run.run_dir / 'train.log'}" + (f"; {why}" if why else ""),
                               flush=True)
-            done = total - len(todo) - len(running)
-            mean = float(np.mean(durations)) if durations else _projected(running)
-            left = (len(todo) + len(running)) * mean / parallel
-            eta = "?" if np.isnan(left) else time.strftime("%M:%S", time.gmtime(left)) \
-                if left < 3600 else f"{left / 3600:.1f} h"
-            progress.update(
-                f"experiment | runs {done}/{total} done ({skipped} skipped, {len(failed)} failed)"
-                f" | running: {', '.join(running) or '-'} | elapsed "
-                f"{time.strftime('%H:%M:%S', time.gmtime(time.monotonic() - started))} | left ~{eta}")
+            progress.update(overall.line(runs, running, todo, parallel))
             time.sleep(0.5)
     except KeyboardInterrupt:
         for _, proc, _ in running.values():
@@ -151,25 +146,8 @@ def execute(runs: list[Run], parallel: int, progress: ProgressLine,
     return failed
 
 
-def _frames_done(run_dir: Path) -> int:
-    """The frames a running run's learner has processed, from its metrics file's last line."""
-    path = run_dir / "learner_metrics.jsonl"
-    try:
-        with path.open("rb") as f:
-            f.seek(max(path.stat().st_size - 8192, 0))
-            last = f.read().splitlines()[-1]
-        return int(json.loads(last)["frames"])
-    except (OSError, IndexError, ValueError, KeyError, TypeError):
-        return 0
-
-
 def _projected(running: dict) -> float:  # type: ignore[type-arg]
     """[s] a run's length before any has ended, from how far the running ones have got (NaN
-    until one has processed 5% of its frames)."""
-    guesses = []
-    for run, _, t0 in running.values():
-        total = run.config.total_frames * run.config.learner.games
-        frames = _frames_done(run.run_dir)
-        if total and frames >= 0.05 * total:
-            guesses.append((time.monotonic() - t0) * total / frames)
-    return float(np.median(guesses)) if guesses else float("nan")
+    until one has processed 5% of its frames): :meth:`Overall.pace` times its frames."""
+    runs = [run for run, _, _ in running.values()]
+    return Overall([]).pace(running) * run_frames(runs[0]) if runs else float("nan")

@@ -29,6 +29,7 @@ from experiment.design import (
     PROFILES, ExperimentProfile, Run, TargetTask, budget, configurations, plan,
 )
 from experiment.execute import ExperimentRefused, OnRay, check_safe, execute
+from experiment.tally import Overall
 from experiment.levels import expert_digest, expert_summary, task_levels
 from learner.config import DEFAULT_DEVICE
 from protocol.checkpoint import CheckpointError
@@ -147,8 +148,10 @@ def run_experiment(exp_dir: Path, profile_name: str | ExperimentProfile = "quick
                 print(" ".join(shlex.quote(arg) for arg in run.command("python", DEFAULT_DEVICE)))
         print(f"# then: python launch.py report {shlex.quote(str(exp_dir))}")
         return []
+    # One count and one ETA over both phases (experiment/tally.py).
+    overall = Overall([("experts", own), ("target runs", runs)] if own else [("runs", runs)])
     if own:
-        failed = execute(own, parallel, line, on_ray)
+        failed = execute(own, parallel, line, on_ray, overall)
         if failed:
             return failed
     for path in experts:
@@ -173,4 +176,4 @@ def run_experiment(exp_dir: Path, profile_name: str | ExperimentProfile = "quick
         if task not in levels:
             levels[task] = task_levels(task, n_rays)
     write_manifest(exp_dir, profile, tasks, experts, student_init, command, experts_eval, levels)
-    return execute(runs, parallel, line, on_ray)
+    return execute(runs, parallel, line, on_ray, overall)
