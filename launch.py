@@ -318,7 +318,7 @@ def game(choice: ConfigChoice, connect: str, index: int, record_dir: Path | None
 @click.option("--n-rays", type=click.IntRange(min=4), default=DEFAULT_N_RAYS, show_default=True,
               help="Rays, for a rays network.")
 def evaluate(checkpoint, task, episodes, seed, n_rays) -> None:  # type: ignore[no-untyped-def]
-    """Run greedy episodes with a saved network (numpy only) and print the success rate."""
+    """Run greedy episodes with a saved network (or a learner state's) and print the success rate."""
     from experiment.evaluate import evaluate as run_evaluate
     from protocol.checkpoint import CheckpointError
 

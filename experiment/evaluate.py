@@ -234,11 +234,13 @@ def play(arch: ArchSpec, params: Mapping[str, np.ndarray], task: str = "source",
 
 def evaluate(checkpoint: Path, task: str = "source", episodes: int = 100, seed: int = EVAL_SEED,
              n_rays: int = DEFAULT_N_RAYS, record_dir: Path | None = None) -> dict[str, object]:
-    """:func:`play` of a checkpoint file. With ``record_dir`` (a run directory) every episode is
-    recorded there as an "eval" replay."""
+    """:func:`play` of a checkpoint file, or of a learner state's online network; a missing one
+    names what its run holds instead (``experiment/candidates.py``). With ``record_dir`` (a run
+    directory) every episode is recorded there as an "eval" replay."""
+    from experiment.candidates import load_network
     from game.recording import EpisodeRecorder
 
-    arch, params, _ = load_weights(Path(checkpoint))
+    arch, params, _ = load_network(Path(checkpoint))
     obs_mode = obs_mode_of(arch.name)
     check_fits(arch.in_shape, obs_mode, n_rays, Path(checkpoint))
     recorder = EpisodeRecorder(record_dir, 1, task=task, obs=obs_mode, n_rays=n_rays) \
