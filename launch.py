@@ -28,8 +28,8 @@ from experiment.commands import conformance, experiment, report  # noqa: E402
 from experiment.evaluate import EVAL_SEED  # noqa: E402
 from experiment.options import (  # noqa: E402
     TASK_NAMES, Commands, backend_option, build_security, config_options, device_option, fail,
-    insecure_option, key_path, no_auth_option, portable_kernels_option, progress_option, resolve,
-    resume_option, run_dir_option, warn_unauthenticated,
+    game_refused, insecure_option, key_path, no_auth_option, portable_kernels_option,
+    progress_option, resolve, resume_option, run_dir_option, warn_unauthenticated,
 )
 from experiment.replay import replay  # noqa: E402
 from experiment.settings import ConfigChoice, ProcessSettings  # noqa: E402
@@ -297,7 +297,7 @@ def game(choice: ConfigChoice, connect: str, index: int, record_dir: Path | None
     try:
         summary = run_game(config, index=index, settings=settings)
     except (PeerTimeout, RemoteError, RuntimeError, ValueError, ProtocolError) as exc:
-        fail(f"game: {exc}")
+        fail(game_refused(exc, config))
     except zmq.ZMQError as exc:  # an endpoint the system refuses (no such ipc directory, ...)
         fail(f"game: cannot connect to {connect}: {exc.strerror}")
     except KeyboardInterrupt:

@@ -195,3 +195,24 @@ def build_security(role: str, keys: Path | None, peer: tuple[Path, ...] | Path |
     # --allow-keys is repeatable (a tuple), --server-key one file.
     return Security(ServerKeys(keys, tuple(peer)) if role == "bind"  # type: ignore[arg-type]
                     else ClientKeys(keys, peer), insecure=insecure)  # type: ignore[arg-type]
+
+
+GAMES_CONFIG = "THE_GAMES_CONFIG"  # the learner's placeholder for the game's config, in a refusal
+
+
+def game_refused(exc: Exception, config: RunConfig) -> str:
+    """A game's failure message; for a learner that refused the game's config (its hint names
+    ``config-diff RUN/config.json THE_GAMES_CONFIG``, a file the learner cannot know), the
+    game's resolved config is written to a file of the temporary directory named by its hash,
+    and the hint names that file, so that it can be run as it stands."""
+    error = getattr(exc, "error", None)  # protocol.transport.RemoteError's Error message
+    if error is None or getattr(error, "code", "") != "mismatch" or GAMES_CONFIG not in error.message:
+        return f"game: {exc}"
+    import shlex
+    import tempfile
+
+    from experiment.config import config_hash, save_config
+
+    path = Path(tempfile.gettempdir()) / f"trl-game-config-{config_hash(config)}.json"
+    save_config(config, path)
+    return f"game: the learner refused this game: {error.message.replace(GAMES_CONFIG, shlex.quote(str(path)))}"

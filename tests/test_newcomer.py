@@ -117,3 +117,34 @@ def test_the_headline_does_not_count_the_evaluators_wait_as_training(tmp_path) -
     assert "in 238 s; the evaluator finished 183 s after the training" in first
     assert "433 s in all" in first
     assert "evaluator" not in train_headline(_summary(1.0, None, after=0.2), tmp_path)[0]
+
+
+# --------------------------------------------------------------------- the config-mismatch hint
+def test_a_refused_games_hint_names_a_config_file_that_exists(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    import shlex
+    import tempfile
+
+    from click.testing import CliRunner
+
+    from experiment.config import config_hash, save_config, with_overrides
+    from experiment.options import game_refused
+    from launch import cli
+    from protocol.messages import Error
+    from protocol.transport import RemoteError
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    learners = quick_profile()
+    save_config(learners, tmp_path / "config.json")
+    games = with_overrides(learners, seed=5)
+    refusal = RemoteError(Error(code="mismatch", in_reply_to="hello", message=(
+        f"config hash differs: game {config_hash(games)}, learner {config_hash(learners)}; start "
+        f"both from the same config (the fields that differ: launch.py config-diff "
+        f"{tmp_path / 'config.json'} THE_GAMES_CONFIG)")))
+    said = game_refused(refusal, games)
+    assert "THE_GAMES_CONFIG" not in said
+    command = shlex.split(said.split("launch.py ", 1)[1].rstrip(")"))
+    result = CliRunner().invoke(cli, command)  # the hint, run as it stands
+    assert result.exit_code == 0, result.output
+    assert "seed: 0 -> 5" in result.output, result.output
+    # Any other failure is passed on as it was.
+    assert game_refused(ValueError("no"), games) == "game: no"
