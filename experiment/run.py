@@ -363,12 +363,13 @@ def _train(config: RunConfig, run_dir: Path, settings: ProcessSettings, lock: An
         # Below the game and the learner in CPU priority: it catches up when they leave time.
         # No idle limit: train watches its children (and they their parent).
         procs["evaluator"] = launch_child(["evaluator", str(run_dir), "--nice", "10",
-                                     "--idle-timeout", "0"])
+                                           "--idle-timeout", "0"])
     from experiment.waiting import Wall, wait_for
 
     failure, wall = "", Wall()
-    try:
-        failure, wall = wait_for(procs, run_dir, ProgressLine(settings.progress))
+    try:  # an evaluator left behind when the training ends goes on un-niced (waiting.py)
+        failure, wall = wait_for(procs, run_dir, ProgressLine(settings.progress), unniced=lambda:
+                                 launch_child(["evaluator", str(run_dir), "--idle-timeout", "0"]))
     except KeyboardInterrupt:
         failure = "interrupted; the processes were stopped"
     finally:

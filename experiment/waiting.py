@@ -7,12 +7,23 @@ finished, sometimes for minutes. Those minutes are not training: :class:`Wall` k
 (the training's seconds, then the evaluator's after it), and while ``train`` waits for the
 evaluator its progress line says so, with the snapshots left and, once one has been played
 during the wait, how long the rest should take.
+
+Once the training is over, nothing of the run's is left for the evaluator to yield to; only
+other work on the machine, against which its lower priority would starve it (at nice 10 it gets
+about a tenth of an ordinary process's share). So, with ``unniced`` and at least UNNICE_AT
+snapshots still to start, the evaluator is stopped and started again at the ordinary priority.
+What that loses is the point it was playing, which the new one plays again (the evaluator's
+crash rules, ``experiment/evaluator.py``: a claimed snapshot goes back into the queue, a point's
+line is written only once it is whole); what it changes is when the curve is done, never what
+it holds.
 """
 
 from __future__ import annotations
 
 import subprocess
+import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,6 +31,7 @@ from protocol.checkpoint import EVAL_DIR, snapshots
 from protocol.progress import ProgressLine
 
 EVALUATOR = "evaluator"  # the name of the evaluator among train's children
+UNNICE_AT = 2  # snapshots not yet started, at least, for the evaluator to be started again
 
 
 @dataclass
@@ -30,6 +42,19 @@ class Wall:
 
     training: float = 0.0
     evaluator_after: float = 0.0
+
+
+def unnice(procs: dict[str, subprocess.Popen], start: Callable[[], subprocess.Popen],
+           grace: float = 5.0) -> None:
+    """Stop the evaluator of ``procs`` and put ``start()``, its successor, in its place."""
+    old = procs[EVALUATOR]
+    old.terminate()
+    try:
+        old.wait(grace)
+    except subprocess.TimeoutExpired:
+        old.kill()
+        old.wait()
+    procs[EVALUATOR] = start()
 
 
 def snapshots_left(run_dir: Path) -> int:
@@ -49,9 +74,12 @@ def evaluator_line(left: int, waited: float, played: int) -> str:
 
 
 def wait_for(procs: dict[str, subprocess.Popen], run_dir: Path, progress: ProgressLine,
-             poll: float = 0.1) -> tuple[str, Wall]:
+             poll: float = 0.1, unniced: Callable[[], subprocess.Popen] | None = None
+             ) -> tuple[str, Wall]:
     """Until every child has exited (each has timeouts of its own, so this ends) or one has
-    failed; returns (the failure, "" if none, and the wall times). KeyboardInterrupt passes."""
+    failed; returns (the failure, "" if none, and the wall times). ``unniced`` starts an
+    evaluator at the ordinary priority, to take over from a niced one that has fallen behind
+    when the training ends. KeyboardInterrupt passes."""
     started = time.monotonic()
     wall = Wall()
     training_over: float | None = None
@@ -69,6 +97,14 @@ def wait_for(procs: dict[str, subprocess.Popen], run_dir: Path, progress: Progre
                                          if name != EVALUATOR):
             training_over, left_then = now, snapshots_left(run_dir)
             wall.training = now - started
+            if unniced is not None and codes.get(EVALUATOR) is None and \
+                    len(snapshots(run_dir)) >= UNNICE_AT:
+                progress.close()
+                print(f"train: the training is over, and the evaluator has {left_then} snapshots "
+                      f"left: it goes on at the ordinary CPU priority", file=sys.stderr,
+                      flush=True)
+                unnice(procs, unniced)
+                continue
         if all(code == 0 for code in codes.values()):
             wall.evaluator_after = now - training_over if training_over is not None else 0.0
             if wall.evaluator_after >= 1.0:

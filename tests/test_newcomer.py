@@ -41,8 +41,16 @@ class FakeChild:
     def __init__(self, until, code: int = 0) -> None:  # type: ignore[no-untyped-def]
         self.until, self.code = until, code
 
+        self.terminated = False
+
     def poll(self) -> int | None:
         return self.code if self.until() else None
+
+    def terminate(self) -> None:
+        self.terminated, self.code, self.until = True, -15, lambda: True
+
+    def wait(self, timeout: float | None = None) -> int:
+        return self.code
 
 
 def test_train_says_it_waits_for_the_evaluator_and_keeps_that_time_apart(tmp_path) -> None:  # type: ignore[no-untyped-def]
@@ -69,6 +77,38 @@ def test_train_says_it_waits_for_the_evaluator_and_keeps_that_time_apart(tmp_pat
     assert 0.3 <= wall.training < 1.0 and 1.0 <= wall.evaluator_after < 2.5
     said = out.getvalue()
     assert "waiting for the evaluator: 4 snapshots left" in said, said
+
+
+def test_an_evaluator_left_behind_goes_on_at_the_ordinary_priority(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    import time
+
+    from experiment.waiting import wait_for
+    from protocol.checkpoint import snapshot_path
+    from protocol.progress import ProgressLine
+
+    for frames in ((2_500, 5_000), (2_500,)):
+        run = tmp_path / str(len(frames))
+        (run / "eval").mkdir(parents=True)
+        for frame in frames:
+            snapshot_path(run, frame).write_bytes(b"")
+        niced = FakeChild(lambda: False)
+        started: list[FakeChild] = []
+
+        def unniced() -> FakeChild:
+            t0 = time.monotonic()
+            started.append(FakeChild(lambda: time.monotonic() - t0 > 0.2))
+            return started[-1]
+
+        procs = {"learner": FakeChild(lambda: True), "evaluator": niced}
+        if len(frames) == 1:  # one snapshot left: not worth the point it would lose
+            niced.until = (lambda t0: lambda: time.monotonic() - t0 > 0.2)(time.monotonic())
+        failure, _ = wait_for(procs, run, ProgressLine(False), poll=0.02, unniced=unniced)
+        assert failure == ""
+        if len(frames) == 2:
+            assert niced.terminated and procs["evaluator"] is started[0]
+            assert "it goes on at the ordinary CPU priority" in capsys.readouterr().err
+        else:
+            assert not niced.terminated and not started
 
 
 def test_a_failed_child_is_named_at_once(tmp_path) -> None:  # type: ignore[no-untyped-def]
