@@ -26,9 +26,8 @@ def train_headline(summary: dict[str, Any], run_dir: Path) -> list[str]:
     took = (f"trained {summary['frames']:,} frames, {summary['updates']:,} updates, "
             f"{summary['episodes']:,} episodes in {summary['seconds']:.0f} s")
     if after >= 1.0:  # not the training's time: the evaluator's, catching up
-        took += (f"; the evaluator finished {after:.0f} s after the training (it runs at a lower "
-                 f"CPU priority: a busy machine holds it up), {wall['training_s'] + after:.0f} s "
-                 "in all")
+        took += (f"; the evaluator finished {after:.0f} s after the training (it had fallen "
+                 f"behind at its lower CPU priority), {wall['training_s'] + after:.0f} s in all")
     lines = [took]
     curve = curve_line(run_dir)
     if curve:

@@ -64,13 +64,15 @@ def snapshots_left(run_dir: Path) -> int:
     return len(snapshots(run_dir)) + playing
 
 
-def evaluator_line(left: int, waited: float, played: int) -> str:
+def evaluator_line(left: int, waited: float, played: int, niced: bool = True) -> str:
     """The progress line while only the evaluator is running: ``left`` snapshots, ``played``
-    of them in the ``waited`` seconds since the training ended."""
+    of them in the ``waited`` seconds since the training ended; ``niced``: at its lower CPU
+    priority still (else started again at the ordinary one)."""
     eta = f", ~{left * waited / played:.0f} s more at this pace" if played and left else ""
+    why = "it runs at a lower CPU priority, so a busy machine slows it" if niced else \
+        "it fell behind the training and goes on at the ordinary CPU priority"
     return (f"train: the training is over; waiting for the evaluator: {left} snapshot"
-            f"{'' if left == 1 else 's'} left{eta} (waited {waited:.0f} s; it runs at a lower "
-            f"CPU priority, so a busy machine slows it)")
+            f"{'' if left == 1 else 's'} left{eta} (waited {waited:.0f} s; {why})")
 
 
 def wait_for(procs: dict[str, subprocess.Popen], run_dir: Path, progress: ProgressLine,
@@ -83,7 +85,7 @@ def wait_for(procs: dict[str, subprocess.Popen], run_dir: Path, progress: Progre
     started = time.monotonic()
     wall = Wall()
     training_over: float | None = None
-    left_then, said = 0, False
+    left_then, said, niced = 0, False, True
     while True:
         codes = {name: p.poll() for name, p in procs.items()}
         failed = {name: code for name, code in codes.items() if code not in (None, 0)}
@@ -104,6 +106,7 @@ def wait_for(procs: dict[str, subprocess.Popen], run_dir: Path, progress: Progre
                       f"left: it goes on at the ordinary CPU priority", file=sys.stderr,
                       flush=True)
                 unnice(procs, unniced)
+                niced = False
                 continue
         if all(code == 0 for code in codes.values()):
             wall.evaluator_after = now - training_over if training_over is not None else 0.0
@@ -114,7 +117,7 @@ def wait_for(procs: dict[str, subprocess.Popen], run_dir: Path, progress: Progre
             left = snapshots_left(run_dir)
             waited = now - training_over
             if waited >= 1.0:  # the evaluator's last point is usually a moment away: no line
-                progress.update(evaluator_line(left, waited, max(left_then - left, 0)),
+                progress.update(evaluator_line(left, waited, max(left_then - left, 0), niced),
                                 force=not said)  # at once in a log file too, then every 10 s
                 said = True
         time.sleep(poll)

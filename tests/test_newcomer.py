@@ -126,6 +126,8 @@ def test_the_evaluator_line_gives_a_pace_once_a_point_was_played_in_the_wait() -
     assert "~" not in evaluator_line(9, 30.0, 0)
     assert "9 snapshots left, ~90 s more" in evaluator_line(9, 30.0, 3)
     assert "1 snapshot left" in evaluator_line(1, 5.0, 0)
+    assert "lower CPU priority" in evaluator_line(1, 5.0, 0)
+    assert "goes on at the ordinary CPU priority" in evaluator_line(1, 5.0, 0, niced=False)
 
 
 # --------------------------------------------------------------------- the end-of-train headline
