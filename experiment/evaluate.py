@@ -46,7 +46,7 @@ from game.env import CollisionAvoidanceEnv, observation_shape
 from game.policy import greedy
 from game.rays import DEFAULT_N_RAYS
 from game.world import N_ACTIONS, Layout, Task, get_task, sample_layout
-from protocol.checkpoint import CheckpointError, load_weights
+from protocol.checkpoint import CheckpointError
 from protocol.models import CNNS, ArchSpec, check_params, forward, forward_rows
 
 # Layouts of a greedy evaluation unless told; a run's final one plays on its seed plus this.

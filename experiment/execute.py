@@ -11,13 +11,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from experiment.config import config_hash, save_config
 from experiment.design import Run
 from experiment.run import DONE, ROOT
 from protocol.checkpoint import foreign_entries
-from experiment.tally import Overall, frames_done, run_frames
+from experiment.tally import Overall, run_frames
 from protocol.progress import ProgressLine
 
 class ExperimentRefused(RuntimeError):
