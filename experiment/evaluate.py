@@ -46,7 +46,7 @@ from game.env import CollisionAvoidanceEnv, observation_shape
 from game.policy import greedy
 from game.rays import DEFAULT_N_RAYS
 from game.world import N_ACTIONS, Layout, Task, get_task, sample_layout
-from protocol.checkpoint import CheckpointError, load_weights
+from protocol.checkpoint import CheckpointError
 from protocol.models import CNNS, ArchSpec, check_params, forward, forward_rows
 
 # Layouts of a greedy evaluation unless told; a run's final one plays on its seed plus this.
@@ -234,11 +234,13 @@ def play(arch: ArchSpec, params: Mapping[str, np.ndarray], task: str = "source",
 
 def evaluate(checkpoint: Path, task: str = "source", episodes: int = 100, seed: int = EVAL_SEED,
              n_rays: int = DEFAULT_N_RAYS, record_dir: Path | None = None) -> dict[str, object]:
-    """:func:`play` of a checkpoint file. With ``record_dir`` (a run directory) every episode is
-    recorded there as an "eval" replay."""
+    """:func:`play` of a checkpoint file, or of a learner state's online network; a missing one
+    names what its run holds instead (``experiment/candidates.py``). With ``record_dir`` (a run
+    directory) every episode is recorded there as an "eval" replay."""
+    from experiment.candidates import load_network
     from game.recording import EpisodeRecorder
 
-    arch, params, _ = load_weights(Path(checkpoint))
+    arch, params, _ = load_network(Path(checkpoint))
     obs_mode = obs_mode_of(arch.name)
     check_fits(arch.in_shape, obs_mode, n_rays, Path(checkpoint))
     recorder = EpisodeRecorder(record_dir, 1, task=task, obs=obs_mode, n_rays=n_rays) \
