@@ -138,7 +138,11 @@ class ConnectionGate:
         fd = event["value"]
         with self._lock:
             if event["event"] == zmq.EVENT_ACCEPTED:
-                self.conns[fd] = _Conn(time.monotonic())
+                known = self.conns.get(fd)
+                # The serve loop may have admitted it (a Welcome sent) before this thread heard
+                # of its accept: it stays admitted, or the game's own connection would be shut.
+                if known is None or known.identity is None:
+                    self.conns[fd] = _Conn(time.monotonic())
                 self.peak = max(self.peak, len(self.conns))
             else:
                 conn = self.conns.pop(fd, None)
