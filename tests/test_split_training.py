@@ -233,13 +233,21 @@ def test_pixels_run_end_to_end_on_the_cpu(tmp_path, network, conv1):
     config = short_config(**{"env.obs": "pixels", "total_frames": 400,
                              "learner.learning_starts": 200, "learner.train_period": 4,
                              "acting.weight_period": 100, "acting.weight_lag": 100,
-                             "eval.final_episodes": 1, "learner.dqn.network": network})
+                             "eval.final_episodes": 1, "learner.dqn.network": network,
+                             # The end of the run is an evaluation point too (the evaluator's):
+                             # one greedy episode, not the quick profile's 50, one at a time
+                             # through the CNN; the test reads the final evaluation's.
+                             "eval.episodes": 1})
     summary = train(config, tmp_path / "px", device="cpu", progress=False)
     assert summary["frames"] == 400 and summary["updates"] == len(range(200, 401, 4))
     arch, params, _ = load_weights(tmp_path / "px" / "checkpoints" / "final.safetensors")
     assert arch.name == {"auto": "mnih2013_dueling_cnn"}.get(network, network)
     assert params["conv1.weight"].shape == conv1
     assert np.isfinite(summary["eval"]["mean_return"])
+    # The evaluator played the pixels network at the run's end, with the learner's update count.
+    points = [json.loads(line) for line in (tmp_path / "px" / "eval.jsonl").open()]
+    assert [(p["frame"], p["updates"], p["episodes"]) for p in points] == [
+        (400, summary["updates"], 1)]
 
 
 def test_async_mode_trains_end_to_end(tmp_path):
