@@ -11,11 +11,13 @@ from pathlib import Path
 import pytest
 
 from experiment.config import quick_profile, with_overrides
-from experiment.design import ExperimentProfile, TargetTask
+from experiment.design import ExperimentProfile, TargetTask, budget
 from experiment.experiment import run_experiment
 from protocol.provenance import MACHINE_FILE, describe, kernel_set
 
-TINY = ExperimentProfile("tiny", 0.001, 2, with_overrides(quick_profile(), **{
+# Frame scale 0.0004: each target run has 1,720 frames (learning from frame 300, ε annealed by
+# frame 400, every T_tran of 60 .. 400 frames within the run), 5 evaluation points.
+TINY = ExperimentProfile("tiny", 0.0004, 2, with_overrides(quick_profile(), **{
     "total_frames": 1_500, "learner.learning_starts": 300, "acting.weight_period": 100,
     "acting.weight_lag": 100, "acting.send_batch": 50, "eval.final_episodes": 5,
     "eval.period": 500, "eval.episodes": 5}), "numpy-dqn", experts=2,
@@ -82,7 +84,7 @@ def test_every_run_is_complete_with_its_branches(tiny):
                 frames = [json.loads(line)["frame"] for line in (run / "eval.jsonl").open()]
                 total = json.loads((run / "learner_summary.json").read_text())["frames"]
                 period = config["eval"]["period"]
-                assert period == 4_300 // 5
+                assert period == budget(TINY) // 5 and total == budget(TINY)
                 # every period, and the run's last frame (when it is not a multiple)
                 assert frames == list(range(period, total + 1, period)) + (
                     [total] if total % period else [])
