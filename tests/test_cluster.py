@@ -64,12 +64,14 @@ from experiment.design import ExperimentProfile, TargetTask
 # The expert's and the tasks' reference levels from 10 episodes, not 300: the runs are the test.
 E.expert_summary = functools.partial(E.expert_summary, episodes=10)
 E.task_levels = functools.partial(E.task_levels, episodes=10)
-# One expert, then the six configurations with one seed each, 400 frames a run.
-TINY = ExperimentProfile("tiny", 0.001, 1, with_overrides(quick_profile(), **{
+# One expert of 400 frames, then the six configurations with one seed each: frame scale 0.0002,
+# so 860 frames a target run (learning from frame 200, every T_tran of 30 .. 200 frames inside
+# it), with 5 evaluation points.
+TINY = ExperimentProfile("tiny", 0.0002, 1, with_overrides(quick_profile(), **{
     "total_frames": 400, "learner.learning_starts": 200, "eval.period": 400,
     "eval.episodes": 2, "acting.weight_period": 100,
     "acting.weight_lag": 100, "acting.send_batch": 50, "eval.final_episodes": 3}),
-    "numpy-dqn", experts=1)
+    "numpy-dqn", experts=1, eval_points=5)
 """
 
 
@@ -108,6 +110,8 @@ def test_a_tiny_experiment_on_ray_is_the_same_as_without(tmp_path: Path) -> None
         ours, theirs = tmp_path / "ray" / run, tmp_path / "local" / run
         assert (theirs / "DONE").is_file()
         assert (ours / "episodes.jsonl").read_text() == (theirs / "episodes.jsonl").read_text(), run
+        # and the same evaluation points (no timings in them: byte-identical for the same run)
+        assert (ours / "eval.jsonl").read_text() == (theirs / "eval.jsonl").read_text(), run
         assert params_bytes(ours / "checkpoints" / "final.safetensors") == \
             params_bytes(theirs / "checkpoints" / "final.safetensors"), run
         # The target runs name their expert by path: the same file under each directory.
