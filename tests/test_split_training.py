@@ -159,16 +159,21 @@ def test_a_game_waiting_for_its_learner_says_so(monkeypatch, capsys):
 
 
 def test_a_learner_waiting_for_its_games_says_so(tmp_path):
-    config = with_overrides(short_config(), **{"learner.join_timeout": 17.0})
+    config = with_overrides(short_config(), **{"learner.join_timeout": 3.0})
     save_config(config, tmp_path / "c.json")
     endpoint = free_endpoint()
-    out = subprocess.run([sys.executable, "launch.py", "learner", "--config",
+    # launch.py's learner command, with the learner's notice every 1 s rather than every 15 s
+    # (learner.server.WAIT_NOTICE), as the game's test above shortens the game's.
+    launch = ("import sys, learner.server; learner.server.WAIT_NOTICE = 1.0; from launch import cli;"
+              "cli(sys.argv[1:], prog_name='launch.py')")
+    out = subprocess.run([sys.executable, "-c", launch, "learner", "--config",
                           str(tmp_path / "c.json"), "--run-dir", str(tmp_path / "run"),
                           "--endpoint", endpoint, "--backend", "numpy-dqn", "--no-progress"],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 1
-    assert f"learner: waiting for a game on {endpoint} (15 of 17 s)" in out.stderr
-    assert f"no game connected for 17 s on {endpoint}" in out.stderr
+    assert f"learner: waiting for a game on {endpoint} (1 of 3 s)" in out.stderr
+    assert f"learner: waiting for a game on {endpoint} (2 of 3 s)" in out.stderr
+    assert f"no game connected for 3 s on {endpoint}" in out.stderr
 
 
 def test_train_reports_a_dead_child_and_leaves_no_orphan(tmp_path):
