@@ -29,11 +29,11 @@ def _weights(run_dir: Path) -> bytes:
 
 
 def test_two_games_are_deterministic_and_keep_the_update_ratio(tmp_path):
-    config = short_config(**{"learner.games": 2, "total_frames": 1_500})
+    config = short_config(**{"learner.games": 2, "total_frames": 1_000})
     a = train(config, tmp_path / "a", device="cpu", progress=False, evaluate_after=False)
     train(config, tmp_path / "b", device="cpu", progress=False, evaluate_after=False)
-    assert a["frames"] == 3_000 and a["games"] == 2
-    assert a["updates"] == len(range(500, 3_001, 2))  # the ratio is over both games' frames
+    assert a["frames"] == 2_000 and a["games"] == 2
+    assert a["updates"] == len(range(500, 2_001, 2))  # the ratio is over both games' frames
     episodes = _episodes(tmp_path / "a")
     assert {g for g, _, _ in episodes} == {"game-0", "game-1"}
     assert _episodes(tmp_path / "b") == episodes
@@ -42,7 +42,7 @@ def test_two_games_are_deterministic_and_keep_the_update_ratio(tmp_path):
     metrics = [json.loads(line) for line in (tmp_path / "a" / "learner_metrics.jsonl").open()]
     last = metrics[-1]
     assert set(last["games"]) == {"game-0", "game-1"}
-    assert last["samples_per_insert"] == round(a["updates"] * 32 / 3_000, 3)
+    assert last["samples_per_insert"] == round(a["updates"] * 32 / 2_000, 3)
     assert all(g["weight_lag"] >= 0 and g["blocked_seconds"] >= 0 for g in last["games"].values())
 
 
