@@ -159,16 +159,21 @@ def test_a_game_waiting_for_its_learner_says_so(monkeypatch, capsys):
 
 
 def test_a_learner_waiting_for_its_games_says_so(tmp_path):
-    config = with_overrides(short_config(), **{"learner.join_timeout": 17.0})
+    config = with_overrides(short_config(), **{"learner.join_timeout": 3.0})
     save_config(config, tmp_path / "c.json")
     endpoint = free_endpoint()
-    out = subprocess.run([sys.executable, "launch.py", "learner", "--config",
+    # launch.py's learner command, with the learner's notice every 1 s rather than every 15 s
+    # (learner.server.WAIT_NOTICE), as the game's test above shortens the game's.
+    launch = ("import sys, learner.server; learner.server.WAIT_NOTICE = 1.0; from launch import cli;"
+              "cli(sys.argv[1:], prog_name='launch.py')")
+    out = subprocess.run([sys.executable, "-c", launch, "learner", "--config",
                           str(tmp_path / "c.json"), "--run-dir", str(tmp_path / "run"),
                           "--endpoint", endpoint, "--backend", "numpy-dqn", "--no-progress"],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 1
-    assert f"learner: waiting for a game on {endpoint} (15 of 17 s)" in out.stderr
-    assert f"no game connected for 17 s on {endpoint}" in out.stderr
+    assert f"learner: waiting for a game on {endpoint} (1 of 3 s)" in out.stderr
+    assert f"learner: waiting for a game on {endpoint} (2 of 3 s)" in out.stderr
+    assert f"no game connected for 3 s on {endpoint}" in out.stderr
 
 
 def test_train_reports_a_dead_child_and_leaves_no_orphan(tmp_path):
@@ -233,13 +238,21 @@ def test_pixels_run_end_to_end_on_the_cpu(tmp_path, network, conv1):
     config = short_config(**{"env.obs": "pixels", "total_frames": 400,
                              "learner.learning_starts": 200, "learner.train_period": 4,
                              "acting.weight_period": 100, "acting.weight_lag": 100,
-                             "eval.final_episodes": 1, "learner.dqn.network": network})
+                             "eval.final_episodes": 1, "learner.dqn.network": network,
+                             # The end of the run is an evaluation point too (the evaluator's):
+                             # one greedy episode, not the quick profile's 50, one at a time
+                             # through the CNN; the test reads the final evaluation's.
+                             "eval.episodes": 1})
     summary = train(config, tmp_path / "px", device="cpu", progress=False)
     assert summary["frames"] == 400 and summary["updates"] == len(range(200, 401, 4))
     arch, params, _ = load_weights(tmp_path / "px" / "checkpoints" / "final.safetensors")
     assert arch.name == {"auto": "mnih2013_dueling_cnn"}.get(network, network)
     assert params["conv1.weight"].shape == conv1
     assert np.isfinite(summary["eval"]["mean_return"])
+    # The evaluator played the pixels network at the run's end, with the learner's update count.
+    points = [json.loads(line) for line in (tmp_path / "px" / "eval.jsonl").open()]
+    assert [(p["frame"], p["updates"], p["episodes"]) for p in points] == [
+        (400, summary["updates"], 1)]
 
 
 def test_async_mode_trains_end_to_end(tmp_path):
