@@ -119,7 +119,7 @@ def test_judge_is_pure():
     assert collision(task, layout, 200.0, 100.0) is None
 
 
-@pytest.mark.parametrize("name", ["source", "target"])
+@pytest.mark.parametrize("name", sorted(TASKS))  # every shipped task, clutter too
 def test_layouts_never_overlap_start_goal_or_each_other(name):
     task = TASKS[name]
     rng = np.random.default_rng(123)
@@ -199,17 +199,24 @@ def _plan(world: World, horizon: int = 12) -> int:
     return best_action
 
 
-@pytest.mark.parametrize("name", ["source", "target"])
+@pytest.mark.parametrize("name", sorted(TASKS))  # every shipped task, clutter too
 def test_every_layout_is_solvable_well_within_the_step_limit(name):
-    """The step limit (300) leaves room: a scripted driver reaches the goal around the obstacles."""
+    """The step limit (300) leaves room: a scripted driver reaches the goal around the obstacles,
+    looking 12 steps ahead or, where that drives it into a pocket (3 of 200 clutter layouts),
+    6. Every shipped task is checked, so a new one is too."""
     task = TASKS[name]
     rng = np.random.default_rng(0)
     lengths = []
     for _ in range(60):
-        world = World(task)
-        world.reset(rng)
-        while not world.done:
-            result = world.step(_plan(world))
-        assert result.outcome == "goal"
-        lengths.append(world.steps)
+        layout = sample_layout(task, rng)
+        shortest = None
+        for horizon in (12, 6):
+            world = World(task)
+            world.reset(rng, layout)
+            while not world.done:
+                result = world.step(_plan(world, horizon))
+            if result.outcome == "goal":
+                shortest = world.steps if shortest is None else min(shortest, world.steps)
+        assert shortest is not None, f"{name}: no driver reached the goal on {layout}"
+        lengths.append(shortest)
     assert max(lengths) * 3 <= task.step_limit
