@@ -22,7 +22,7 @@ from protocol.fields import DEFAULT_ENDPOINT
               default="quick", show_default=True,
               help="quick: rays, frame counts scaled by 0.015, 3 experts, 10 seeds on the target "
                    "task and 10 on the clutter task (numpy-dqn), about 66 min on 2 cores; smoke: "
-                   "the same schedules, 1 expert, 2 seeds, target task only, 7 min; pixels: the "
+                   "the same schedules, 1 expert, 2 seeds, target task only, 5.5 min; pixels: the "
                    "quick schedules on pixels with the paper's network, 1 expert, 3 seeds "
                    "(torch-dqn), about 3 h on 2 cores; paper: the paper's table, for a GPU and "
                    "days. Each is a spec file, experiment/specs/PROFILE.toml.")

@@ -121,11 +121,12 @@ def _keys(path: Path, where: str, table: Any, schema: dict, required: tuple) -> 
             raise SpecError(f"spec {path}: {where}{key} must be a {want}, got {value!r}")
 
 
-# The shipped experiments: each is its spec file, experiment/specs/NAME.toml (named here, so that
-# the CLI offers them without parsing any). numpy-dqn (quick, smoke): the same dueling double DQN
-# (a parity test holds it to torch's), about twice as many updates/s as torch for the rays MLP on
-# one CPU thread.
-PROFILE_NAMES = ("quick", "smoke", "pixels", "paper")
+# The shipped experiments: each is its spec file, experiment/specs/NAME.toml, and the list is
+# the folder's (a file added there is a profile; none is parsed for the CLI to offer it), the
+# default first. numpy-dqn (quick, smoke): the same dueling double DQN (a parity test holds it to
+# torch's), 1.3x torch's updates/s for the rays MLP on one CPU thread (README "Speed").
+PROFILE_NAMES = tuple(sorted((path.stem for path in SPECS.glob("*.toml")),
+                             key=lambda name: (name != "quick", name)))
 
 
 def shipped(name: str) -> Path:
