@@ -161,7 +161,12 @@ def _load(path: Path) -> tuple[bytes, bytes | None]:
                          f"`python launch.py keys --out DIR --name NAME`)")
     try:
         return zmq.auth.load_certificate(path)
-    except (OSError, ValueError) as exc:
+    except OSError as exc:
+        if exc.errno in (errno.EMFILE, errno.ENFILE):  # the process, not the file
+            raise ValueError(f"could not read {path}: Too many open files (raise the limit on "
+                             f"open files (ulimit -n))") from None
+        raise ValueError(f"{path} is not a CURVE certificate: {exc}") from None
+    except ValueError as exc:
         raise ValueError(f"{path} is not a CURVE certificate: {exc}") from None
 
 
