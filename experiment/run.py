@@ -203,13 +203,14 @@ def run_game(config: RunConfig, endpoint: str | None = None, index: int = 0,
 # ------------------------------------------------------------------------------- train
 def launch_child(args: list[str], lock: Any = None, **popen: Any) -> subprocess.Popen:
     """``launch.py ARGS`` as a child that exits when this process is gone (watch_parent); with
-    ``lock`` (a held ``learner.lock.RunLock``), the child holds the run directory's lock too."""
+    ``lock`` (a held ``learner.lock.RunLock``), the child holds the run directory's lock too.
+    The child works in this process's directory, so that a relative run directory means the
+    same to both (``trl train`` of an installed package runs anywhere, not only at ROOT)."""
     env = dict(os.environ, **{PARENT_ENV: str(os.getpid())})
     if lock is not None:
         env.update(lock.child_env())
         popen["pass_fds"] = (lock.fd,)
-    return subprocess.Popen([sys.executable, str(ROOT / "launch.py"), *args], env=env, cwd=ROOT,
-                            **popen)
+    return subprocess.Popen([sys.executable, str(ROOT / "launch.py"), *args], env=env, **popen)
 
 
 def _stop(procs: dict[str, subprocess.Popen], grace: float = 5.0) -> None:

@@ -83,3 +83,13 @@ def demo(task: str, obs: str, episodes: int, seed: int) -> None:
         what = info["outcome"] + (f" ({info['collided_with']})" if info["collided_with"] else "")
         click.echo(f"episode {episode.index}: {what:20s} steps {info['steps']:4d}  return "
                    f"{episode.episode_return:8.1f}")
+    click.echo(NO_WINDOW, err=True)
+
+
+# demo draws nothing: game/render.py runs pygame on SDL's dummy video driver (headless, always),
+# so a newcomer who expects a window is told why there is none and how to see an agent drive.
+NO_WINDOW = ("demo: no window, with a display or without: the game draws off-screen (pygame on "
+             "SDL's dummy video driver), so these are random actions, in words. To watch an "
+             "agent drive, write a video: python launch.py replay --checkpoint "
+             "RUN_DIR/checkpoints/best.safetensors --task source --out agent.mp4 (or a recorded "
+             "episode: python launch.py replay RUN_DIR --list)")

@@ -28,8 +28,10 @@ def test_every_command_has_help(path):
 def test_demo_prints_one_line_per_episode():
     result = CliRunner().invoke(cli, ["demo", "--episodes", "3", "--seed", "1"])
     assert result.exit_code == 0
-    lines = result.output.strip().splitlines()
+    lines = result.stdout.strip().splitlines()
     assert len(lines) == 3 and all(line.startswith(f"episode {i}:") for i, line in enumerate(lines))
+    # It opens no window, and says so on stderr, with the command that shows an agent driving.
+    assert "no window" in result.stderr and "replay --checkpoint" in result.stderr
 
 
 def test_config_file_and_overrides_do_not_mix(tmp_path):
