@@ -71,20 +71,15 @@ from protocol.schedule import LATEST, WeightSchedule
 from protocol.transport import PeerLost, PeerTimeout
 
 WAIT_NOTICE = 15.0  # [s] a game waiting for its learner says so this often
-# [s] (at most; a quarter of reply_timeout if less) a game that waits for a reply and hears
-# nothing, not even the learner's repeated Ack, for this long reconnects.
-LIVENESS = 30.0
+LIVENESS = 30.0  # [s] silence (not even a repeated Ack) that makes a waiting game reconnect
 
 
 class Channel(Protocol):
     """What the uplink needs of a connection (``protocol.transport.GameChannel``, or a fake)."""
 
     def send(self, msg: Message) -> None: ...
-
     def poll(self, timeout_s: float) -> bool: ...
-
     def recv(self, timeout_s: float, waiting_for: str) -> Message: ...
-
     def close(self) -> None: ...
 
 
@@ -341,13 +336,12 @@ class Uplink:
                 try:
                     welcome = self._recv(WAIT_NOTICE, "the learner's welcome")
                 except PeerTimeout:
-                    # The whole wait, as the deadline counts it: the same total however many
+                    # The whole wait to the handshake's deadline: the same total however many
                     # handshakes it took (a retried one does not start the count again).
-                    now = time.monotonic()
                     self.progress.close()
                     print(f"game {self.game_id}: waiting for the learner at {self.endpoint} "
-                          f"({now - began:.0f} of {deadline - began:.0f} s)", file=sys.stderr,
-                          flush=True)
+                          f"({time.monotonic() - began:.0f} of "
+                          f"{round(self._deadline - began, 1):g} s)", file=sys.stderr, flush=True)
                     continue
             else:
                 welcome = self._recv(left, "the learner's welcome")
@@ -403,3 +397,4 @@ class Uplink:
                 self.requested.discard(version)
         else:
             raise RuntimeError(f"unexpected {msg.kind} message from the learner")
+
