@@ -43,7 +43,7 @@ def cli() -> None:
     process and a learner process."""
 
 
-@cli.command("config-diff")
+@cli.command("config-diff", short_help="The fields in which two config.json files differ.")
 @click.argument("first", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.argument("second", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 def config_diff(first: Path, second: Path) -> None:
@@ -60,7 +60,7 @@ def config_diff(first: Path, second: Path) -> None:
     click.echo("\n".join(lines) if lines else "the same config")
 
 
-@cli.command()
+@cli.command(short_help="Write a CURVE key pair for running across machines.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               default=Path("keys"), show_default=True, help="Directory to write the pair into.")
 @click.option("--name", required=True, help="Name of the pair, e.g. learner or game-0.")
@@ -84,7 +84,7 @@ def keys(out_dir: Path, name: str, force: bool) -> None:
                f"                       and the learner: --allow-keys {public} (or its directory)")
 
 
-@cli.command()
+@cli.command(short_help="Train one run: learner, game(s) and evaluator.")
 @config_options
 @run_dir_option
 @click.option("--endpoint", default=None, help="Endpoint the learner binds (default: a free "
@@ -138,7 +138,7 @@ def train(choice: ConfigChoice, run_dir: Path | None, endpoint: str | None, devi
     click.echo("\n".join(train_headline(summary, run_dir)))
 
 
-@cli.command()
+@cli.command(short_help="Start the learner process (by hand).")
 @config_options
 @run_dir_option
 @click.option("--endpoint", default=DEFAULT_ENDPOINT, show_default=True,
@@ -171,13 +171,14 @@ def learner(choice: ConfigChoice, run_dir: Path | None, endpoint: str, device: s
     only the games holding them (a game started with --config RUN_DIR/config.json, --run-dir
     RUN_DIR or --record-dir RUN_DIR finds its key there)."""
     from experiment.run import run_learner, watch_parent
-    from learner.backends import BACKENDS
+    from learner.backends import BACKENDS, DEFAULT_BACKEND, DESCRIPTIONS
     from learner.lock import RunLocked
     from learner.server import LearnerStopped
 
     if list_backends:
-        for name, target in sorted(BACKENDS.items()):
-            click.echo(f"{name:12s} {target}")
+        for name in sorted(BACKENDS):
+            default = " (the default)" if name == DEFAULT_BACKEND else ""
+            click.echo(f"{name:12s} {DESCRIPTIONS.get(name, '')}{default}")
         return
     config, run_dir, backend = resolve(choice, resume_dir, run_dir, backend)
     if backend not in BACKENDS:  # a resumed state's, which check_backend has not seen
@@ -234,7 +235,7 @@ def learner(choice: ConfigChoice, run_dir: Path | None, endpoint: str, device: s
                f"network: {run_dir / summary['final_checkpoint']}", err=True)
 
 
-@cli.command()
+@cli.command(short_help="Start the game process (by hand).")
 @config_options
 @click.option("--connect", default=DEFAULT_ENDPOINT, show_default=True,
               help="The learner's endpoint.")
@@ -306,7 +307,7 @@ def game(choice: ConfigChoice, connect: str, index: int, record_dir: Path | None
                f"{summary['resent']:,} transitions sent again", err=True)
 
 
-@cli.command()
+@cli.command(short_help="Evaluate a run's weights at its evaluation points.")
 @click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--follow/--no-follow", default=True, show_default=True,
               help="Wait for the learner's snapshots until it finishes (else: evaluate what is "

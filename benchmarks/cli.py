@@ -12,7 +12,7 @@ from experiment.options import device_option, fail
 from learner.backends import DEFAULT_BACKEND
 
 
-@click.group()
+@click.group(short_help="Benchmarks that print figures (medians of several runs).")
 def bench() -> None:
     """Benchmarks that print figures (medians of several runs), not pass/fail tests."""
 

@@ -38,6 +38,31 @@ def _run_dir_of(path: Path) -> Path:
         else path.parent
 
 
+def trained_task(path: Path) -> str | None:
+    """The task the network in ``path`` was trained on, from its run's config.json; None where
+    there is no readable one (a file copied out of its run)."""
+    try:
+        config = json.loads((_run_dir_of(path) / "config.json").read_text())
+        task = config["config"]["env"]["task"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return task if isinstance(task, str) else None
+
+
+DEFAULT_TASK_HELP = ("default: the task the checkpoint's run trained on (its config.json), else "
+                     "source, train's default")
+
+
+def task_for(checkpoint: Path, task: str | None) -> tuple[str, str]:
+    """(task, why) for ``evaluate`` and ``replay --checkpoint``, which share this default: the
+    given task, else the one the checkpoint was trained on, else source (train's default)."""
+    if task:
+        return task, ""
+    found = trained_task(checkpoint)
+    return (found, " (its run's task)") if found else ("source", " (the default: no run "
+                                                                  "config.json beside it)")
+
+
 def _states(run_dir: Path) -> list[Path]:
     folder = run_dir / "state"
     return sorted(folder.glob("state-" + "[0-9]" * 12 + ".safetensors")) if folder.is_dir() \

@@ -17,7 +17,7 @@ from experiment.spec import PROFILE_NAMES
 from protocol.fields import DEFAULT_ENDPOINT
 
 
-@click.command()
+@click.command(short_help="The paper's experiment: experts, runs, report.")
 @click.option("--profile", type=click.Choice(PROFILE_NAMES),
               default="quick", show_default=True,
               help="quick: rays, frame counts scaled by 0.015, 3 experts, 10 seeds on the target "
@@ -155,7 +155,7 @@ def _write_report(exp_dir: Path, resamples: int = 2000, out: Path | None = None,
     click.echo(f"report: {path}")
 
 
-@click.command()
+@click.command(short_help="REPORT.md, Figs. 6-8 and the claims of an experiment.")
 @click.argument("exp_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--resamples", type=click.IntRange(min=100), default=2000, show_default=True,
               help="Bootstrap resamples (and permutations of the variance test) per interval.")
@@ -172,7 +172,7 @@ def report(exp_dir, resamples, out, force) -> None:  # type: ignore[no-untyped-d
     _write_report(exp_dir, resamples, out, force)
 
 
-@click.group()
+@click.group(short_help="Check a learner or game endpoint against the protocol.")
 def conformance() -> None:
     """Check a learner or a game endpoint (yours, in any language) against the protocol."""
 

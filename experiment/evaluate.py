@@ -201,12 +201,14 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 
 def play(arch: ArchSpec, params: Mapping[str, np.ndarray], task: str = "source",
          episodes: int = 100, seed: int = EVAL_SEED, n_rays: int = DEFAULT_N_RAYS,
-         recorder=None, batched: bool = True) -> dict[str, object]:  # type: ignore[no-untyped-def]
+         recorder=None, batched: bool = True,
+         frames: int = 0) -> dict[str, object]:  # type: ignore[no-untyped-def]
     """Success rate, returns, lengths and outcome counts of ``episodes`` greedy episodes of the
     network ``(arch, params)`` on layouts drawn from ``seed``; each episode goes to
     ``recorder`` (a ``game.recording.EpisodeRecorder``) if one is given. A rays network plays
     its episodes together unless ``batched`` is False (the one-at-a-time reference; the same
-    episodes, see the module docstring)."""
+    episodes, see the module docstring). A recorded episode's ``frames`` is ``frames``: the
+    frames the network had been trained on (an evaluation episode acts on no run's clock)."""
     if batched and not arch.is_cnn:
         played: Iterator[Episode] | list[Episode] = play_greedy(arch, params, task, episodes,
                                                                 seed, n_rays)
@@ -217,7 +219,7 @@ def play(arch: ArchSpec, params: Mapping[str, np.ndarray], task: str = "source",
     returns, lengths = [], []
     for episode in played:
         if recorder:  # as an evaluation episode: ε 0, every step exploiting, no Q values kept
-            recorder.start(episode.index, 0, "eval", episode.layout)
+            recorder.start(episode.index, frames, "eval", episode.layout)
             for action, reward in zip(episode.actions, episode.rewards):
                 recorder.step(action, reward, 0.0, 0)
             recorder.end(episode.info["outcome"], episode.info["collided_with"],
@@ -240,13 +242,15 @@ def evaluate(checkpoint: Path, task: str = "source", episodes: int = 100, seed: 
     from experiment.candidates import load_network
     from game.recording import EpisodeRecorder
 
-    arch, params, _ = load_network(Path(checkpoint))
+    arch, params, meta = load_network(Path(checkpoint))
+    version = meta.get("version", "")  # the frames the weights were trained on, where it says
     obs_mode = obs_mode_of(arch.name)
     check_fits(arch.in_shape, obs_mode, n_rays, Path(checkpoint))
     recorder = EpisodeRecorder(record_dir, 1, task=task, obs=obs_mode, n_rays=n_rays) \
         if record_dir else None
     try:
-        result = play(arch, params, task, episodes, seed, n_rays, recorder)
+        result = play(arch, params, task, episodes, seed, n_rays, recorder,
+                      frames=int(version) if version.isdigit() else 0)
     finally:
         if recorder:
             recorder.close()

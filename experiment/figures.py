@@ -14,6 +14,8 @@ The x axis is the run's frames. Colours follow the paper: 150k yellow, 300k blue
 
 from __future__ import annotations
 
+import textwrap
+
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -84,8 +86,28 @@ def _no_data(ax: plt.Axes, what: str) -> None:
             transform=ax.transAxes, fontsize=11, color="0.3")
 
 
+def fit_titles(fig: plt.Figure) -> None:
+    """Rewrap the figure's title and the axes' titles that are wider than the figure (Fig. 7
+    with one panel is 5.8 inches wide): measured on the renderer, not guessed from a count."""
+    renderer = fig.canvas.get_renderer()
+    width = fig.bbox.width * 0.96
+    texts = [fig._suptitle] if fig._suptitle is not None else []
+    texts += [ax.title for ax in fig.axes if ax.get_visible()]
+    for text in texts:
+        content = text.get_text()
+        for _ in range(4):  # each pass wraps to the measured ratio; a few always suffice
+            extent = text.get_window_extent(renderer).width
+            if not content or extent <= width:
+                break
+            longest = max(len(line) for line in content.splitlines())
+            chars = max(10, int(longest * width / extent) - 1)
+            content = "\n".join(textwrap.fill(line, chars) for line in content.splitlines())
+            text.set_text(content)
+
+
 def _save(fig: plt.Figure, path: Path) -> Path:
     path = Path(path)
+    fit_titles(fig)
     fig.tight_layout()
     fig.savefig(path, dpi=DPI)
     plt.close(fig)

@@ -28,6 +28,9 @@ class PairedTest:
     p: float  # two-sided p-value of the test of no difference (see ``method``)
     seeds: int  # paired seeds used
     method: str  # "sign-flip" (exact: all 2^n patterns), "label permutation (Monte Carlo)", ...
+    # The smallest p the test can give at these seeds, whatever the data (its resolution): a
+    # sign-flip test's is 2 / 2^n, since the observed signs and their mirror tie. NaN: no test.
+    p_floor: float = float("nan")
 
     @property
     def direction(self) -> int:
@@ -52,6 +55,21 @@ def monte_carlo_p(null: np.ndarray, observed: float) -> float:
     among them, (1 + #{|null| >= |observed|}) / (1 + N), so that it is never 0."""
     hits = int(np.sum(np.abs(null) >= abs(observed) - 1e-12 * max(1.0, abs(observed))))
     return (1 + hits) / (1 + len(null))
+
+
+def sign_flip_floor(seeds: int) -> float:
+    """The smallest two-sided p of the sign-flip test at ``seeds`` seeds: the observed signs and
+    their mirror are 2 of the 2^n patterns (sampled beyond ``EXACT_UP_TO``: 1 / (1 + draws))."""
+    return 2.0 ** (1 - seeds) if seeds <= EXACT_UP_TO else max(2.0 ** (1 - seeds),
+                                                                1.0 / (1 + DRAWS))
+
+
+def permutation_floor(labels: int, seeds: int) -> float:
+    """The smallest p of :func:`group_difference`'s label permutation with ``labels`` = G + 1
+    configurations: the statistic depends only on which run of a seed carries the lone label,
+    so at best 1 of the labels^seeds assignments is as extreme as the observed one (about, as
+    the p is sampled: never below 1 / (1 + draws))."""
+    return max(float(labels) ** -seeds, 1.0 / (1 + DRAWS))
 
 
 def sign_flip_p(differences: np.ndarray, rng: np.random.Generator) -> float:
@@ -131,7 +149,8 @@ def mean_difference(x: np.ndarray, y: np.ndarray, rng: np.random.Generator,
         return NAN_TEST
     return PairedTest(float(d.mean()), paired_bootstrap([d], lambda v: float(v.mean()), rng, n),
                       sign_flip_p(d, rng), d.size,
-                      "sign-flip" if d.size <= EXACT_UP_TO else "sign-flip (Monte Carlo)")
+                      "sign-flip" if d.size <= EXACT_UP_TO else "sign-flip (Monte Carlo)",
+                      sign_flip_floor(d.size))
 
 
 def group_difference(group: np.ndarray, other: np.ndarray, rng: np.random.Generator,
@@ -155,7 +174,8 @@ def group_difference(group: np.ndarray, other: np.ndarray, rng: np.random.Genera
     interval = paired_bootstrap([group.T, other], lambda g, o: float((g.mean(axis=1) - o).mean()),
                                 rng, n)
     return PairedTest(estimate, interval, permutation_p(values, statistic, rng), other.size,
-                      "label permutation within seeds (Monte Carlo)")
+                      "label permutation within seeds (Monte Carlo)",
+                      permutation_floor(len(values), other.size))
 
 
 def speedup_test(config_times: np.ndarray, bootstrap_times: np.ndarray,
@@ -174,7 +194,7 @@ def speedup_test(config_times: np.ndarray, bootstrap_times: np.ndarray,
     difference = group_difference(c, b, rng, n)  # mean(config) − bootstrap: negative if faster
     return PairedTest(speedup(c.mean(axis=0), b),
                       paired_bootstrap([c.mean(axis=0), b], speedup, rng, n), difference.p,
-                      b.size, difference.method)
+                      b.size, difference.method, difference.p_floor)
 
 
 def spread(curves: np.ndarray) -> float:
@@ -208,7 +228,7 @@ def variance_test(groups: Sequence[np.ndarray], outer: Sequence[int], inner: Seq
     contrast = z[list(outer)].mean(axis=0) - z[list(inner)].mean(axis=0)
     test = mean_difference(contrast, np.zeros(seeds), rng, n)
     return PairedTest(test.estimate, test.interval, test.p, seeds,
-                      "sign-flip of per-seed Levene contrasts")
+                      "sign-flip of per-seed Levene contrasts", test.p_floor)
 
 
 def holm(p_values: Sequence[float]) -> list[float]:

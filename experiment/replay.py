@@ -18,6 +18,7 @@ from pathlib import Path
 
 import click
 
+from experiment.candidates import DEFAULT_TASK_HELP, task_for
 from experiment.evaluate import check_fits, greedy_policy, obs_mode_of, play_episodes
 from game.env import OBS_MODES, CollisionAvoidanceEnv
 from game.policy import EXPLOIT
@@ -67,12 +68,18 @@ def _table(recordings: list[Recording]) -> str:
              f"{'return':>7s}"]
     for r in recordings:
         outcome = r.outcome + (f" ({r.collided_with})" if r.collided_with else "")
-        lines.append(f"{r.kind:5s} {r.episode:8d} {r.frames:11,d} {r.steps:5d}  {outcome:20s} "
+        # An evaluation episode is not on the run's clock: its frames are the frames its
+        # weights were trained on, and 0 there means not recorded (recordings before they were).
+        frames = "n/a" if r.kind == "eval" and r.frames == 0 else f"{r.frames:,d}"
+        lines.append(f"{r.kind:5s} {r.episode:8d} {frames:>11s} {r.steps:5d}  {outcome:20s} "
                      f"{r.episode_return:7.0f}")
+    if any(r.kind == "eval" for r in recordings):
+        lines.append("frames: of a train episode, the frames acted before it; of an eval "
+                     "episode, the frames its weights were trained on (n/a: not recorded)")
     return "\n".join(lines)
 
 
-@click.command("replay")
+@click.command("replay", short_help="Render a recorded or fresh episode to a video.")
 @click.argument("run_dir", required=False, type=click.Path(path_type=Path))
 @click.option("--episode", type=click.IntRange(min=0),
               help="Recorded episode to watch (its index in the run; see --list).")
@@ -83,8 +90,8 @@ def _table(recordings: list[Recording]) -> str:
               help="Print the run's recorded episodes instead of rendering one.")
 @click.option("--checkpoint", type=click.Path(dir_okay=False, path_type=Path),
               help="Play a fresh greedy episode with this network instead of a recorded one.")
-@click.option("--task", type=click.Choice(sorted(TASKS)), default="target",
-              show_default=True, help="Task of the fresh episode (with --checkpoint).")
+@click.option("--task", type=click.Choice(sorted(TASKS)),
+              help=f"Task of the fresh episode (with --checkpoint; {DEFAULT_TASK_HELP}).")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Seed of the fresh episode's layout (with --checkpoint).")
 @click.option("--obs", type=click.Choice(OBS_MODES),
@@ -100,7 +107,7 @@ def _table(recordings: list[Recording]) -> str:
 @click.option("--hold", type=click.FloatRange(min=0.0, max=60.0), default=1.0, show_default=True,
               help="Seconds the last frame, with the outcome, is held.")
 def replay(run_dir: Path | None, episode: int | None, kind: str | None, list_only: bool,
-           checkpoint: Path | None, task: str, seed: int, obs: str | None, n_rays: int,
+           checkpoint: Path | None, task: str | None, seed: int, obs: str | None, n_rays: int,
            out: Path | None, scale: float, fps: int, hold: float) -> None:
     """Render an episode to a video: a recorded one of RUN_DIR (re-simulated exactly), or a fresh
     greedy one with --checkpoint. With --list, print RUN_DIR's recorded episodes."""
@@ -130,6 +137,7 @@ def replay(run_dir: Path | None, episode: int | None, kind: str | None, list_onl
         else:
             if episode is not None:
                 raise click.UsageError("--episode is for a recorded episode of RUN_DIR")
+            task, why = task_for(checkpoint, task)
             recording = rollout(checkpoint, task, seed, n_rays=n_rays, obs=obs)
         from game.video import render_frames, write_video  # pygame only once there is work
 
@@ -143,7 +151,7 @@ def replay(run_dir: Path | None, episode: int | None, kind: str | None, list_onl
     outcome = recording.outcome + (f" ({recording.collided_with})" if recording.collided_with
                                    else "")
     what = (f"a fresh greedy episode of {checkpoint} (trained {recording.frames:,} frames), "
-            f"layout seed {seed}" if checkpoint else
+            f"layout seed {seed}, {task} task{why}" if checkpoint else
             f"{recording.kind} episode {recording.episode}")
     click.echo(f"{out}: {what}, {recording.steps} steps, {outcome}, return "
                f"{recording.episode_return:.0f} ({frames} frames)")

@@ -25,7 +25,8 @@ from experiment.load import Experiment, load_experiment
 from experiment.paired import paired_bootstrap
 from experiment.simulate import error_rates
 from experiment.tables import (
-    claim_value, claims_table, experts_text, pct, rules_text, summary_table, table,
+    claim_value, claims_table, decidable_text, experts_text, pct, rules_text, summary_table,
+    table,
 )
 from protocol.provenance import summary_line
 
@@ -128,6 +129,7 @@ def report_markdown(exp: Experiment, analyses: Sequence[TaskAnalysis],
     families = {ta.task.task: family_size(claims[ta.task.task]) for ta in analyses}
     lines = [
         "# Transfer RL for collision avoidance: the experiment's report (second edition)", "",
+        *([partial_text(exp), ""] if exp.missing else []),
         f"Profile **{exp.profile}** (frame scale {exp.frame_scale}: a target run's budget is "
         f"{exp.budget:,} frames), {exp.n_experts} expert(s). "
         + (f"Made by `{exp.command}` then `python launch.py report`." if exp.command else "")
@@ -137,7 +139,10 @@ def report_markdown(exp: Experiment, analyses: Sequence[TaskAnalysis],
         "",
         rules_text(rates, families), "",
         "## In one paragraph", "",
-        *[headline(ta, claims[ta.task.task]) + "\n" for ta in analyses],
+        # What the seed count can decide comes before any effect (a reader who stops at the
+        # first number must not take a description of two seeds for a finding).
+        *[decidable_text(ta.task.task, claims[ta.task.task], rates) + "\n\n" + headline(ta, claims[ta.task.task])
+          + "\n" for ta in analyses],
         "Verdicts on the direction are Holm-adjusted within each task; sizes are 95% intervals "
         "and, where censoring or the resolution floor bounds them, lower or upper bounds.", "",
         experts_text(exp, analyses),
@@ -183,6 +188,14 @@ def report_markdown(exp: Experiment, analyses: Sequence[TaskAnalysis],
     if exp.missing:
         lines += ["## Missing runs", "", *[f"- {m}" for m in exp.missing], ""]
     return "\n".join(lines) + "\n"
+
+
+def partial_text(exp: Experiment) -> str:
+    """The report's first words when runs are missing: it is partial, and how much."""
+    found = sum(len(runs) for t in exp.tasks for runs in t.runs.values())
+    return (f"**A partial report: {len(exp.missing)} run(s) skipped, {found} read** (each skipped "
+            f"run and why under *Missing runs* at the end). Every figure, test and verdict below "
+            f"is from the runs read; rerun `python launch.py report` when the others are done.")
 
 
 class ReportRefused(Exception):

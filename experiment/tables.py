@@ -107,9 +107,10 @@ def rules_text(rates: Mapping[tuple[int, int], Mapping],  # type: ignore[type-ar
         + ". Holm keeps the family-wise error at or below 5% within each task; the tasks are "
         "separate families.",
         "",
-        "### Error rates of these rules, simulated at the seed counts used",
-        "",
     ]
+    lines += (["### Error rates of these rules, simulated at the seed counts used", ""] if rates
+              else ["- **Error rates.** Not simulated: no task has two paired seeds, the fewest "
+                    "at which a paired test or an interval exists.", ""])
     for (seeds, _), r in sorted(rates.items()):
         sf, m = r["sign_flip"], r["family"]
         which = ", ".join(task for task, size in families.items() if size == m)
@@ -231,3 +232,53 @@ def summary_table(rows: Sequence[Mapping]) -> str:  # type: ignore[type-arg]
     return table(["configuration", "seeds", "AUC training return", "final training return",
                    "AUC greedy success", "final greedy success",
                    *[f"median t to {th:.0%} [frames]" for th in THRESHOLDS]], out)
+
+
+def seeds_needed(family: int, alpha: float = ALPHA) -> int:
+    """The fewest seeds at which a sign-flip test can pass Holm's strictest threshold
+    alpha / family: 2 / 2^n < alpha / family."""
+    n = 2
+    while 2.0 ** (1 - n) >= alpha / max(1, family):
+        n += 1
+    return n
+
+
+def decidable_text(task: str, claims: Sequence[Claim],
+                   rates: Mapping[tuple[int, int], Mapping]) -> str:  # type: ignore[type-arg]
+    """What the seed count of one task's primary claims can and cannot decide, before any
+    effect is quoted: the smallest p each kind of test can give there against Holm's strictest
+    threshold (a Holm family rejects nothing unless its smallest p is below alpha / m)."""
+    primary = [c for c in claims if c.primary and np.isfinite(c.test.p)]
+    if not primary:
+        return (f"**{task} task: nothing can be decided.** No claim has runs on both of its "
+                f"sides.")
+    seeds = max(c.test.seeds for c in primary)
+    m = len(primary)
+    strictest = ALPHA / m
+    kinds: dict[str, list[Claim]] = {}
+    for c in primary:
+        kinds.setdefault("label permutation" if c.test.method.startswith("label") else
+                         "sign-flip", []).append(c)
+    floors = " and ".join(
+        f"{min(c.test.p_floor for c in cs):.2g} for the {kind} tests (claims "
+        f"{', '.join(c.key for c in cs)})" for kind, cs in kinds.items())
+    floor = min(c.test.p_floor for c in primary)
+    lead = f"**{task} task: what {seeds} seed{'s' if seeds != 1 else ''} can decide.** "
+    if seeds < 2:
+        return (lead + "Nothing: with one seed there is no paired test and no interval (the "
+                "intervals quoted have zero width); the numbers below describe one run of each "
+                "configuration, and every verdict is *inconclusive* by construction.")
+    if floor >= strictest:
+        return (lead + f"No direction: the smallest p these tests can give at {seeds} seeds, "
+                f"whatever the data, is {floors}; Holm's strictest threshold for {m} claims is "
+                f"{ALPHA:g}/{m} = {strictest:.3g}, so every verdict below is *inconclusive* by "
+                f"construction, not for lack of an effect, and the effects quoted describe "
+                f"these {seeds} seeds, not findings. A sign-flip test needs "
+                f"{seeds_needed(m)} seeds to pass that threshold.")
+    power = next((r["sign_flip"].get(f"power at 1 sd, alpha/{m} (normal)")
+                  for (n, fam), r in rates.items() if n == seeds and fam == m), None)
+    return (lead + f"A direction, where a test's p falls below Holm's strictest threshold "
+            f"{ALPHA:g}/{m} = {strictest:.3g} (the smallest p these tests can give is {floors})"
+            + (f"; a sign-flip test finds a 1 sd difference there {power:.0%} of the time, so "
+               f"an *inconclusive* verdict is not evidence of no difference" if power is not None
+               else "") + ". The effects quoted are 95% intervals or bounds.")

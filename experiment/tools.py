@@ -7,16 +7,17 @@ from pathlib import Path
 
 import click
 
+from experiment.candidates import DEFAULT_TASK_HELP, task_for
 from experiment.evaluate import EVAL_SEED
 from experiment.options import TASK_NAMES, fail
 from game.env import OBS_MODES
 from game.rays import DEFAULT_N_RAYS
 
 
-@click.command()
+@click.command(short_help="Greedy episodes of a saved network: success rate.")
 @click.argument("checkpoint", type=click.Path(dir_okay=False, path_type=Path))
-@click.option("--task", type=click.Choice(TASK_NAMES), default="source",
-              show_default=True, help="Task to evaluate on.")
+@click.option("--task", type=click.Choice(TASK_NAMES),
+              help=f"Task to evaluate on ({DEFAULT_TASK_HELP}).")
 @click.option("--episodes", type=click.IntRange(min=1), default=100, show_default=True,
               help="Greedy episodes.")
 @click.option("--seed", type=click.IntRange(min=0), default=EVAL_SEED, show_default=True,
@@ -28,16 +29,17 @@ def evaluate(checkpoint, task, episodes, seed, n_rays) -> None:  # type: ignore[
     from experiment.evaluate import evaluate as run_evaluate
     from protocol.checkpoint import CheckpointError
 
+    task, why = task_for(checkpoint, task)
     try:
         result = run_evaluate(checkpoint, task=task, episodes=episodes, seed=seed, n_rays=n_rays)
     except CheckpointError as exc:
         fail(str(exc))
     click.echo(f"{result['success_rate']:.0%} success over {episodes} greedy episodes on the "
-               f"{task} task; mean return {result['mean_return']:.1f}, mean length "
+               f"{task} task{why}; mean return {result['mean_return']:.1f}, mean length "
                f"{result['mean_length']:.1f}; outcomes {result['outcomes']}")
 
 
-@click.command()
+@click.command(short_help="Plot runs' training return and evaluation success.")
 @click.argument("run_dirs", nargs=-1, required=True,
                 type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=Path("curve.png"),
@@ -61,7 +63,7 @@ def plot(run_dirs: tuple[Path, ...], out: Path, labels: tuple[str, ...], smooth:
     click.echo(f"wrote {out}")
 
 
-@click.command()
+@click.command(short_help="Play a few episodes with random actions.")
 @click.option("--task", type=click.Choice(TASK_NAMES), default="source", show_default=True,
               help="Which task to play.")
 @click.option("--obs", type=click.Choice(OBS_MODES), default="rays", show_default=True,

@@ -29,8 +29,9 @@ gray (timeout).
 Files (:func:`write_video`)
     ``.mp4``: H.264 in yuv420p (plays everywhere), CRF 18 with x264's ``veryfast`` preset and
     ``animation`` tuning, through imageio's ffmpeg plugin (the binary ships with imageio-ffmpeg),
-    ffmpeg logging only errors. ``.gif``: every second frame at half the rate, looping, for slides (delays kept on the exact clock
-    in the GIF's centiseconds).
+    ffmpeg logging only errors. ``.gif``: every second frame at half the rate, a run of identical frames (the held
+    last one) as one frame of their summed delay, looping, for slides (delays kept on the exact
+    clock in the GIF's centiseconds).
 
 This and :mod:`game.render` are the only modules that use pygame; only its font module is
 initialised here (``pygame.font.init()``), and ``game.render`` hides pygame's import banner.
@@ -241,10 +242,20 @@ def write_video(frames: Iterable[np.ndarray], path: Path, fps: float = 30) -> in
     # Half the frames at half the rate: a smaller file, the same timing. Written in one call,
     # since the writer keeps the first call's options (one duration for every frame).
     kept = [frame for i, frame in enumerate(frames) if i % 2 == 0]
-    if kept:
-        iio.imwrite(path, np.stack(kept), plugin="pillow", is_batch=True, loop=0,
-                    duration=[gif_duration(i, fps) for i in range(len(kept))])
-    return len(kept)
+    # Pillow merges a run of identical frames (the held last one) into one frame of their summed
+    # delay; merged here first, so that the count returned is the count in the file.
+    merged: list[np.ndarray] = []
+    durations: list[int] = []
+    for i, frame in enumerate(kept):
+        if merged and np.array_equal(frame, merged[-1]):
+            durations[-1] += gif_duration(i, fps)
+        else:
+            merged.append(frame)
+            durations.append(gif_duration(i, fps))
+    if merged:
+        iio.imwrite(path, np.stack(merged), plugin="pillow", is_batch=True, loop=0,
+                    duration=durations)
+    return len(merged)
 
 
 def gif_duration(index: int, fps: float) -> int:

@@ -70,6 +70,11 @@ BACKENDS = {
     "numpy-dqn": "learner.backends.numpy_dqn:NumpyDQN",  # rays only, no torch: its own backward pass
 }
 DEFAULT_BACKEND = "torch-dqn"  # a run's backend unless told (a resumed run: its state's)
+#: name -> what it is, in one line (``learner --list-backends``); one for every backend.
+DESCRIPTIONS = {
+    "torch-dqn": "dueling double DQN in torch: pixels and rays, CPU or GPU",
+    "numpy-dqn": "the same update in plain numpy, backward pass by hand: rays only, no torch",
+}
 
 
 def make_backend(name: str, arch: ArchSpec, config: DQNConfig, seed: int, device: str) -> Backend:
