@@ -86,12 +86,13 @@ def test_frames_scale_and_stay_even_sized(recording):
 def test_gif_has_every_second_frame(recording, tmp_path):
     path = tmp_path / "episode.gif"
     written = write_video(render_frames(resimulate(recording), hold_seconds=1.0, fps=10), path, 10)
-    assert written == (STEPS + 10) // 2
     with Image.open(path) as gif:
         durations = [frame.info["duration"] for frame in ImageSequence.Iterator(gif)]
         assert gif.size == (400, 400 + PANEL_HEIGHT)
-    # Pillow merges identical frames (the hold) into one, adding up their durations.
-    assert len(durations) == STEPS // 2 + 1 and sum(durations) == written * 200
+    # Identical frames (the hold) are one frame of their summed duration, and the count
+    # returned is the file's (issue 29: a message said 72 frames of a 58-frame file).
+    assert written == len(durations) == STEPS // 2 + 1
+    assert sum(durations) == (STEPS + 10) // 2 * 200
     frames = iio.imread(path, index=None)
     assert np.abs(frames[0][200, 80, :3].astype(int) - OBSTACLE).max() <= 40
     assert np.abs(frames[0][400 - 362, 200, :3].astype(int) - GOAL).max() <= 40
@@ -102,10 +103,13 @@ def test_gif_timing_is_exact_at_30_fps(recording, tmp_path):
     # running total stays on the clock, instead of 60 ms each (11% fast).
     assert [gif_duration(i, 30) for i in range(6)] == [70, 60, 70, 70, 60, 70]
     path = tmp_path / "episode.gif"
-    written = write_video(render_frames(resimulate(recording), hold_seconds=1.0, fps=30), path, 30)
+    frames = list(render_frames(resimulate(recording), hold_seconds=1.0, fps=30))
+    written = write_video(frames, path, 30)
     with Image.open(path) as gif:
         durations = [frame.info["duration"] for frame in ImageSequence.Iterator(gif)]
-    assert abs(sum(durations) - written * 2000 / 30) < 10  # within one centisecond overall
+    assert written == len(durations)
+    kept = (len(frames) + 1) // 2  # every second video frame
+    assert abs(sum(durations) - kept * 2000 / 30) < 10  # within one centisecond overall
 
 
 def test_an_unknown_extension_is_a_clear_error(recording, tmp_path):
