@@ -21,7 +21,8 @@ One line (format version 1)
     version       1
     kind          "train" or "eval"
     episode       index of the episode in the run (0-based, per kind)
-    frames        frames acted in the run before the episode's first step
+    frames        frames acted in the run before the episode's first step; of an "eval"
+                  episode, the frames its weights were trained on (0: not known)
     task          task name; ``task_spec`` (``dataclasses.asdict`` of the Task) is added when
                   the task is not a built-in one
     obs, n_rays   the observation mode that acted, and its ray count
@@ -67,7 +68,7 @@ class Recording:
     obs: str  # observation mode that acted: "pixels" or "rays"
     n_rays: int  # rays of the ray observation
     episode: int  # index of the episode in the run (per kind)
-    frames: int  # [frames] acted in the run before this episode's first step
+    frames: int  # [frames] acted in the run before this episode's first step (eval: trained on)
     kind: str  # "train" or "eval"
     layout: Layout
     actions: tuple[int, ...]
