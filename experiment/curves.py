@@ -55,6 +55,7 @@ def plot_runs(run_dirs: list[Path], out: Path, labels: list[str] | None = None,
     """Draw the runs into ``out``; ValueError if a directory holds neither episodes nor points."""
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True,
                                       gridspec_kw={"height_ratios": [3, 2]})
+    unevaluated = []  # runs without evaluation points: said in the panel, not left blank
     for i, run_dir in enumerate(run_dirs):
         label = labels[i] if labels else run_dir.name
         colour = COLOURS[i % len(COLOURS)]
@@ -68,6 +69,8 @@ def plot_runs(run_dirs: list[Path], out: Path, labels: list[str] | None = None,
             window = max(smooth * frames[-1], 1.0)
             top.plot(frames, moving_average(frames, returns, window), color=colour, lw=1.6,
                      label=label)
+        if not points:
+            unevaluated.append(label)
         if points:
             x = np.array([p["frame"] for p in points], dtype=float)
             rate = np.array([p["success_rate"] for p in points])
@@ -84,6 +87,11 @@ def plot_runs(run_dirs: list[Path], out: Path, labels: list[str] | None = None,
     bottom.set_xlabel("frames")
     bottom.grid(alpha=0.3)
     bottom.set_title("band: 95% Wilson interval of each point", fontsize=9)
+    if unevaluated:
+        bottom.text(0.5, 0.5, "no evaluation points: " + ", ".join(unevaluated) + "\n(no "
+                    "evaluator ran beside the learner: python launch.py evaluator RUN_DIR)",
+                    transform=bottom.transAxes, ha="center", va="center", fontsize=8,
+                    color="0.35")
     handles = top.get_legend_handles_labels()[0] + bottom.get_legend_handles_labels()[0]
     if handles:
         top.legend(loc="lower right", fontsize=8)

@@ -61,6 +61,14 @@ def plot(run_dirs: tuple[Path, ...], out: Path, labels: tuple[str, ...], smooth:
     except ValueError as exc:
         fail(str(exc))
     click.echo(f"wrote {out}")
+    from experiment.evaluator import EVAL_LOG, read_points
+
+    for run_dir in run_dirs:
+        if not read_points(run_dir / EVAL_LOG):
+            click.echo(f"note: {run_dir} has no evaluation points, so its success panel is "
+                       f"empty: start `python launch.py evaluator {run_dir}` beside its learner "
+                       f"(train does), or evaluate a checkpoint with `python launch.py evaluate`",
+                       err=True)
 
 
 @click.command(short_help="Play a few episodes with random actions.")

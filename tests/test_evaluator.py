@@ -238,6 +238,9 @@ def test_plot_draws_one_run_or_several(with_and_without, tmp_path):
                           cwd=ROOT)
     assert done.returncode == 0, done.stderr
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 20_000
+    # the run without an evaluator is named, with what to do, instead of an empty panel alone
+    assert f"note: {off} has no evaluation points" in done.stderr
+    assert f"note: {on} " not in done.stderr
     single = tmp_path / "one.png"
     assert subprocess.run([*launch, str(on), "--out", str(single)], capture_output=True,
                           timeout=120, cwd=ROOT).returncode == 0 and single.is_file()
