@@ -33,6 +33,7 @@ from experiment.options import (  # noqa: E402
 )
 from experiment.replay import replay  # noqa: E402
 from experiment.tools import demo, evaluate, plot  # noqa: E402
+from experiment.watch import watch  # noqa: E402
 from experiment.settings import ConfigChoice, ProcessSettings  # noqa: E402
 from protocol.fields import DEFAULT_ENDPOINT  # noqa: E402
 
@@ -356,6 +357,7 @@ cli.add_command(replay)  # experiment/replay.py
 cli.add_command(evaluate)  # experiment/tools.py
 cli.add_command(plot)
 cli.add_command(demo)
+cli.add_command(watch)  # experiment/watch.py
 
 
 if __name__ == "__main__":

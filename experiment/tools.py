@@ -98,8 +98,9 @@ def demo(task: str, obs: str, episodes: int, seed: int) -> None:
 
 # demo draws nothing: game/render.py runs pygame on SDL's dummy video driver (headless, always),
 # so a newcomer who expects a window is told why there is none and how to see an agent drive.
-NO_WINDOW = ("demo: no window, with a display or without: the game draws off-screen (pygame on "
-             "SDL's dummy video driver), so these are random actions, in words. To watch an "
-             "agent drive, write a video: python launch.py replay --checkpoint "
+NO_WINDOW = ("demo: no window: the game draws off-screen (pygame on SDL's dummy video driver), "
+             "so these are random actions, in words. To watch an agent drive, live where there "
+             "is a display: python launch.py watch RUN_DIR/checkpoints/best.safetensors; or "
+             "write a video: python launch.py replay --checkpoint "
              "RUN_DIR/checkpoints/best.safetensors --task source --out agent.mp4 (or a recorded "
              "episode: python launch.py replay RUN_DIR --list)")
