@@ -217,9 +217,9 @@ def main(frames: int, at_once: list[int], backend: str, eval_period: int | None 
     import tempfile
 
     period = eval_period or experiment_eval_period()
-    cpu = next((line.split(":", 1)[1].strip() for line in
-                Path("/proc/cpuinfo").read_text().splitlines()
-                if line.startswith("model name")), "?")
+    from benchmarks.common import cpu_model
+
+    cpu = cpu_model()
     print(f"busy time per process, train --profile quick --frames {frames:,} --backend {backend}"
           f" --set eval.period={period} (the quick experiment's evaluation per frame); {cpu}, "
           f"{len(os.sched_getaffinity(0))} cores")

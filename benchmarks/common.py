@@ -28,13 +28,8 @@ def median_rate(work: Callable[[], int], repeats: int) -> tuple[float, list[floa
 
 
 def cpu_model() -> str:
-    """The CPU's model name as /proc/cpuinfo gives it ("unknown CPU" elsewhere): every figure
-    names the machine it ran on."""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "unknown CPU"
+    """The CPU's model name (``protocol.provenance.cpu``; "unknown CPU" where none is found):
+    every figure names the machine it ran on."""
+    from protocol.provenance import cpu
+
+    return cpu()["model_name"] or "unknown CPU"

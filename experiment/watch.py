@@ -20,6 +20,8 @@ from pathlib import Path
 
 import click
 
+from experiment.options import TASK_NAMES, fail
+
 
 def display_driver(environ: dict[str, str] | None = None) -> str | None:
     """The SDL video driver a window can use here, or None when there is no display."""
@@ -73,7 +75,7 @@ def show(checkpoint: Path, task: str, seeds: list[int], fps: float, driver: str,
 
 @click.command(short_help="An agent driving, live, in a window.")
 @click.argument("checkpoint", type=click.Path(exists=True, dir_okay=False, path_type=Path))
-@click.option("--task", type=click.Choice(["source", "target", "clutter"]), default="source",
+@click.option("--task", type=click.Choice(TASK_NAMES), default="source",
               show_default=True, help="Which task to drive on.")
 @click.option("--episodes", type=click.IntRange(min=1), default=3, show_default=True,
               help="Episodes, one layout each (seeds 0, 1, ...).")
@@ -81,7 +83,6 @@ def show(checkpoint: Path, task: str, seeds: list[int], fps: float, driver: str,
 def watch(checkpoint: Path, task: str, episodes: int, fps: float) -> None:
     """Greedy episodes of CHECKPOINT shown live in a window (needs a display; without one,
     says so and how to write a video instead)."""
-    from experiment.options import fail
     from protocol.checkpoint import CheckpointError
 
     driver = display_driver()

@@ -220,7 +220,7 @@ class TorchDQN:
         self._optim = torch.optim.Adam(self.online.parameters(), lr=config.lr, eps=config.adam_eps,
                                        fused=True)
         # The rays MLP trains without autograd (learner/backends/torch_mlp.py): the same numbers,
-        # several times the updates/s. ``autograd=True`` keeps the module path (its reference).
+        # about 1.6 times the updates/s. ``autograd=True`` keeps the module path (its reference).
         self._flat = FlatMLPUpdate(self.online, self.target, config, self.device) \
             if arch.name == "dueling_mlp" and not autograd else None
         self._obs_dtype = np.uint8 if arch.name in CNNS else np.float32

@@ -56,8 +56,9 @@ def flatten_into(net: nn.Module, device: torch.device) -> tuple[torch.Tensor, li
 class FlatMLPUpdate:
     """The no-autograd update of a `DuelingMLP` pair; owns the flat vectors and Adam's moments.
 
-    ``layers`` pair (weight, bias) views in the order fc1..fcL, then the head as value and
-    advantage (kept apart: they are separate parameters, and stacking them would be a copy).
+    ``_on``, ``_tg``, ``_gr`` (and Adam's ``_m``, ``_v``) are the per-parameter views, in
+    registration order: fc1..fcL's (weight, bias), then value's and advantage's (kept apart:
+    they are separate parameters, and stacking them would be a copy).
     """
 
     def __init__(self, online: nn.Module, target: nn.Module, config: DQNConfig,
