@@ -33,7 +33,7 @@ Pairing
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -179,12 +179,15 @@ class TaskAnalysis:
 
     task: TaskData
     budget: int
-    curves: Mapping[str, Curves]  # configurations with at least one complete run
+    curves: Mapping[str, Curves]  # learning configurations with at least one complete run
     random_return: float | None  # [return]
     plateau: float | None  # [return] best final training return, mean over seeds
     plateau_of: str | None  # the configuration that has it
     times: Mapping[str, Mapping[float, Times]]  # configuration -> threshold -> times
     notes: tuple[str, ...]
+    # Frozen twins (issue 26), by the configuration they are the twin of: kept out of ``curves``
+    # (and so out of the plateau, the paper's claims and the figures), read by experiment/student.py.
+    twins: Mapping[str, Curves] = field(default_factory=dict)
 
     def common_seeds(self, names: Sequence[str]) -> tuple[int, ...]:
         """The seeds every one of ``names`` has a complete run of."""
@@ -195,8 +198,11 @@ class TaskAnalysis:
 
 def analyse_task(exp: Experiment, task: TaskData) -> TaskAnalysis:
     notes = []
+    twin_of = {name: exp.configurations[name].twin_of for name in task.configurations}
     curves = {name: curves_of(name, task.runs[name], exp.budget)
-              for name in task.configurations if task.runs.get(name)}
+              for name in task.configurations if task.runs.get(name) and not twin_of[name]}
+    twins = {twin_of[name]: curves_of(name, task.runs[name], exp.budget)
+             for name in task.configurations if task.runs.get(name) and twin_of[name]}
     random_return = task.levels.get("random_return")
     finals = {name: float(final(c.returns).mean()) for name, c in curves.items()}
     plateau_of = max(finals, key=finals.get) if finals else None  # type: ignore[arg-type]
@@ -214,4 +220,4 @@ def analyse_task(exp: Experiment, task: TaskData) -> TaskAnalysis:
             times[name] = {th: run_times(runs, random_return + th * (plateau - random_return),
                                          th, exp.budget) for th in THRESHOLDS}
     return TaskAnalysis(task, exp.budget, curves, random_return, plateau, plateau_of, times,
-                        tuple(notes))
+                        tuple(notes), twins)

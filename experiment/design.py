@@ -48,6 +48,7 @@ from experiment.config import (
 )
 from experiment.load import Configuration
 from experiment.run import DONE
+from experiment.spec import SCHEDULED, TWIN_SUFFIX
 from game.policy import EpsilonSchedule, TransferSchedule
 from learner.backends import DEFAULT_BACKEND
 
@@ -81,6 +82,9 @@ class ExperimentProfile:
     configs: tuple[Configuration, ...] = ()
     student_start: str = "expert"  # where ε_T-greedy's student starts: "expert" or "random"
     main_task: str = "target"
+    # Each configuration's frozen twin runs beside it (issue 26): ``NAME_frozen``, the same
+    # schedule, seeds and layouts with the student never updated.
+    twins: bool = False
     spec: str = ""  # the spec file it was read from, if any
     base_name: str = ""  # the spec's base run config: "quick", "pixels" or "paper"
 
@@ -117,15 +121,20 @@ def profile_from_spec(path: Path) -> ExperimentProfile:
                                   c.get("transfer_period"), c.get("transfer_belief"),
                                   c.get("top_k")) for c in data["configurations"])
     main, *others = data["tasks"]
+    twins = bool(data.get("twins", False))
+    # A task's configurations bring their twins with them.
     names = tuple(c.name for c in configs)
+    with_twins = (lambda listed: tuple(n for name in listed for n in (name, twin_name(name)))) \
+        if twins else tuple
     sensitivity = tuple(TargetTask(t["task"], t["role"], t.get("seeds", data["seeds"]),
-                                   tuple(t.get("configurations", names))) for t in others)
+                                   with_twins(t.get("configurations", names))) for t in others)
     try:
         return ExperimentProfile(
             data["name"], float(data["frame_scale"]), data["seeds"], BASES[data["base"]](),
             data["backend"], experts=data["experts"], sensitivity=sensitivity,
             eval_points=data["eval_points"], configs=configs,
-            student_start=data["student_start"], main_task=main["task"], spec=str(path),
+            student_start=data["student_start"], main_task=main["task"], twins=twins,
+            spec=str(path),
             base_name=data["base"])
     except ValueError as exc:
         raise SpecError(f"spec {path}: {exc}") from None
@@ -144,8 +153,17 @@ def configurations(profile: ExperimentProfile,
                                        paper.TRANSFER_BELIEF, paper.TOP_K))
     found = [replace(c, transfer_period=max(1, round(c.paper_transfer_period *
                                                      profile.frame_scale)))
-             if c.kind == "transfer" else c for c in found]
+             if c.kind in SCHEDULED else c for c in found]
+    if profile.twins:
+        found = [t for c in found
+                 for t in (c, replace(c, name=twin_name(c.name), label=f"{c.label}, frozen",
+                                      twin_of=c.name))]
     return [c for c in found if names is None or c.name in names]
+
+
+def twin_name(name: str) -> str:
+    """The frozen twin of configuration ``name``."""
+    return name + TWIN_SUFFIX
 
 
 def budget(profile: ExperimentProfile) -> int:
@@ -160,22 +178,28 @@ def target_config(profile: ExperimentProfile, configuration: Configuration, seed
     scale = profile.frame_scale
     epsilon = EpsilonSchedule(paper.EPSILON_START, paper.EPSILON_FINAL,
                               round(paper.ANNEAL * scale))
-    transfer, init = TransferSchedule(), ""
-    if configuration.kind == "transfer":
-        transfer = TransferSchedule(
+    transfer, matched, init = TransferSchedule(), TransferSchedule(), ""
+    if configuration.kind in SCHEDULED:
+        schedule = TransferSchedule(
             paper.TRANSFER_BELIEF if configuration.transfer_belief is None
             else configuration.transfer_belief, int(configuration.transfer_period or 0),
             paper.TOP_K if configuration.top_k is None else configuration.top_k)
-        init = str(expert) if student_init == "expert" else ""
+        if configuration.kind == "transfer":
+            transfer = schedule
+            init = str(expert) if student_init == "expert" else ""
+        else:  # copy_matched: copy expert, exploring as ε_T-greedy under ``schedule`` does
+            matched, init = schedule, str(expert)
     elif configuration.kind == "copy_expert":
         init = str(expert)
-    acting = replace(base.acting, epsilon=epsilon, transfer=transfer,
+    acting = replace(base.acting, epsilon=epsilon, transfer=transfer, explore_matched=matched,
                      expert=str(expert) if configuration.kind == "transfer" else "")
     frames = budget(profile)
     period = max(1, frames // profile.eval_points) if base.eval.period else 0
-    return with_overrides(base, **{
-        "env.task": task, "seed": seed, "total_frames": frames, "eval.period": period,
-        "acting": acting, "learner.init_from": init})
+    overrides = {"env.task": task, "seed": seed, "total_frames": frames, "eval.period": period,
+                 "acting": acting, "learner.init_from": init}
+    if configuration.twin_of:  # frozen: the first update would come after the last frame
+        overrides["learner.learning_starts"] = frames * base.learner.games + 1
+    return with_overrides(base, **overrides)
 
 
 @dataclass
@@ -213,9 +237,9 @@ def plan(exp_dir: Path, profile: ExperimentProfile, tasks: list[TargetTask],
          experts: list[Path], student_init: str) -> list[Run]:
     """Every target-task run, with its config written into its run directory."""
     runs = []
-    for target in tasks:
-        for configuration in configurations(profile, target.configurations):
-            for seed in range(target.seeds):
+    for target in tasks:  # seed by seed: a run stopped early leaves every arm with its seeds
+        for seed in range(target.seeds):
+            for configuration in configurations(profile, target.configurations):
                 run_dir = exp_dir / "runs" / target.task / configuration.name / f"seed_{seed}"
                 expert = experts[expert_index(seed, len(experts))]
                 config = target_config(profile, configuration, seed, expert, student_init,

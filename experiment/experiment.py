@@ -29,6 +29,7 @@ from experiment.design import (
     PROFILES, ExperimentProfile, Run, TargetTask, budget, configurations, plan,
 )
 from experiment.execute import ExperimentRefused, OnRay, check_safe, execute
+from experiment.spec import SCHEDULED
 from experiment.tally import Overall
 from experiment.levels import expert_digest, expert_summary, task_levels
 from learner.config import DEFAULT_DEVICE
@@ -60,7 +61,8 @@ def write_manifest(exp_dir: Path, profile: ExperimentProfile, tasks: list[Target
              **({"transfer_period": c.transfer_period,
                  "paper_transfer_period": c.paper_transfer_period,
                  "transfer_belief": c.transfer_belief, "top_k": c.top_k}
-                if c.kind == "transfer" else {})}
+                if c.kind in SCHEDULED else {}),
+             **({"twin_of": c.twin_of} if c.twin_of else {})}
             for c in configurations(profile)],
         "tasks": [{"task": t.task, "role": t.role, "seeds": list(range(t.seeds)),
                    "configurations": list(t.configurations),

@@ -32,11 +32,16 @@ class Configuration:
 
     name: str  # directory name under runs/<task>/
     label: str  # legend label
-    kind: str  # "bootstrap", "copy_expert" or "transfer"
+    # "bootstrap", "copy_expert", "transfer" or "copy_matched" (copy expert with ε-greedy's
+    # random-action rate matched to ε_T-greedy's ε(1 − p(t)) under the transfer fields below)
+    kind: str
     transfer_period: int | None = None  # [frames] as run (the paper's period × frame_scale)
     paper_transfer_period: int | None = None  # [frames] the paper's period it stands for
     transfer_belief: float | None = None  # β0
     top_k: int | None = None  # the transfer action is one of the expert's top k
+    # A frozen twin: the configuration named here, with the student never updated (the same
+    # schedule, seeds and layouts), so that learning = that configuration − this one.
+    twin_of: str = ""
 
 
 @dataclass(frozen=True)
@@ -157,7 +162,7 @@ def read_run(run_dir: Path, name: str, seed: int) -> RunData | str:
 def _configuration(c: Mapping) -> Configuration:  # type: ignore[type-arg]
     return Configuration(c["name"], c.get("label", c["name"]), c.get("kind", c["name"]),
                          c.get("transfer_period"), c.get("paper_transfer_period"),
-                         c.get("transfer_belief"))
+                         c.get("transfer_belief"), c.get("top_k"), c.get("twin_of", ""))
 
 
 def load_experiment(exp_dir: Path) -> Experiment:

@@ -17,14 +17,19 @@ from typing import Any
 from game.world import N_ACTIONS, TASKS
 
 SPECS = Path(__file__).parent / "specs"
-KINDS = ("bootstrap", "copy_expert", "transfer")
+KINDS = ("bootstrap", "copy_expert", "transfer", "copy_matched")
+SCHEDULED = ("transfer", "copy_matched")  # the kinds that take a transfer schedule
 NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")  # a directory name, never a path
 TOP = {"name": str, "base": str, "backend": str, "frame_scale": (int, float), "seeds": int,
        "experts": int, "eval_points": int, "student_start": str, "tasks": list,
-       "configurations": list}
+       "configurations": list, "twins": bool}
+OPTIONAL = ("twins",)  # top-level keys a spec may leave out
 CONFIGURATION = {"name": str, "label": str, "kind": str, "transfer_period": int,
                  "transfer_belief": (int, float), "top_k": int}
 TASK = {"task": str, "role": str, "seeds": int, "configurations": list}
+
+
+TWIN_SUFFIX = "_frozen"  # a frozen twin's name: its configuration's plus this
 
 
 class SpecError(ValueError):
@@ -40,7 +45,7 @@ def read_spec(path: Path) -> dict[str, Any]:
         raise SpecError(f"cannot read spec {path}: {exc.strerror}") from None
     except tomllib.TOMLDecodeError as exc:
         raise SpecError(f"spec {path} is not valid TOML: {exc}") from None
-    _keys(path, "", data, TOP, required=tuple(TOP))
+    _keys(path, "", data, TOP, required=tuple(k for k in TOP if k not in OPTIONAL))
     if not 0 < data["frame_scale"] <= 1 or data["seeds"] < 1 or data["experts"] < 1 or \
             data["eval_points"] < 1:
         raise SpecError(f"spec {path}: frame_scale must be in (0, 1], seeds, experts and "
@@ -61,10 +66,12 @@ def read_spec(path: Path) -> dict[str, Any]:
                             f"(it names a directory), got {c['name']!r}")
         _choice(path, f"{where}kind", c["kind"], list(KINDS))
         transfer = ("transfer_period", "transfer_belief", "top_k")
-        if c["kind"] == "transfer":
+        if c["kind"] in SCHEDULED:
             missing = [k for k in transfer if k not in c]
             if missing:
-                raise SpecError(f"spec {path}: {where[:-1]} ({c['name']}) is an ε_T-greedy "
+                what = "an ε_T-greedy" if c["kind"] == "transfer" else \
+                    "a matched-exploration (its ε follows an ε_T-greedy schedule's)"
+                raise SpecError(f"spec {path}: {where[:-1]} ({c['name']}) is {what} "
                                 f"configuration and needs {', '.join(missing)}")
             if c["transfer_period"] < 1 or not 0 <= c["transfer_belief"] <= 1 or \
                     not 1 <= c["top_k"] <= N_ACTIONS:
@@ -72,8 +79,14 @@ def read_spec(path: Path) -> dict[str, Any]:
                                 f"transfer_belief in [0, 1] and top_k in [1, {N_ACTIONS}]")
         elif any(k in c for k in transfer):
             raise SpecError(f"spec {path}: {where[:-1]} ({c['name']}) is {c['kind']}: "
-                            f"{', '.join(k for k in transfer if k in c)} apply to 'transfer' only")
+                            f"{', '.join(k for k in transfer if k in c)} apply to "
+                            f"{' and '.join(repr(k) for k in SCHEDULED)} only")
         names.append(c["name"])
+    if data.get("twins"):
+        clash = sorted(n for n in names if n.endswith(TWIN_SUFFIX))
+        if clash:
+            raise SpecError(f"spec {path}: with twins = true the name(s) {clash} are reserved: "
+                            f"a frozen twin is named after its configuration plus {TWIN_SUFFIX!r}")
     if len(set(names)) != len(names) or not names:
         raise SpecError(f"spec {path}: configuration names must be unique and at least one")
     for i, t in enumerate(data["tasks"]):
@@ -116,7 +129,7 @@ def _keys(path: Path, where: str, table: Any, schema: dict, required: tuple) -> 
         raise SpecError(f"spec {path}: missing key(s) {', '.join(where + k for k in missing)}")
     for key, value in table.items():
         kinds = schema[key]
-        if isinstance(value, bool) or not isinstance(value, kinds):
+        if (isinstance(value, bool) and kinds is not bool) or not isinstance(value, kinds):
             want = " or ".join(k.__name__ for k in (kinds if isinstance(kinds, tuple) else (kinds,)))
             raise SpecError(f"spec {path}: {where}{key} must be a {want}, got {value!r}")
 

@@ -106,7 +106,7 @@ class GameClient:
                 t = self.frames
                 if self.schedule.refreshes_at(t):
                     self._refresh_weights(t)
-                epsilon = acting.epsilon(t)
+                epsilon = acting.explore_rate(t)
                 action, branch = epsilon_t_greedy(epsilon, acting.transfer(t), student_q,
                                                   expert_q, self.rng, acting.transfer.top_k)
                 obs, reward, terminated, truncated, info = self.env.step(action)

@@ -18,7 +18,7 @@ MODES = ("deterministic", "async")
 class EnvConfig:
     """Which environment the game runs."""
 
-    task: str = "source"  # a game.world.TASKS name: "source", "target" or "clutter"
+    task: str = "source"  # a game.world.TASKS name: "source", "target", "clutter" or "crowd"
     obs: str = "rays"  # "pixels" or "rays"
     n_rays: int = DEFAULT_N_RAYS  # rays for obs="rays"
 
@@ -42,6 +42,13 @@ class ActingConfig:
     weight_lag: int = 500  # [frames] at frame m·K the game acts with the weights of frame m·K - lag
     mode: str = "deterministic"  # "deterministic" (bit-reproducible) or "async" (latest weights)
     send_batch: int = 50  # [frames] transitions per message (also flushed at every K boundary)
+    # ε-greedy with its random-action rate matched to an ε_T-greedy schedule's (issue 26's
+    # control of exploration): with β0 > 0 here and no transfer phase of its own, the game
+    # explores with ε(t)·(1 − p(t)), p this schedule's transfer probability, the rate at which
+    # ε_T-greedy under it takes random actions. Off (β0 0) by default; left out of the config
+    # hash at its default (a field added after runs were kept).
+    explore_matched: TransferSchedule = field(default=TransferSchedule(),
+                                              metadata={"later": True})
 
     def __post_init__(self) -> None:
         if self.weight_period < 1:
@@ -57,6 +64,17 @@ class ActingConfig:
         if not 1 <= self.send_batch <= self.weight_period:
             raise ValueError(f"ActingConfig.send_batch must be in 1..weight_period "
                              f"({self.weight_period}), got {self.send_batch}")
+        if self.explore_matched.enabled and self.transfer.enabled:
+            raise ValueError("ActingConfig.explore_matched matches plain ε-greedy to an ε_T-greedy "
+                             "schedule: it cannot be combined with a transfer phase of its own")
+
+    def explore_rate(self, frame: int) -> float:
+        """The probability of the random-action branch's ε at ``frame``: ε(t), or ε(t)·(1 − p(t))
+        with ``explore_matched``."""
+        epsilon = self.epsilon(frame)
+        if self.explore_matched.enabled:
+            epsilon *= 1.0 - self.explore_matched(frame)
+        return epsilon
 
 
 def env_spec(env_config: EnvConfig) -> EnvSpec:

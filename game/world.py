@@ -39,7 +39,8 @@ Tasks
     A :class:`Task` is data: a user can define a third task (three obstacles, a wider area) with no
     code change. ``TASKS["source"]`` is the paper's one-obstacle task with a small obstacle area;
     ``TASKS["target"]`` always has two obstacles anywhere in a much wider area; ``TASKS["clutter"]``
-    has eight small ones over the whole field between start and goal. Obstacle centres are
+    has eight small ones over the whole field between start and goal, ``TASKS["crowd"]``
+    fourteen, any two far enough apart for the agent to pass between them. Obstacle centres are
     drawn uniformly in ``obstacle_area`` by rejection sampling so that obstacles never overlap each
     other, the agent's start (with ``start_clearance``) or the goal rectangle.
 """
@@ -90,6 +91,7 @@ class Task:
     start: tuple[float, float, float] = (200.0, 40.0, math.pi / 2)  # (x [px], y [px], θ [rad])
     goal_area: tuple[float, float, float, float] = (140.0, 340.0, 260.0, 385.0)  # rectangle [px]
     start_clearance: float = 20.0  # free gap between an obstacle and the agent's start disk [px]
+    obstacle_gap: float = 0.0  # least free gap between two obstacles [px] (> 2 agent radii: passable)
 
     def __post_init__(self) -> None:
         width, height = self.world_size
@@ -104,6 +106,8 @@ class Task:
                 raise ValueError(f"Task.{name} must be > 0, got {getattr(self, name)}")
         if self.step_limit < 1:
             raise ValueError(f"Task.step_limit must be >= 1, got {self.step_limit}")
+        if self.obstacle_gap < 0:
+            raise ValueError(f"Task.obstacle_gap must be >= 0, got {self.obstacle_gap}")
         if self.start_clearance < 0:
             raise ValueError(f"Task.start_clearance must be >= 0, got {self.start_clearance}")
         for name in ("obstacle_area", "goal_area"):
@@ -164,7 +168,7 @@ def _try_layout(task: Task, rng: np.random.Generator, tries: int) -> Layout | No
             continue
         if _rect_circle_distance(task.goal_area, cx, cy) < r:
             continue
-        if any(math.hypot(cx - px, cy - py) < 2 * r for px, py in placed):
+        if any(math.hypot(cx - px, cy - py) < 2 * r + task.obstacle_gap for px, py in placed):
             continue
         placed.append((cx, cy))
     if len(placed) < task.n_obstacles:
@@ -189,6 +193,12 @@ TASKS: dict[str, Task] = {
     # target task: 65-97%), driving straight about a sixth (target: about half).
     "clutter": Task("clutter", n_obstacles=8, obstacle_area=(30.0, 100.0, 370.0, 310.0),
                     obstacle_radius=20.0),
+    # The task that needs transfer (the study's main task since issue 26): fourteen of clutter's
+    # small obstacles over the whole field, any two 24 px apart (the agent's disk, 20 px wide,
+    # passes between them), so that driving straight solves about 3% of layouts (clutter: 16%,
+    # target: 53%) and a source expert about two thirds (README "The third edition").
+    "crowd": Task("crowd", n_obstacles=14, obstacle_area=(20.0, 90.0, 380.0, 320.0),
+                  obstacle_radius=20.0, obstacle_gap=24.0),
 }
 
 

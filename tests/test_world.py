@@ -203,14 +203,17 @@ def _plan(world: World, horizon: int = 12) -> int:
 def test_every_layout_is_solvable_well_within_the_step_limit(name):
     """The step limit (300) leaves room: a scripted driver reaches the goal around the obstacles,
     looking 12 steps ahead or, where that drives it into a pocket (3 of 200 clutter layouts),
-    6. Every shipped task is checked, so a new one is too."""
+    6 (then 24, 3 and 18: crowd's fourteen obstacles). Every shipped task is checked, so a new
+    one is too."""
     task = TASKS[name]
     rng = np.random.default_rng(0)
     lengths = []
     for _ in range(60):
         layout = sample_layout(task, rng)
         shortest = None
-        for horizon in (12, 6):
+        for horizon in (12, 6, 24, 3, 18):  # the later ones only where the earlier fail
+            if shortest is not None:
+                break
             world = World(task)
             world.reset(rng, layout)
             while not world.done:
