@@ -119,7 +119,13 @@ def profile_from_spec(path: Path) -> ExperimentProfile:
                         f"{data['base']!r}")
     configs = tuple(Configuration(c["name"], c["label"], c["kind"], None,
                                   c.get("transfer_period"), c.get("transfer_belief"),
-                                  c.get("top_k")) for c in data["configurations"])
+                                  c.get("top_k"), overrides=tuple(sorted(c.get("set", {}).items())))
+                    for c in data["configurations"])
+    for c in configs:  # a field that does not exist, or a value it refuses, is the spec's error
+        try:
+            with_overrides(BASES[data["base"]](), **dict(c.overrides))
+        except (ValueError, TypeError) as exc:
+            raise SpecError(f"spec {path}: configuration {c.name}'s set: {exc}") from None
     main, *others = data["tasks"]
     twins = bool(data.get("twins", False))
     # A task's configurations bring their twins with them.
@@ -197,6 +203,7 @@ def target_config(profile: ExperimentProfile, configuration: Configuration, seed
     period = max(1, frames // profile.eval_points) if base.eval.period else 0
     overrides = {"env.task": task, "seed": seed, "total_frames": frames, "eval.period": period,
                  "acting": acting, "learner.init_from": init}
+    overrides.update(configuration.overrides)
     if configuration.twin_of:  # frozen: the first update would come after the last frame
         overrides["learner.learning_starts"] = frames * base.learner.games + 1
     return with_overrides(base, **overrides)

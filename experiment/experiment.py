@@ -62,7 +62,8 @@ def write_manifest(exp_dir: Path, profile: ExperimentProfile, tasks: list[Target
                  "paper_transfer_period": c.paper_transfer_period,
                  "transfer_belief": c.transfer_belief, "top_k": c.top_k}
                 if c.kind in SCHEDULED else {}),
-             **({"twin_of": c.twin_of} if c.twin_of else {})}
+             **({"twin_of": c.twin_of} if c.twin_of else {}),
+             **({"set": dict(c.overrides)} if c.overrides else {})}
             for c in configurations(profile)],
         "tasks": [{"task": t.task, "role": t.role, "seeds": list(range(t.seeds)),
                    "configurations": list(t.configurations),

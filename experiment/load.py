@@ -42,6 +42,9 @@ class Configuration:
     # A frozen twin: the configuration named here, with the student never updated (the same
     # schedule, seeds and layouts), so that learning = that configuration − this one.
     twin_of: str = ""
+    # Run-config fields this configuration sets beside its kind's (a spec's ``set`` table, e.g.
+    # the replay ablation's ``learner.replay_capacity``), as sorted (dotted path, value) pairs.
+    overrides: tuple[tuple[str, object], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -162,7 +165,8 @@ def read_run(run_dir: Path, name: str, seed: int) -> RunData | str:
 def _configuration(c: Mapping) -> Configuration:  # type: ignore[type-arg]
     return Configuration(c["name"], c.get("label", c["name"]), c.get("kind", c["name"]),
                          c.get("transfer_period"), c.get("paper_transfer_period"),
-                         c.get("transfer_belief"), c.get("top_k"), c.get("twin_of", ""))
+                         c.get("transfer_belief"), c.get("top_k"), c.get("twin_of", ""),
+                         tuple(sorted((c.get("set") or {}).items())))
 
 
 def load_experiment(exp_dir: Path) -> Experiment:

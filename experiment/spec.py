@@ -25,7 +25,7 @@ TOP = {"name": str, "base": str, "backend": str, "frame_scale": (int, float), "s
        "configurations": list, "twins": bool}
 OPTIONAL = ("twins",)  # top-level keys a spec may leave out
 CONFIGURATION = {"name": str, "label": str, "kind": str, "transfer_period": int,
-                 "transfer_belief": (int, float), "top_k": int}
+                 "transfer_belief": (int, float), "top_k": int, "set": dict}
 TASK = {"task": str, "role": str, "seeds": int, "configurations": list}
 
 
@@ -67,20 +67,26 @@ def read_spec(path: Path) -> dict[str, Any]:
         _choice(path, f"{where}kind", c["kind"], list(KINDS))
         transfer = ("transfer_period", "transfer_belief", "top_k")
         if c["kind"] in SCHEDULED:
-            missing = [k for k in transfer if k not in c]
+            # copy_matched takes no expert action, so its top_k is optional (the paper's 3)
+            needed = transfer if c["kind"] == "transfer" else transfer[:2]
+            missing = [k for k in needed if k not in c]
             if missing:
                 what = "an ε_T-greedy" if c["kind"] == "transfer" else \
                     "a matched-exploration (its ε follows an ε_T-greedy schedule's)"
                 raise SpecError(f"spec {path}: {where[:-1]} ({c['name']}) is {what} "
                                 f"configuration and needs {', '.join(missing)}")
             if c["transfer_period"] < 1 or not 0 <= c["transfer_belief"] <= 1 or \
-                    not 1 <= c["top_k"] <= N_ACTIONS:
+                    not 1 <= c.get("top_k", 1) <= N_ACTIONS:
                 raise SpecError(f"spec {path}: {where[:-1]}: transfer_period >= 1, "
                                 f"transfer_belief in [0, 1] and top_k in [1, {N_ACTIONS}]")
         elif any(k in c for k in transfer):
             raise SpecError(f"spec {path}: {where[:-1]} ({c['name']}) is {c['kind']}: "
                             f"{', '.join(k for k in transfer if k in c)} apply to "
                             f"{' and '.join(repr(k) for k in SCHEDULED)} only")
+        for key, value in c.get("set", {}).items():
+            if isinstance(value, (dict, list)):
+                raise SpecError(f"spec {path}: {where}set.{key} must be a number, string or "
+                                f"boolean (a run-config field, e.g. learner.replay_capacity)")
         names.append(c["name"])
     if data.get("twins"):
         clash = sorted(n for n in names if n.endswith(TWIN_SUFFIX))

@@ -169,7 +169,7 @@ def test_set_reaches_every_run_of_an_experiment(tmp_path: Path) -> None:
                                       "--print-commands", "--set", "learner.dqn.lr=0.0005"])
     assert result.exit_code == 0, result.output
     configs = [load_config(p) for p in out.rglob("config.json")]
-    assert len(configs) == 1 + 6 * 2  # the expert and 6 configurations x 2 seeds
+    assert len(configs) == 1 + 5 * 2 * 2  # the expert, 5 configurations and twins x 2 seeds
     assert all(c.learner.dqn.lr == 0.0005 for c in configs)
 
 

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import os
 import time
@@ -179,32 +181,38 @@ def test_a_run_whose_learner_dies_is_reported_the_others_go_on_and_a_rerun_redoe
     assert (victim / "DONE").is_file()
 
 
-def test_the_quick_profile_plans_three_experts_ten_seeds_and_the_clutter_task(tmp_path):
+def test_the_quick_profile_plans_six_experts_twenty_seeds_and_frozen_twins(tmp_path):
     from experiment.design import PROFILES, plan
     from experiment.experiment import expert_runs
 
     profile = PROFILES["quick"]
     experts = [r.run_dir / "checkpoints" / "best.safetensors"
                for r in expert_runs(tmp_path, profile)]
-    assert [r.config.seed for r in expert_runs(tmp_path, profile)] == [0, 1, 2]
+    assert [r.config.seed for r in expert_runs(tmp_path, profile)] == [0, 1, 2, 3, 4, 5]
     runs = plan(tmp_path, profile, profile.tasks(), experts, "expert")
-    target = [r for r in runs if r.config.env.task == "target"]
-    clutter = [r for r in runs if r.config.env.task == "clutter"]
-    assert len(target) == 6 * 10 and len(clutter) == 4 * 10
+    assert {r.config.env.task for r in runs} == {"crowd"} and len(runs) == 5 * 2 * 20
+    # seed by seed: a stopped experiment leaves every arm (and twin) the same seeds
+    assert [r.config.seed for r in runs[:10]] == [0] * 10 and runs[10].config.seed == 1
     for run in runs:
         assert run.config.total_frames == 64_500 and run.config.eval.period == 1_290
-        if run.config.learner.init_from:  # seed s learns from expert s mod 3
-            assert run.config.learner.init_from == str(experts[run.config.seed % 3])
+        if run.config.learner.init_from:  # seed s learns from expert s mod 6
+            assert run.config.learner.init_from == str(experts[run.config.seed % 6])
+    twins = {r.name: r for r in runs if r.name.split("/")[1].endswith("_frozen")}
+    assert len(twins) == 100
+    for name, twin in twins.items():  # the arm's config but for the learning start
+        arm = next(r for r in runs if r.name == name.replace("_frozen", ""))
+        assert twin.config.learner.learning_starts > twin.config.total_frames
+        assert dataclasses.replace(twin.config, learner=arm.config.learner) == arm.config
     smoke = PROFILES["smoke"]
-    assert smoke.experts == 1 and [t.task for t in smoke.tasks()] == ["target"]
-    assert smoke.tasks()[0].seeds == 2
+    assert smoke.experts == 1 and [t.task for t in smoke.tasks()] == ["crowd"]
+    assert smoke.tasks()[0].seeds == 2 and smoke.twins
 
 
 def test_the_pixels_profile_is_the_quick_question_on_pixels_with_the_papers_network(tmp_path):
     from experiment.design import PROFILES, plan
     from experiment.experiment import expert_runs
 
-    pixels, quick = PROFILES["pixels"], PROFILES["quick"]
+    pixels, quick = PROFILES["pixels"], PROFILES["edition2"]  # the rays study it was paired with
     assert pixels.frame_scale == quick.frame_scale and pixels.backend == "torch-dqn"
     (expert,) = expert_runs(tmp_path, pixels)
     assert expert.config.env.obs == "pixels" and expert.config.total_frames == 60_000 and expert.config.acting.epsilon.anneal_frames == 100_000

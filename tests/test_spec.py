@@ -19,7 +19,13 @@ EXPERTS = [Path(f"/x/e{k}.safetensors") for k in range(3)]
 
 
 def _plan_digest(profile, student: str = "expert") -> str:  # type: ignore[no-untyped-def]
+    """A digest of the planned runs' configs and names, in the order task, configuration, seed
+    (the plan's order before it went seed by seed, so the pins below kept their values)."""
     runs = plan(Path("/x/exp"), profile, profile.tasks(), EXPERTS, student)
+    tasks = [t.task for t in profile.tasks()]
+    names = [c.name for c in configurations(profile)]
+    runs.sort(key=lambda r: (tasks.index(r.config.env.task), names.index(r.name.split("/")[1]),
+                             r.config.seed))
     return hashlib.sha256("".join(config_hash(r.config) + r.name for r in runs).encode()
                           ).hexdigest()[:16]
 
@@ -32,18 +38,20 @@ def one_step(profile):  # type: ignore[no-untyped-def]
 
 
 def test_the_shipped_specs_are_the_experiments_of_the_kept_results():
-    """The quick spec with one-step returns plans exactly the runs whose configs made
-    results/quick-numpy (pinned from the profiles as they were defined in code before the spec
-    files), and so on for each; with the profile's 3-step returns, the runs of today's quick
-    and smoke experiments."""
+    """The edition2 spec (the quick profile until issue 26) with one-step returns plans exactly
+    the runs whose configs made results/quick-numpy (pinned from the profiles as they were
+    defined in code before the spec files), and so on for each; with 3-step returns, the runs of
+    the second round's quick experiment; and today's quick, smoke and plateau studies."""
     assert {p.stem for p in SPECS.glob("*.toml")} == set(PROFILES)
     assert [len(plan(Path("/x"), PROFILES[n], PROFILES[n].tasks(), EXPERTS, "expert"))
-            for n in ("quick", "smoke", "pixels", "paper")] == [100, 12, 18, 60]
-    assert _plan_digest(one_step(PROFILES["quick"])) == "40063e338ad4d962"
-    assert _plan_digest(one_step(PROFILES["quick"]), "random") == "8d52374736cf1c6a"
-    assert _plan_digest(one_step(PROFILES["smoke"])) == "e9fe9adfac07a289"
-    assert _plan_digest(PROFILES["quick"]) == "fcb2ae9a376277e0"
-    assert _plan_digest(PROFILES["smoke"]) == "d05c8c6ddd7f7081"
+            for n in ("edition2", "quick", "smoke", "plateau", "pixels", "paper")] == [
+        100, 200, 20, 70, 18, 60]
+    assert _plan_digest(one_step(PROFILES["edition2"])) == "40063e338ad4d962"
+    assert _plan_digest(one_step(PROFILES["edition2"]), "random") == "8d52374736cf1c6a"
+    assert _plan_digest(PROFILES["edition2"]) == "fcb2ae9a376277e0"
+    assert _plan_digest(PROFILES["quick"]) == "f97601f219c896d7"  # results/crowd-numpy
+    assert _plan_digest(PROFILES["smoke"]) == "9513b8b4a89d4123"
+    assert _plan_digest(PROFILES["plateau"]) == "23e4c1fb7c5ada2a"  # results/plateau-numpy
     assert _plan_digest(PROFILES["pixels"]) == "d13f7bd1715ee37f"  # pixels keep one step
     assert _plan_digest(PROFILES["paper"]) == "1d1974fed293edae"
 
@@ -68,16 +76,19 @@ def _edited(tmp_path: Path, old: str, new: str, count: int = 1) -> Path:
 
 
 def test_an_edited_spec_reaches_every_run_it_plans(tmp_path):
-    path = _edited(tmp_path, "transfer_belief = 0.9", "transfer_belief = 0.5", 4)
+    path = _edited(tmp_path, "transfer_belief = 0.9", "transfer_belief = 0.5", 3)
     path.write_text(path.read_text().replace('student_start = "expert"',
                                              'student_start = "random"')
                     .replace("top_k = 3", "top_k = 2").replace("seeds = 2", "seeds = 1"))
     profile = profile_from_spec(path)
     runs = plan(Path("/x"), profile, profile.tasks(), EXPERTS, profile.student_start)
     transfer = [r.config for r in runs if "transfer_" in r.name]
-    assert len(runs) == 6 and len(transfer) == 4
+    matched = [r.config for r in runs if "copy_matched" in r.name]
+    assert len(runs) == 10 and len(transfer) == 4 and len(matched) == 2  # twins beside each
     assert all(c.acting.transfer.transfer_belief == 0.5 and c.acting.transfer.top_k == 2
                and c.learner.init_from == "" for c in transfer)  # a random student start
+    assert all(c.acting.explore_matched.transfer_belief == 0.5 and c.learner.init_from
+               and not c.acting.transfer.enabled for c in matched)  # copy expert, ε matched
 
 
 @pytest.mark.parametrize("old, new, says", [
@@ -88,9 +99,15 @@ def test_an_edited_spec_reaches_every_run_it_plans(tmp_path):
     ('role = "main"', 'role = "main"\n[[tasks]]\ntask = "clutter"\nrole = "sensitivity"\n'
      'configurations = ["nope"]', "does not define"),
     ('role = "main"', 'role = "main"\nseeds = 1', "is the main task"),
-    ('task = "target"', 'task = "targte"', "task must be one of"),
-    ('role = "main"', 'role = "main"\n[[tasks]]\ntask = "target"\nrole = "sensitivity"',
+    ('task = "crowd"', 'task = "crwod"', "task must be one of"),
+    ('role = "main"', 'role = "main"\n[[tasks]]\ntask = "crowd"\nrole = "sensitivity"',
      "each task may appear once"),
+    ('name = "bootstrap"', 'name = "bootstrap_frozen"', "are reserved"),
+    ('kind = "bootstrap"', 'kind = "bootstrap"\nset = { "learner.nope" = 1 }',
+     "unknown config field 'nope'"),
+    ('kind = "bootstrap"', 'kind = "bootstrap"\nset = { "learner.replay_capacity" = [1] }',
+     "must be a number, string or boolean"),
+    ("twins = true", 'twins = "yes"', "twins must be a bool"),
     ('name = "bootstrap"', 'name = "../../escape"', "it names a directory"),
     ("top_k = 3  #", "top_k = 9  #", "top_k in [1, 7]"),
     ('backend = "numpy-dqn"', 'backend = "nope"', "backend must be one of"),
@@ -110,7 +127,8 @@ def test_the_experiment_command_takes_a_spec_and_refuses_a_wrong_one_in_one_line
     made = CliRunner().invoke(cli, ["experiment", "--spec", str(good), "--out",
                                     str(tmp_path / "exp"), "--print-commands"])
     assert made.exit_code == 0, made.output
-    assert len([line for line in made.output.splitlines() if line.startswith("python ")]) == 7
+    # the expert, then 5 configurations and their 5 frozen twins
+    assert len([line for line in made.output.splitlines() if line.startswith("python ")]) == 11
     bad = _edited(tmp_path, "seeds = 2", "seedz = 2")
     refused = CliRunner().invoke(cli, ["experiment", "--spec", str(bad), "--print-commands",
                                        "--out", str(tmp_path / "x")])

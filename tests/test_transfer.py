@@ -49,7 +49,15 @@ def test_quick_profile_keeps_each_transfer_period_ratio_to_annealing(expert):
             assert config.acting.expert == str(path) and config.learner.init_from == str(path)
         else:
             assert not config.acting.transfer.enabled
-    jsrl = target_config(profile, configurations(profile)[2], 0, path, student_init="random")
+        if configuration.kind == "copy_matched":  # copy expert, exploring as 1M's ε(1 − p)
+            assert config.learner.init_from == str(path) and not config.acting.expert
+            assert config.acting.explore_matched.transfer_period == round(1e6 * profile.frame_scale)
+            assert config.acting.explore_rate(0) == pytest.approx(0.1)  # ε 1 × (1 − 0.9)
+            assert config.acting.explore_rate(anneal) == pytest.approx(0.1)  # past T_tran: ε
+        frozen = config.learner.learning_starts > config.total_frames
+        assert frozen == bool(configuration.twin_of)  # a twin never updates; the arm does
+    by_name = {c.name: c for c in configurations(profile)}
+    jsrl = target_config(profile, by_name["transfer_150k"], 0, path, student_init="random")
     assert jsrl.learner.init_from == "" and jsrl.acting.transfer.enabled
 
 
@@ -68,13 +76,14 @@ def test_an_expert_of_another_architecture_is_refused(tmp_path):
     pixels = arch_for(env_spec(with_overrides(quick_profile(), **{"env.obs": "pixels"}).env))
     path = tmp_path / "pixels.safetensors"
     save_weights(path, pixels, init_params(pixels, np.random.default_rng(0)), {})
-    copy = configurations(PROFILES["quick"])[1]
+    by_name = {c.name: c for c in configurations(PROFILES["quick"])}
+    copy = by_name["copy_expert"]
     config = target_config(PROFILES["quick"], copy, 0, path)
     with pytest.raises(CheckpointError, match="holds a"):
         build_backend(config, arch_for(env_spec(config.env)), device="cpu")
     from game.client import GameClient
 
-    transfer = configurations(PROFILES["quick"])[2]
+    transfer = by_name["transfer_150k"]
     config = target_config(PROFILES["quick"], transfer, 0, path)
     with pytest.raises(CheckpointError, match="expert"):
         GameClient(config.env, config.acting, seed=0, config_hash="x", endpoint="tcp://127.0.0.1:9")
