@@ -24,6 +24,8 @@ from experiment.claims import Claim, family_size, ordering_verdict, task_claims
 from experiment.load import Experiment, load_experiment
 from experiment.paired import paired_bootstrap
 from experiment.simulate import error_rates
+from experiment.student import StudentOutcomes, as_json as student_json, student_outcomes
+from experiment.student_text import answer_lines, outcomes_markdown, spread_markdown
 from experiment.tables import (
     claim_value, claims_table, decidable_text, experts_text, pct, rules_text, summary_table,
     table,
@@ -125,11 +127,19 @@ def headline(ta: TaskAnalysis, claims: Sequence[Claim]) -> str:
 
 def report_markdown(exp: Experiment, analyses: Sequence[TaskAnalysis],
                     claims: Mapping[str, Sequence[Claim]], summaries: Mapping[str, list],  # type: ignore[type-arg]
-                    rates: Mapping[int, Mapping], figure_files: Mapping[str, list[str]]) -> str:  # type: ignore[type-arg]
+                    rates: Mapping[int, Mapping], figure_files: Mapping[str, list[str]],  # type: ignore[type-arg]
+                    students: Mapping[str, StudentOutcomes], rng: np.random.Generator,
+                    resamples: int = 2000, sims: int = 300) -> str:
     families = {ta.task.task: family_size(claims[ta.task.task]) for ta in analyses}
+    main = next((ta for ta in analyses if ta.task.role == "main"), None)
+    answer = answer_lines(students[main.task.task]) if main is not None else []
     lines = [
-        "# Transfer RL for collision avoidance: the experiment's report (second edition)", "",
+        "# Transfer RL for collision avoidance: the experiment's report (third edition)", "",
         *([partial_text(exp), ""] if exp.missing else []),
+        *(["## The answer, in five lines", "",
+           "On the student alone (its greedy success; the expert never acts in it), with the "
+           "rules below; each line is a row of the tables under *The student alone*.", "",
+           *answer, ""] if answer else []),
         f"Profile **{exp.profile}** (frame scale {exp.frame_scale}: a target run's budget is "
         f"{exp.budget:,} frames), {exp.n_experts} expert(s). "
         + (f"Made by `{exp.command}` then `python launch.py report`." if exp.command else "")
@@ -138,7 +148,8 @@ def report_markdown(exp: Experiment, analyses: Sequence[TaskAnalysis],
            else ""),
         "",
         rules_text(rates, families), "",
-        "## In one paragraph", "",
+        "## The paper's claims in one paragraph (training return: includes the expert's actions)",
+        "",
         # What the seed count can decide comes before any effect (a reader who stops at the
         # first number must not take a description of two seeds for a finding).
         *[decidable_text(ta.task.task, claims[ta.task.task], rates) + "\n\n" + headline(ta, claims[ta.task.task])
@@ -151,6 +162,8 @@ def report_markdown(exp: Experiment, analyses: Sequence[TaskAnalysis],
         task = ta.task.task
         lines += [f"## {task} task ({ta.task.role})", ""]
         lines += [f"- {note}" for note in ta.notes]
+        lines += outcomes_markdown(students[task], rng, resamples, sims)
+        lines += spread_markdown(students[task], dict(ta.curves), dict(ta.twins))
         if ta.plateau is not None and ta.random_return is not None:
             levels = ", ".join(f"{th:.0%}: {ta.random_return + th * (ta.plateau - ta.random_return):.0f}"
                                for th in THRESHOLDS)
@@ -158,7 +171,8 @@ def report_markdown(exp: Experiment, analyses: Sequence[TaskAnalysis],
                       f"plateau {ta.plateau:.0f} ({exp.configurations[ta.plateau_of].label}); "
                       f"{levels}. One block (the resolution) is {exp.budget / BLOCKS:,.0f} "
                       f"frames.", ""]
-        lines += ["### Claims", "",
+        lines += ["### The paper's claims (secondary: the training return, which includes the "
+                  "expert's actions; the student's outcomes above come first)", "",
                   "Read with: the training return is the return of the *acting* policy. Under "
                   "ε_T-greedy it includes the expert's actions (β0 = 0.9 at frame 0, falling to 0 "
                   "at T_tran), as in the paper's Figs. 6 and 7, so claims 1 to 3 measure the "
@@ -243,6 +257,7 @@ def write_report(exp_dir: Path, *, resamples: int = 2000, seed: int = 0, sims: i
     claims = {ta.task.task: task_claims(ta, exp.configurations, rng, resamples, exp.expert_of)
               for ta in analyses}
     summaries = {ta.task.task: summary(exp, ta, rng, resamples) for ta in analyses}
+    students = {ta.task.task: student_outcomes(exp, ta, rng, resamples) for ta in analyses}
     figure_files = {ta.task.task: draw(exp, ta, rng) if draw_figures
                     else figure_names(ta.task.task, ta.task.role) for ta in analyses}
     rates: dict[tuple[int, int], dict] = {}  # type: ignore[type-arg]
@@ -261,16 +276,19 @@ def write_report(exp_dir: Path, *, resamples: int = 2000, seed: int = 0, sims: i
             "role": ta.task.role, "levels": dict(ta.task.levels), "plateau": ta.plateau,
             "plateau_of": ta.plateau_of, "notes": list(ta.notes),
             "claims": [_claim_json(c) for c in claims[ta.task.task]],
+            "student": student_json(students[ta.task.task]),
             "configurations": summaries[ta.task.task],
             "curves": {name: {"seeds": list(c.seeds),
                               "returns_blocks": np.round(c.returns, 3).tolist(),
                               "greedy_success": [[None if not np.isfinite(v) else float(v)
                                                   for v in row] for row in c.greedy]}
-                       for name, c in ta.curves.items()}}
+                       for name, c in [*ta.curves.items(),
+                                       *((c.name, c) for c in ta.twins.values())]}}
             for ta in analyses},
         "missing": list(exp.missing),
     }
     (exp.exp_dir / "metrics.json").write_text(json.dumps(metrics, indent=1) + "\n")
     path = exp.exp_dir / "REPORT.md"
-    path.write_text(report_markdown(exp, analyses, claims, summaries, rates, figure_files))
+    path.write_text(report_markdown(exp, analyses, claims, summaries, rates, figure_files,
+                                    students, rng, resamples, min(sims, 300)))
     return path
