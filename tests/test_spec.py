@@ -44,14 +44,15 @@ def test_the_shipped_specs_are_the_experiments_of_the_kept_results():
     the second round's quick experiment; and today's quick, smoke and plateau studies."""
     assert {p.stem for p in SPECS.glob("*.toml")} == set(PROFILES)
     assert [len(plan(Path("/x"), PROFILES[n], PROFILES[n].tasks(), EXPERTS, "expert"))
-            for n in ("edition2", "quick", "smoke", "plateau", "pixels", "paper")] == [
-        100, 200, 20, 70, 18, 60]
+            for n in ("edition2", "quick", "smoke", "plateau", "plateau-replay", "pixels",
+                      "paper")] == [100, 200, 20, 40, 30, 18, 60]
     assert _plan_digest(one_step(PROFILES["edition2"])) == "40063e338ad4d962"
     assert _plan_digest(one_step(PROFILES["edition2"]), "random") == "8d52374736cf1c6a"
     assert _plan_digest(PROFILES["edition2"]) == "fcb2ae9a376277e0"
     assert _plan_digest(PROFILES["quick"]) == "f97601f219c896d7"  # results/crowd-numpy
     assert _plan_digest(PROFILES["smoke"]) == "9513b8b4a89d4123"
-    assert _plan_digest(PROFILES["plateau"]) == "23e4c1fb7c5ada2a"  # results/plateau-numpy
+    assert _plan_digest(PROFILES["plateau"]) == "24f7855917a034d6"  # results/plateau-numpy
+    assert _plan_digest(PROFILES["plateau-replay"]) == "6df72b6a7478ccbb"
     assert _plan_digest(PROFILES["pixels"]) == "d13f7bd1715ee37f"  # pixels keep one step
     assert _plan_digest(PROFILES["paper"]) == "1d1974fed293edae"
 
