@@ -13,19 +13,14 @@ from pathlib import Path
 import click
 
 from experiment.options import check_backend, fail, portable_kernels_option, progress_option
-from experiment.spec import PROFILE_NAMES
+from experiment.spec import PROFILE_NAMES, profile_help
 from protocol.fields import DEFAULT_ENDPOINT
 
 
 @click.command(short_help="The paper's experiment: experts, runs, report.")
 @click.option("--profile", type=click.Choice(PROFILE_NAMES),
               default="quick", show_default=True,
-              help="quick: rays, frame counts scaled by 0.015, 3 experts, 10 seeds on the target "
-                   "task and 10 on the clutter task (numpy-dqn), about 66 min on 2 cores; smoke: "
-                   "the same schedules, 1 expert, 2 seeds, target task only, 5.5 min; pixels: the "
-                   "quick schedules on pixels with the paper's network, 1 expert, 3 seeds "
-                   "(torch-dqn), about 3 h on 2 cores; paper: the paper's table, for a GPU and "
-                   "days. Each is a spec file, experiment/specs/PROFILE.toml.")
+              help=profile_help())
 @click.option("--spec", "spec_path", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="Run the experiment of this spec file (TOML: copy one of experiment/specs/ and "
                    "edit it) instead of --profile's.")
@@ -67,9 +62,10 @@ from protocol.fields import DEFAULT_ENDPOINT
 def experiment(profile, spec_path, exp_dir, seeds, parallel, ray_address, cpus_per_run,
                gpus_per_run, expert, student_init, print_commands, backend, settings,
                progress) -> None:  # type: ignore[no-untyped-def]
-    """The paper's experiment: the source-task experts, then bootstrap, copy expert and ε_T-greedy
-    with four transfer periods on the target task (and the profile's sensitivity tasks), then
-    the report. Rerun to resume."""
+    """The paper's experiment: the source-task experts, then the profile's configurations
+    (bootstrap, copy expert, ε_T-greedy's transfer periods, matched copy expert, each with its
+    frozen twin where the profile has them) on its main task and sensitivity tasks, then the
+    report. Rerun to resume."""
     from dataclasses import replace
 
     from experiment.config import apply_settings

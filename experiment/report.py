@@ -1,9 +1,11 @@
-"""The experiment's report, second edition: figures, metrics.json and REPORT.md.
+"""The experiment's report, third edition: figures, metrics.json and REPORT.md.
 
 Pipeline: ``experiment.load`` (one way of reading runs) → ``experiment.analysis`` (curves at the
 paper's proportions, measures) → ``experiment.paired`` (paired tests) → ``experiment.claims`` (the
 paper's claims, Holm-adjusted verdicts, sizes as bounds where censored) → ``experiment.simulate``
-(the rules' error rates at the seed counts used) → this module, which only writes. The rules are
+(the rules' error rates at the seed counts used), and ``experiment.student`` (the student alone,
+against frozen twins and matched exploration: the third edition's primary outcomes, which the
+report puts first) → this module, which only writes. The rules are
 printed before any number. The outputs go into EXP_DIR, which is otherwise only read.
 """
 
@@ -148,8 +150,8 @@ def report_markdown(exp: Experiment, analyses: Sequence[TaskAnalysis],
            else ""),
         "",
         rules_text(rates, families), "",
-        "## The paper's claims in one paragraph (training return: includes the expert's actions)",
-        "",
+        "## In one paragraph: the paper's claims (on the training return, which includes the "
+        "expert's actions)", "",
         # What the seed count can decide comes before any effect (a reader who stops at the
         # first number must not take a description of two seeds for a finding).
         *[decidable_text(ta.task.task, claims[ta.task.task], rates) + "\n\n" + headline(ta, claims[ta.task.task])
@@ -171,8 +173,8 @@ def report_markdown(exp: Experiment, analyses: Sequence[TaskAnalysis],
                       f"plateau {ta.plateau:.0f} ({exp.configurations[ta.plateau_of].label}); "
                       f"{levels}. One block (the resolution) is {exp.budget / BLOCKS:,.0f} "
                       f"frames.", ""]
-        lines += ["### The paper's claims (secondary: the training return, which includes the "
-                  "expert's actions; the student's outcomes above come first)", "",
+        lines += ["### Claims: the paper's (secondary to the student's outcomes above: on the "
+                  "training return, which includes the expert's actions)", "",
                   "Read with: the training return is the return of the *acting* policy. Under "
                   "ε_T-greedy it includes the expert's actions (β0 = 0.9 at frame 0, falling to 0 "
                   "at T_tran), as in the paper's Figs. 6 and 7, so claims 1 to 3 measure the "

@@ -22,8 +22,8 @@ SCHEDULED = ("transfer", "copy_matched")  # the kinds that take a transfer sched
 NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")  # a directory name, never a path
 TOP = {"name": str, "base": str, "backend": str, "frame_scale": (int, float), "seeds": int,
        "experts": int, "eval_points": int, "student_start": str, "tasks": list,
-       "configurations": list, "twins": bool}
-OPTIONAL = ("twins",)  # top-level keys a spec may leave out
+       "configurations": list, "twins": bool, "summary": str}
+OPTIONAL = ("twins", "summary")  # top-level keys a spec may leave out
 CONFIGURATION = {"name": str, "label": str, "kind": str, "transfer_period": int,
                  "transfer_belief": (int, float), "top_k": int, "set": dict}
 TASK = {"task": str, "role": str, "seeds": int, "configurations": list}
@@ -151,3 +151,16 @@ PROFILE_NAMES = tuple(sorted((path.stem for path in SPECS.glob("*.toml")),
 def shipped(name: str) -> Path:
     """The shipped spec file of profile ``name``."""
     return SPECS / f"{name}.toml"
+
+
+def profile_help() -> str:
+    """``--profile``'s help: each shipped profile's ``summary``, from its spec file."""
+    def summary(name: str) -> str:
+        try:
+            found = tomllib.loads(shipped(name).read_text(encoding="utf-8")).get("summary")
+        except (OSError, tomllib.TOMLDecodeError):
+            found = None
+        return f"{name}: {found}" if isinstance(found, str) else name
+
+    return "; ".join(summary(n) for n in PROFILE_NAMES) + \
+        ". Each is a spec file, experiment/specs/PROFILE.toml."

@@ -135,3 +135,13 @@ def test_the_experiment_command_takes_a_spec_and_refuses_a_wrong_one_in_one_line
                                        "--out", str(tmp_path / "x")])
     assert refused.exit_code == 1 and "unknown key(s) seedz" in refused.output
     assert "Traceback" not in refused.output and not (tmp_path / "x").exists()
+
+
+def test_every_shipped_profile_brings_its_own_help():
+    """--profile's help is the spec files' summaries: a new spec file brings its line."""
+    from experiment.spec import PROFILE_NAMES, profile_help
+
+    text = profile_help()
+    for name in PROFILE_NAMES:
+        summary = read_spec(shipped(name)).get("summary")
+        assert summary and f"{name}: {summary}" in text
