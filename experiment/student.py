@@ -57,6 +57,7 @@ class Comparison:
     control: str = ""  # the one on the right ("" for a twin)
     outcome: str = ""  # "final", "after" or "return_auc"
     matched: bool = False  # the control is copy expert with ε matched (kind copy_matched)
+    unit: str = "points"  # how the estimate reads: "points", "return" or "frames"
 
     @property
     def verdict(self) -> str:
@@ -169,9 +170,15 @@ def student_outcomes(exp: Experiment, ta: TaskAnalysis, rng: np.random.Generator
     secondary += [Comparison(f"R{i + 1}", f"({arms[t].label} − twin) − ({arms[c].label} − "
                              f"twin): training-return AUC", _paired(
                                  arms[t], arms[c], "return_auc", rng, resamples,
-                                 (twins[t], twins[c])), family="secondary")
+                                 (twins[t], twins[c])), family="secondary", unit="return")
                   for i, (t, c) in enumerate((t, c) for t in transfer for c in controls
                                              if t in twins and c in twins)]
+    secondary += [Comparison(f"T{i + 1}", f"{arms[t].label} − {arms[c].label}: frames to the "
+                             f"teacher + {100 * PAST_TEACHER:.0f} points (censored runs count "
+                             "the budget: a bound)", _paired(arms[t], arms[c], "past_teacher",
+                                                             rng, resamples),
+                             family="secondary", arm=t, control=c, unit="frames")
+                  for i, (t, c) in enumerate((t, c) for t in transfer for c in controls)]
     out: list[Comparison] = []
     for family in (primary, learning):
         adjusted = holm([c.test.p for c in family])

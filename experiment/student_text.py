@@ -83,11 +83,12 @@ def outcomes_markdown(o: StudentOutcomes, rng: np.random.Generator, resamples: i
                   f"{_p(c.test.p)} / {_p(c.p_holm)}", f"**{c.verdict}**"] for c in cs]), ""]
     cs = named(o, "secondary")
     if cs:
-        lines += ["Secondary, twin-subtracted (unadjusted; decide nothing): the training return "
-                  "includes the expert's actions, so it is read here net of each arm's twin.", "",
+        lines += ["Secondary (unadjusted; decide nothing): twin-subtracted comparisons (the "
+                  "training return includes the expert's actions, so it is read here net of each "
+                  "arm's twin) and the time past the teacher (negative: sooner).", "",
                   table(["#", "comparison", "estimate [95% CI]", "p (unadjusted)"],
                         [[c.key, c.what, interval_text(
-                            c.test.interval, "return" if "return" in c.what else "points"),
+                            c.test.interval, "points" if c.unit == "points" else "return"),
                           _p(c.test.p)] for c in cs]), ""]
     lines += [_rule_text(o, rng, sims), ""]
     return lines
@@ -95,11 +96,11 @@ def outcomes_markdown(o: StudentOutcomes, rng: np.random.Generator, resamples: i
 
 def spread_markdown(o: StudentOutcomes, curves: dict, twins: dict) -> list[str]:  # type: ignore[type-arg]
     first_after = 50 - o.after_blocks
-    rows = [[o.arms[n].label, *(f"{v:.0f}" for v in spreads(c, first_after).values())]
-            for n, c in curves.items() if n in o.arms]
-    rows += [[f"{o.twins[n].label}, frozen twin",
-              *(f"{v:.0f}" for v in spreads(c, first_after).values())]
-             for n, c in twins.items() if n in o.twins]
+    def cells(c) -> list[str]:  # type: ignore[no-untyped-def]
+        return [f"{v:.0f}" if np.isfinite(v) else "n/a" for v in spreads(c, first_after).values()]
+
+    rows = [[o.arms[n].label, *cells(c)] for n, c in curves.items() if n in o.arms]
+    rows += [[f"{o.twins[n].label} twin", *cells(c)] for n, c in twins.items() if n in o.twins]
     return ["Between-seed spread of the training return (SD over seeds of each run's mean), "
             "over the paper's first 40%, the whole run and after the window:", "",
             table(["arm", "first 40%", "whole run", "after the window"], rows), ""]

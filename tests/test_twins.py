@@ -89,7 +89,8 @@ def test_the_report_leads_with_the_student_alone_and_its_twins(study):
     assert set(student["arms"]) == set(student["twins"]) == {"copy_matched_1m", "transfer_1m"}
     families = {c["key"]: c["family"] for c in student["comparisons"]}
     assert families == {"P1": "primary", "P2": "primary", "L1": "learning", "L2": "learning",
-                        "S1": "secondary", "R1": "secondary"}  # and net of the twins
+                        "S1": "secondary", "R1": "secondary", "T1": "secondary"}  # and net of
+    # the twins, and the time past the teacher
     # A twin's greedy success is the same at every point: its network never changes.
     for twin in student["twins"].values():
         assert len(set(twin["after"])) <= 2 and not any(twin["collapsed"])
