@@ -126,7 +126,7 @@ def _arm(exp: Experiment, ta: TaskAnalysis, name: str, c: Curves, first_after: i
         last - auc(greedy[:, -2 * FINAL_BLOCKS:-FINAL_BLOCKS]), auc(c.returns))
 
 
-def _paired(a: ArmOutcomes, b: ArmOutcomes, field: str, rng: np.random.Generator,
+def paired_outcome(a: ArmOutcomes, b: ArmOutcomes, field: str, rng: np.random.Generator,
             resamples: int, minus: tuple[ArmOutcomes, ArmOutcomes] | None = None) -> PairedTest:
     seeds = sorted(set(a.seeds) & set(b.seeds) & (set(minus[0].seeds) & set(minus[1].seeds)
                                                   if minus else set(a.seeds)))
@@ -154,28 +154,28 @@ def student_outcomes(exp: Experiment, ta: TaskAnalysis, rng: np.random.Generator
     transfer = [n for n in arms if kinds[n] == "transfer"]
     controls = [n for n in arms if kinds[n] in CONTROLS]
     primary = [Comparison(f"P{i + 1}", f"{arms[t].label} − {arms[c].label}: {field}",
-                          _paired(arms[t], arms[c], field, rng, resamples), arm=t, control=c,
+                          paired_outcome(arms[t], arms[c], field, rng, resamples), arm=t, control=c,
                           outcome=field, matched=kinds[c] == "copy_matched")
                for i, (t, c, field) in enumerate((t, c, f) for t in transfer for c in controls
                                                  for f in ("final", "after"))]
     learning = [Comparison(f"L{i + 1}", f"{arms[n].label} − its frozen twin: after",
-                           _paired(arms[n], twins[n], "after", rng, resamples), family="learning",
+                           paired_outcome(arms[n], twins[n], "after", rng, resamples), family="learning",
                            arm=n, outcome="after")
                 for i, n in enumerate(n for n in arms if n in twins)]
     secondary = [Comparison(f"S{i + 1}", f"({arms[t].label} − twin) − ({arms[c].label} − "
-                            f"twin): after", _paired(arms[t], arms[c], "after", rng, resamples,
+                            f"twin): after", paired_outcome(arms[t], arms[c], "after", rng, resamples,
                                                      (twins[t], twins[c])), family="secondary")
                  for i, (t, c) in enumerate((t, c) for t in transfer for c in controls
                                             if t in twins and c in twins)]
     secondary += [Comparison(f"R{i + 1}", f"({arms[t].label} − twin) − ({arms[c].label} − "
-                             f"twin): training-return AUC", _paired(
+                             f"twin): training-return AUC", paired_outcome(
                                  arms[t], arms[c], "return_auc", rng, resamples,
                                  (twins[t], twins[c])), family="secondary", unit="return")
                   for i, (t, c) in enumerate((t, c) for t in transfer for c in controls
                                              if t in twins and c in twins)]
     secondary += [Comparison(f"T{i + 1}", f"{arms[t].label} − {arms[c].label}: frames to the "
                              f"teacher + {100 * PAST_TEACHER:.0f} points (censored runs count "
-                             "the budget: a bound)", _paired(arms[t], arms[c], "past_teacher",
+                             "the budget: a bound)", paired_outcome(arms[t], arms[c], "past_teacher",
                                                              rng, resamples),
                              family="secondary", arm=t, control=c, unit="frames")
                   for i, (t, c) in enumerate((t, c) for t in transfer for c in controls)]

@@ -11,8 +11,8 @@ from experiment.claims import ALPHA, interval_text
 from experiment.evaluate import wilson_interval
 from experiment.paired import mean_difference, paired_bootstrap, sign_flip_floor
 from experiment.student import (
-    FELL, FLAT, PAST_TEACHER, REACHED, ArmOutcomes, Comparison, StudentOutcomes, flat_verdict,
-    named, power, spreads,
+    FELL, FLAT, PAST_TEACHER, REACHED, ArmOutcomes, Comparison, StudentOutcomes, paired_outcome,
+    flat_verdict, named, power, spreads,
 )
 from experiment.tables import _p, table
 
@@ -38,8 +38,7 @@ def arm_rows(o: StudentOutcomes, rng: np.random.Generator, resamples: int) -> li
     rows = []
     for name, a in o.arms.items():
         twin = o.twins.get(name)
-        learning = mean_difference(a.after, twin.after, rng, resamples) \
-            if twin is not None and twin.seeds == a.seeds else None
+        learning = paired_outcome(a, twin, "after", rng, resamples) if twin is not None else None
         change = mean_difference(a.change, np.zeros_like(a.change), rng, resamples)
         gain = a.final - a.teacher
         finite = np.isfinite(gain)
