@@ -14,6 +14,7 @@ from game.config import env_spec
 from game.policy import EpsilonSchedule
 from learner.backends import BACKENDS
 from protocol.conformance import check_game, check_learner, format_checks
+from protocol.fields import PROTOCOL_VERSION
 from tests.test_split_training import ROOT, short_config
 
 
@@ -262,7 +263,7 @@ def test_the_kit_catches_a_learner_that_answers_with_the_wrong_codes():
         thread.join(10)
         channel.close()
     failed = {c.name for c in checks if not c.passed}
-    assert "§3 version 1 gets Error(bad_version)" in failed
+    assert f"§3 version {PROTOCOL_VERSION - 1} gets Error(bad_version)" in failed
     assert "§3 an ext type gets Error(bad_encoding)" in failed
     assert any("too_large" in name for name in failed) and "§5 Hello gets a Welcome" in failed
     assert "§3 a missing field gets Error(bad_field)" not in failed  # right by accident

@@ -14,9 +14,11 @@ import numpy as np
 import pytest
 import zmq
 
-from protocol import ProtocolError, decode, encode
+from protocol import MESSAGE_TYPES, ProtocolError, decode, encode
 from protocol.models import ArchSpec, q_values
-from protocol.vectors import FILES, HERE, _describe, build, formula_obs, formula_params
+from protocol.vectors import (
+    FILES, HERE, _describe, build, formula_obs, formula_params, q_tolerance,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -25,26 +27,32 @@ def load(name: str):  # type: ignore[no-untyped-def]
     return json.loads((HERE / name).read_text())
 
 
+def assert_q_close(got, want, rtol: float, what: str) -> None:  # type: ignore[no-untyped-def]
+    """Within PROTOCOL.md's tolerance for forward.json, never exactly: the last digits of a
+    float32 forward pass differ between CPUs (AVX2 and AVX-512 machines differ here)."""
+    got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
+    assert got.shape == want.shape, what
+    off = np.abs(got - want) - q_tolerance(want, rtol)
+    assert (off <= 0).all(), f"{what}: {got.tolist()} vs {want.tolist()} (rtol {rtol} of the row)"
+
+
 def test_the_files_are_what_the_reference_code_writes() -> None:
-    """Byte for byte, except forward.json's Q values: they come from BLAS and SIMD code, whose
-    last digits differ between CPUs (AVX2 and AVX-512 differ), so they are compared within the
-    file's own stated rtol (PROTOCOL.md, section 7); everything else in that file exactly."""
+    """Byte for byte, except forward.json's Q-values: they come from BLAS and SIMD code, whose
+    last digits differ between CPUs, so they are compared within the file's own rtol of each
+    row's largest |Q| (PROTOCOL.md, "Golden vectors"); everything else in that file exactly."""
     built = build()
+    stale = "is stale: run python -m protocol.vectors"
     for name in FILES:
         kept, fresh = load(name), json.loads(json.dumps(built[name]))
-        if name == "forward.json":
-            assert len(kept) == len(fresh), f"{name} is stale: run python -m protocol.vectors"
-            for old, new in zip(kept, fresh):
-                np.testing.assert_allclose(np.array(new["q"]), np.array(old["q"]),
-                                           rtol=old["rtol"], atol=0,
-                                           err_msg=f"{name} is stale: run python -m protocol.vectors")
-                kept, fresh = {k: v for k, v in old.items() if k != "q"}, \
-                    {k: v for k, v in new.items() if k != "q"}
-                assert kept == fresh, f"{name} is stale: run python -m protocol.vectors"
+        if name != "forward.json":
+            assert kept == fresh, f"{name} {stale}"
             continue
-        assert kept == fresh, f"{name} is stale: run python -m protocol.vectors"
-    assert {m["kind"] for m in load("messages.json")} == {
-        "hello", "welcome", "transitions", "ack", "get_weights", "weights", "bye", "error"}
+        assert len(kept) == len(fresh), f"{name} {stale}"
+        for old, new in zip(kept, fresh):
+            assert_q_close(new["q"], old["q"], old["rtol"], f"{name} {stale}")
+            assert {k: v for k, v in old.items() if k != "q"} == \
+                {k: v for k, v in new.items() if k != "q"}, f"{name} {stale}"
+    assert {m["kind"] for m in load("messages.json")} == set(MESSAGE_TYPES)
 
 
 @pytest.mark.parametrize("vector", load("messages.json"), ids=lambda v: v["kind"])
@@ -81,12 +89,12 @@ def test_forward_vectors_hold_for_numpy_and_torch(case) -> None:  # type: ignore
     arch = ArchSpec(a["name"], tuple(a["in_shape"]), a["n_actions"], tuple(a["hidden"]))
     params, obs = formula_params(arch), formula_obs(arch)
     want = np.array(case["q"])
-    np.testing.assert_allclose(q_values(arch, params, obs), want, rtol=case["rtol"], atol=1e-6)
+    assert_q_close(q_values(arch, params, obs), want, case["rtol"], "numpy")
     net = build_network(arch)
     import_params(net, params)
     with torch.no_grad():
         got = net(torch.from_numpy(obs)).numpy()
-    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+    assert_q_close(got, want, 10 * case["rtol"], "torch")  # its own kernels: a looser bound
 
 
 def test_a_real_learner_answers_every_invalid_vector_with_its_code(tmp_path: Path) -> None:

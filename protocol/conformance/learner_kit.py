@@ -108,9 +108,10 @@ def check_learner(endpoint: str, spec: EnvSpec, config_hash: str, seed: int = 0,
         reply = ask(b"\x93not msgpack\xff")
         report.check("§3 garbage gets Error(bad_encoding)", error(reply, "bad_encoding"),
                      repr(reply)[:120])
-        wrong = msgpack.packb({"v": 99, "kind": "hello", "body": {}}, use_bin_type=True)
-        reply = ask(wrong)
-        report.check("§3 another protocol version gets Error(bad_version)",
+        newer = msgpack.packb({"v": PROTOCOL_VERSION + 1, "kind": "hello", "body": {}},
+                              use_bin_type=True)
+        reply = ask(newer)
+        report.check("§3 a newer protocol version gets Error(bad_version)",
                      error(reply, "bad_version"), repr(reply)[:120])
         reply = ask(GetWeights(version=0))
         report.check("§5 a message before Hello gets Error(out_of_order)",

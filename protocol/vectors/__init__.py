@@ -129,8 +129,10 @@ def _envelope(kind: Any, body: Any, v: Any = None) -> bytes:
 
 def invalid_frames() -> list[tuple[str, bytes, str]]:
     """(what is wrong, the frame, the error code it must get), in the decoding order of
-    PROTOCOL.md section 3."""
+    PROTOCOL.md section 3. Every version in them derives from PROTOCOL_VERSION: "version 1" is
+    the version before this one, which no receiver of this one understands."""
     from protocol.codec import encode
+    from protocol.fields import PROTOCOL_VERSION as V
     from protocol.messages import Ack
 
     ack = msgpack.unpackb(encode(Ack(next_seq=3, credit=5, durable_seq=0)), raw=False)
@@ -140,14 +142,14 @@ def invalid_frames() -> list[tuple[str, bytes, str]]:
         ("not msgpack: a reserved byte", b"\xc1", "bad_encoding"),
         ("two objects in one frame", _envelope("ack", body) + b"\x00", "bad_encoding"),
         ("truncated", _envelope("ack", body)[:-1], "bad_encoding"),
-        ("an ext type", msgpack.packb({"v": 2, "kind": "ack", "body": msgpack.ExtType(5, b"x")},
+        ("an ext type", msgpack.packb({"v": V, "kind": "ack", "body": msgpack.ExtType(5, b"x")},
                                       use_bin_type=True), "bad_encoding"),
         ("nesting deeper than 32", b"\x91" * 33 + b"\xc0", "bad_encoding"),
-        ("an envelope that is a list", msgpack.packb([2, "ack", body]), "bad_encoding"),
+        ("an envelope that is a list", msgpack.packb([V, "ack", body]), "bad_encoding"),
         ("no version key", msgpack.packb({"kind": "ack", "body": body}), "bad_encoding"),
-        ("version 1", _envelope("ack", body, v=1), "bad_version"),
-        ("version as a string", _envelope("ack", body, v="2"), "bad_version"),
-        ("an extra envelope key", msgpack.packb({"v": 2, "kind": "ack", "body": body, "x": 1}),
+        (f"version {V - 1}", _envelope("ack", body, v=V - 1), "bad_version"),
+        ("version as a string", _envelope("ack", body, v=str(V)), "bad_version"),
+        ("an extra envelope key", msgpack.packb({"v": V, "kind": "ack", "body": body, "x": 1}),
          "bad_encoding"),
         ("an unknown kind", _envelope("nack", body), "unknown_kind"),
         ("a body that is a list", _envelope("ack", [3, 5, 0]), "bad_encoding"),
@@ -183,6 +185,14 @@ def session_frames() -> list[tuple[str, Any]]:
         ("game", Bye(game_id="game-0", frames=5, episodes=2)),
         ("learner", Ack(next_seq=5, credit=5, durable_seq=5)),
     ]
+
+
+def q_tolerance(q: Any, rtol: float) -> np.ndarray:
+    """How far a forward pass may be from forward.json's Q-values, per value: ``rtol`` times the
+    largest |Q| of its row (PROTOCOL.md, "Golden vectors"). Relative to the row, not to the
+    value: a Q-value near 0 is a difference of larger ones (V + Adv - mean Adv) and carries
+    their rounding, which differs between CPUs (BLAS picks the order of its sums per CPU)."""
+    return rtol * np.abs(np.asarray(q, np.float64)).max(axis=-1, keepdims=True)
 
 
 def forward_cases() -> list[Any]:
