@@ -1,8 +1,10 @@
 """The codec: a message as the bytes of one msgpack frame, and those bytes back as a message.
 
 Envelope ``{"v": PROTOCOL_VERSION, "kind": str, "body": map}``; ``kind`` names a class of
-``protocol.messages.MESSAGE_TYPES`` and the body has exactly that message's fields. A field's
-wire form follows its type hint (``protocol.fields.hint_kind``):
+``protocol.messages.MESSAGE_TYPES`` and the body has exactly that message's fields, in order,
+but an optional one (``protocol.fields.optional``, PROTOCOL.md section 10) at its default: the
+encoder leaves it out (``on_wire``) and the decoder takes its default when it is missing. A
+field's wire form follows its type hint (``protocol.fields.hint_kind``):
 
 =========================  ====================================================================
 python                     msgpack
@@ -37,7 +39,9 @@ from protocol.fields import (
     DTYPES,
     PROTOCOL_VERSION,
     ProtocolError,
+    at_default,
     fail,
+    optional,
     schema,
     type_name,
 )
@@ -55,6 +59,24 @@ MAX_DEPTH = 32
 _MAX_NDIM = 32    # numpy's own limit is 64; no message comes close
 _MAX_DIM = 2**32  # per dimension; _MAX_SPAN bounds their product
 _MAX_SPAN = np.iinfo(np.intp).max  # [bytes] numpy refuses larger shapes, even empty ones
+
+
+def wire_structs() -> list[type]:
+    """Every wire dataclass, each once: the messages in MESSAGE_TYPES order, then the structs
+    nested in them (EnvSpec, ArchSpec, Weights)."""
+    found, todo = [], list(MESSAGE_TYPES.values())
+    while todo:
+        cls = todo.pop(0)
+        if cls not in found:
+            found.append(cls)
+            todo += [hint for _, kind, hint, _ in schema(cls) if kind == "struct"]
+    return found
+
+
+PROTOCOL_REVISION = max((r.since[1] for cls in wire_structs() for *_, r in schema(cls)
+                         if r.since and r.since[0] == PROTOCOL_VERSION), default=0)
+"""The revision of PROTOCOL_VERSION this code speaks: the newest optional field's ``since``
+(PROTOCOL.md section 10); 0 while the version has none. It never goes on the wire."""
 
 
 def encode(msg: Message) -> bytes:
@@ -256,9 +278,20 @@ def decode_array(obj: object, where: str) -> np.ndarray:
     return array
 
 
+def on_wire(obj: Any) -> list[str]:
+    """The names of ``obj``'s fields that go on the wire, in order: every field but an optional
+    one at its default (PROTOCOL.md section 10), which the sender leaves out."""
+    defaults = optional(type(obj))
+    return [name for name, _, _, _ in schema(type(obj))
+            if name not in defaults or not at_default(getattr(obj, name), defaults[name])]
+
+
 def _struct_to_wire(obj: Any) -> dict[str, Any]:
     wire: dict[str, Any] = {}
+    sent = on_wire(obj)
     for name, kind, _, _ in schema(type(obj)):
+        if name not in sent:
+            continue
         value = getattr(obj, name)
         if kind == "array":
             value = encode_array(value)
@@ -276,9 +309,10 @@ def _struct_from_wire(obj: object, cls: type, where: str) -> Any:
     """Build `cls` from its wire map; scalars pass through for its own checks to judge."""
     if not isinstance(obj, dict):
         fail(where, f"expected a map, got {type_name(obj)}")
-    spec = schema(cls)
+    spec, defaults = schema(cls), optional(cls)
     names = [name for name, _, _, _ in spec]
-    missing = [name for name in names if name not in obj]
+    # An optional field may be missing: its default (the dataclass's own) stands for it.
+    missing = [name for name in names if name not in obj and name not in defaults]
     if missing:
         fail(where, f"missing field(s) {missing}")
     unknown = [f"{key!r:.40}" for key in obj if key not in names]
@@ -286,6 +320,8 @@ def _struct_from_wire(obj: object, cls: type, where: str) -> Any:
         fail(where, f"unknown field(s) {unknown}")
     values: dict[str, Any] = {}
     for name, kind, hint, _ in spec:
+        if name not in obj:
+            continue
         value, at = obj[name], f"{where}.{name}"
         if kind == "array":
             value = decode_array(value, at)

@@ -8,6 +8,8 @@ The first layer of the protocol (PROTOCOL.md sections 3 and 4); everything else 
   a receiver turns into an Error reply and goes on;
 - a field's ``Rule`` and ``check_field``, the one checker every wire dataclass runs on
   construction (``protocol.messages``), so that a bad message can be neither built nor decoded;
+  ``optional``: the fields added without a new version (``Rule.since``) and their defaults;
+- ``Struct``, the base of every wire dataclass: checked on construction, equal by value;
 - ``printable``: peer text made safe to print.
 
 A field's type hint says what kind of value it is (``hint_kind``); its ``Rule``, kept in the
@@ -111,6 +113,9 @@ class Rule:
     nonempty: bool = False        # str, tuple, dict
     dtypes: tuple[str, ...] = ()  # arrays and dict values: allowed DTYPES names (all if empty)
     ndim: int | None = None       # arrays: exact number of dimensions (else at least 1)
+    # An optional field (PROTOCOL.md section 10): (version, revision) that added it, e.g. (2, 1)
+    # for "2.1"; None: a field of its version from the start, always on the wire.
+    since: tuple[int, int] | None = None
 
 
 _NO_DEFAULT: Any = object()
@@ -119,11 +124,34 @@ _NO_DEFAULT: Any = object()
 def rule(default: Any = _NO_DEFAULT, **constraints: Any) -> Any:
     """A dataclass field carrying a Rule (typed Any so it can stand in for any field type).
 
-    ``default`` only spares Python callers a keyword: on the wire every field is always present.
+    Without ``since``, ``default`` only spares Python callers a keyword: the field is always on
+    the wire. With ``since`` the field is optional: added without a new version, it needs a
+    scalar default that means what a peer without the field meant; a sender leaves it out at
+    its default and a receiver takes the default for one that is missing (``optional``).
     """
+    since = constraints.get("since")
+    if since is not None:
+        if (type(since) is not tuple or len(since) != 2 or not all(type(n) is int for n in since)
+                or since[0] > PROTOCOL_VERSION or since[1] < 1):
+            raise TypeError(f"rule: since must be (version <= {PROTOCOL_VERSION}, revision >= 1),"
+                            f" got {since!r}")
+        if type(default) not in (int, float, str):
+            raise TypeError(f"rule: an optional field (since {since}) needs an int, float or str "
+                            f"default, got {default!r}")
     if default is _NO_DEFAULT:
         return field(metadata={"rule": Rule(**constraints)})
     return field(default=default, metadata={"rule": Rule(**constraints)})
+
+
+@functools.cache
+def optional(cls: type) -> dict[str, Any]:
+    """name -> default of each optional field of a wire dataclass (its Rule has ``since``)."""
+    return {f.name: f.default for f in fields(cls) if f.metadata.get("rule", Rule()).since}
+
+
+def at_default(value: Any, default: Any) -> bool:
+    """An optional field's value is its default, so that a sender leaves it out."""
+    return type(value) is type(default) and value == default
 
 
 HintKind = Literal["int", "float", "str", "shape", "array", "params", "struct"]
@@ -222,3 +250,33 @@ def check_field(where: str, kind: HintKind, hint: Any, r: Rule, value: Any) -> N
             _check_array(f"{where}[{name!r}]", r, array)
     elif not isinstance(value, hint):
         fail(where, f"expected {hint.__name__}, got {type_name(value)}")
+
+
+def _same(a: object, b: object) -> bool:
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return (isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and a.dtype == b.dtype
+                and a.shape == b.shape and bool(np.array_equal(a, b)))
+    if isinstance(a, dict) and isinstance(b, dict):  # params: the order is part of the layout
+        return list(a) == list(b) and all(_same(a[k], b[k]) for k in a)
+    return a == b
+
+
+class Struct:
+    """Base of every wire dataclass: checked on construction, equal by value (arrays included)."""
+
+    def __post_init__(self) -> None:
+        cls = type(self).__name__
+        for name, kind, hint, r in schema(type(self)):
+            check_field(f"{cls}.{name}", kind, hint, r, getattr(self, name))
+        self._invariants()
+
+    def _invariants(self) -> None:
+        """Cross-field rules; a subclass overrides this."""
+
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        names = [f.name for f in fields(self)]  # type: ignore[arg-type]
+        return all(_same(getattr(self, name), getattr(other, name)) for name in names)
+
+    __hash__ = None  # type: ignore[assignment]  # holds arrays

@@ -21,7 +21,9 @@ Transitions     game → learner  game_id: str; seq: int [frames] (number of the
                                 branch (n,) uint8 (0 exploit, 1 explore,
                                 2 transfer); epsilon (n,) float32 in [0, 1];
                                 outcome (n,) uint8 (0 running, else OUTCOME_CODES);
-                                first_frames (k, *frame_shape), k = sum(episode_start)
+                                first_frames (k, *frame_shape), k = sum(episode_start);
+                                blocked_seconds: float [s] (its time blocked on
+                                credits so far)
 Ack             learner → game  next_seq: int [frames]; credit: int [frames];       —
 "ack"                           durable_seq: int [frames] (seqs below it are in a
                                 durable learner checkpoint)
@@ -51,12 +53,12 @@ a message's arrays after building it: the checks have already run.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
 
-from protocol.fields import ERROR_CODES, ProtocolError, check_field, fail, rule, schema
+from protocol.fields import ERROR_CODES, ProtocolError, Struct, fail, rule, schema
 from protocol.models import ARCH_NAMES, CNNS, PAPER_CNN, ArchSpec, Shape, param_shapes
 
 __all__ = [
@@ -79,36 +81,6 @@ OUTCOME_CODE: dict[tuple[str | None, str | None], int] = {
     (None, None): 0, **{ended: code for code, ended in OUTCOME_CODES.items()}}
 """(info["outcome"], info["collided_with"]) of a step -> its Transitions.outcome code."""
 _TIMEOUT = OUTCOME_CODE[("timeout", None)]
-
-
-def _same(a: object, b: object) -> bool:
-    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
-        return (isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and a.dtype == b.dtype
-                and a.shape == b.shape and bool(np.array_equal(a, b)))
-    if isinstance(a, dict) and isinstance(b, dict):  # params: the order is part of the layout
-        return list(a) == list(b) and all(_same(a[k], b[k]) for k in a)
-    return a == b
-
-
-class Struct:
-    """Base of every wire dataclass: checked on construction, equal by value (arrays included)."""
-
-    def __post_init__(self) -> None:
-        cls = type(self).__name__
-        for name, kind, hint, r in schema(type(self)):
-            check_field(f"{cls}.{name}", kind, hint, r, getattr(self, name))
-        self._invariants()
-
-    def _invariants(self) -> None:
-        """Cross-field rules; a subclass overrides this."""
-
-    def __eq__(self, other: object) -> bool:
-        if type(other) is not type(self):
-            return NotImplemented
-        names = [f.name for f in fields(self)]  # type: ignore[arg-type]
-        return all(_same(getattr(self, name), getattr(other, name)) for name in names)
-
-    __hash__ = None  # type: ignore[assignment]  # holds arrays
 
 
 class Message(Struct):
@@ -261,12 +233,23 @@ class Transitions(Message):
     outcome: np.ndarray = rule(dtypes=("uint8",), ndim=1, max=max(OUTCOME_CODES))
     blocked_seconds: float = rule(min=0.0)  # [s] the game's total time blocked on credits so far
 
+    @classmethod
+    def per_transition(cls) -> tuple[str, ...]:
+        """Its fields with one entry per transition, in order: every array but first_frames."""
+        return tuple(name for name, kind, _, _ in schema(cls)
+                     if kind == "array" and name != "first_frames")
+
+    @classmethod
+    def reports(cls) -> tuple[str, ...]:
+        """The figures a game reports with each batch, about itself (blocked_seconds): its
+        float fields. The learner keeps each game's latest (``learner/accounting.py``)."""
+        return tuple(name for name, kind, _, _ in schema(cls) if kind == "float")
+
     def _invariants(self) -> None:
         n = len(self.actions)
         if n < 1:
             fail("Transitions.actions", "a batch needs at least one transition")
-        for name in ("frames", "rewards", "terminated", "truncated", "episode_start", "branch",
-                     "epsilon", "outcome"):
+        for name in self.per_transition():
             length = len(getattr(self, name))
             if length != n:
                 fail(f"Transitions.{name}", f"expected length {n} (= len(actions)), got {length}")

@@ -79,11 +79,14 @@ def _transitions(seq: int, n: int, start: bool):  # type: ignore[no-untyped-def]
 
 
 def _describe(value: Any) -> Any:
-    """A message's fields as JSON: arrays as {dtype, shape, values}."""
-    from dataclasses import fields, is_dataclass
+    """A message's fields as JSON, those on the wire (``protocol.codec.on_wire``): arrays as
+    {dtype, shape, values}."""
+    from dataclasses import is_dataclass
+
+    from protocol.codec import on_wire
 
     if is_dataclass(value):
-        out = {f.name: _describe(getattr(value, f.name)) for f in fields(value)}
+        out = {name: _describe(getattr(value, name)) for name in on_wire(value)}
         if hasattr(type(value), "kind"):
             out = {"kind": type(value).kind, **out}
         return out
