@@ -110,8 +110,10 @@ class GameClient:
                 action, branch = epsilon_t_greedy(epsilon, acting.transfer(t), student_q,
                                                   expert_q, self.rng, acting.transfer.top_k)
                 obs, reward, terminated, truncated, info = self.env.step(action)
-                self.outbox.record(action, reward, terminated, truncated, branch, epsilon,
-                                   OUTCOME_CODE[(info["outcome"], info["collided_with"])], obs)
+                self.outbox.record(obs, actions=action, rewards=reward, terminated=terminated,
+                                   truncated=truncated, branch=branch, epsilon=epsilon,
+                                   outcome=OUTCOME_CODE[(info["outcome"],
+                                                         info["collided_with"])])
                 self.frames += 1
                 episode_return += reward
                 if self.recorder:
@@ -157,7 +159,7 @@ class GameClient:
     def _flush(self) -> None:
         if len(self.outbox):
             seq = self.frames - len(self.outbox)
-            self.uplink.send(self.outbox.take(seq, self.uplink.blocked_seconds))
+            self.uplink.send(self.outbox.take(seq, blocked_seconds=self.uplink.blocked_seconds))
 
     def _start_recording(self) -> None:
         if self.recorder:

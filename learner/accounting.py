@@ -4,8 +4,8 @@ Per line (about once a second): elapsed seconds, frames in (all games), updates,
 in and out, and derived rates over the whole run so far and over the last interval:
 transitions/s in, bytes/s in and out, updates/s, the live samples-per-insert ratio (updates x
 batch / frames), and per game: frames, weight-version lag (its frames received minus the version
-of the weights it was last sent) and the seconds it has spent blocked on credits (it reports them
-with every Transitions message).
+of the weights it was last sent) and what it reports about itself with every Transitions message
+(``Transitions.reports``: the seconds it has spent blocked on credits, ...).
 """
 
 from __future__ import annotations
@@ -16,12 +16,21 @@ import time
 from dataclasses import dataclass, field
 from typing import IO
 
+from protocol.messages import Transitions
+
 
 @dataclass
 class GameCounters:
     frames: int = 0  # transitions received from this game
     served_version: int = 0  # version of the weights last sent to it
-    blocked_seconds: float = 0.0  # its time blocked on credits, as it last reported
+    # What it reports about itself with every Transitions (``Transitions.reports``: its time
+    # blocked on credits, ...), as it last did; 0 until it has.
+    reported: dict[str, float] = field(
+        default_factory=lambda: dict.fromkeys(Transitions.reports(), 0.0))
+
+    def report(self, batch: Transitions) -> None:
+        """Keep what ``batch`` reports."""
+        self.reported.update((name, getattr(batch, name)) for name in self.reported)
 
 
 @dataclass
@@ -50,7 +59,7 @@ class Accounting:
             "bytes_out_per_s": round((bytes_out - o0) / dt, 1),
             "samples_per_insert": round(updates * self.batch_size / frames, 3) if frames else 0.0,
             "games": {gid: {"frames": g.frames, "weight_lag": g.frames - g.served_version,
-                            "blocked_seconds": round(g.blocked_seconds, 3)}
+                            **{name: round(value, 3) for name, value in g.reported.items()}}
                       for gid, g in sorted(self.games.items())},
         }
 
@@ -60,7 +69,7 @@ class Accounting:
         over the frames it restored."""
         return {"seconds": time.monotonic() - self.started, "last": list(self._last),
                 "bytes": [bytes_in, bytes_out],
-                "games": {gid: [g.served_version, g.blocked_seconds]
+                "games": {gid: [g.served_version, *g.reported.values()]
                           for gid, g in self.games.items()}}
 
     def load_state(self, state: dict) -> tuple[int, int]:  # type: ignore[type-arg]
@@ -69,9 +78,11 @@ class Accounting:
         self.started = time.monotonic() - float(state["seconds"])
         t, frames, updates, bytes_in, bytes_out = state["last"]
         self._last = (float(t), int(frames), int(updates), int(bytes_in), int(bytes_out))
-        for gid, (served, blocked) in state["games"].items():
+        for gid, (served, *reported) in state["games"].items():
             counters = self.game(gid)
-            counters.served_version, counters.blocked_seconds = int(served), float(blocked)
+            counters.served_version = int(served)
+            # A state written before a report existed lacks it: it stays 0 until the game says.
+            counters.reported.update(zip(counters.reported, map(float, reported)))
         bytes_in, bytes_out = state["bytes"]
         return int(bytes_in), int(bytes_out)
 

@@ -268,7 +268,8 @@ class LearnerServer(Replies, Persistence):
         if isinstance(msg, Transitions):
             session.receive(msg, self.spec, self.schedule, self._lockstep)
             counters = self.accounting.game(session.game_id)
-            counters.frames, counters.blocked_seconds = session.received_seq, msg.blocked_seconds
+            counters.frames = session.received_seq
+            counters.report(msg)
         elif isinstance(msg, GetWeights):
             self._get_weights(session, msg.version)
         elif isinstance(msg, Bye):

@@ -61,7 +61,8 @@ class ShardedReplay:
         counts = rng.multinomial(batch_size, sizes / sizes.sum())
         parts = [shard.sample(int(c), rng, n_step, gamma) for shard, c in zip(shards, counts)
                  if c]
-        columns = {f.name: np.concatenate([getattr(p, f.name) for p in parts])
-                   for f in fields(Batch) if f.name not in ("discount", "weights", "indices")}
-        discount = None if n_step == 1 else np.concatenate([p.discount for p in parts])
-        return Batch(**columns, discount=discount)
+        # Every column of Batch, end to end; one the shards leave out (None: discount for one
+        # step, the prioritised weights and indices) stays out.
+        return Batch(**{f.name: None if getattr(parts[0], f.name) is None
+                        else np.concatenate([getattr(p, f.name) for p in parts])
+                        for f in fields(Batch)})

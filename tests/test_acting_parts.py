@@ -35,7 +35,8 @@ def test_a_message_carries_the_first_frame_of_every_episode_it_starts(
         obs = np.full(obs_shape, 10 * i, dtype)
         if start:
             box.start_episode(obs + 1)  # the episode's first observation
-        box.record(i % 7, -1.0, False, ends[i], 1, 0.5, 4 if ends[i] else 0, obs)
+        box.record(obs, actions=i % 7, rewards=-1.0, terminated=False, truncated=ends[i],
+                   branch=1, epsilon=0.5, outcome=4 if ends[i] else 0)
     assert len(box) == 4
     msg = box.take(seq=40, blocked_seconds=1.5)
     assert len(box) == 0
@@ -79,3 +80,33 @@ def test_an_expert_must_fit_the_game(tmp_path, arch: ArchSpec, fits: bool) -> No
             f"expert {path} takes {arch.in_shape} -> {arch.n_actions} actions, but this game "
             f"gives {RAYS.obs_shape} and has 7 actions")):
         Expert.load(str(path), RAYS)
+
+
+def test_the_outbox_records_the_message_s_own_fields_by_name() -> None:
+    box = Outbox(RAYS, "g")
+    box.start_episode(np.zeros(RAYS.obs_shape, np.float32))
+    with pytest.raises(TypeError, match="expected the fields"):
+        box.record(np.zeros(RAYS.obs_shape, np.float32), actions=1, rewards=-1.0)
+
+
+def test_the_learner_keeps_what_each_game_reports_about_itself() -> None:
+    from learner.accounting import Accounting
+    from protocol.messages import Transitions
+
+    accounting = Accounting(batch_size=4)
+    box = Outbox(RAYS, "g")
+    box.start_episode(np.zeros(RAYS.obs_shape, np.float32))
+    box.record(np.zeros(RAYS.obs_shape, np.float32), actions=1, rewards=-1.0, terminated=False,
+               truncated=False, branch=0, epsilon=0.1, outcome=0)
+    counters = accounting.game("g")
+    assert set(accounting.record(1, 0, 0, 0, 0)["games"]["g"]) == {  # type: ignore[index]
+        "frames", "weight_lag", *Transitions.reports()}  # 0 before the game has said
+    counters.report(box.take(0, blocked_seconds=2.25))
+    assert accounting.record(1, 0, 0, 0, 0)["games"]["g"]["blocked_seconds"] == 2.25  # type: ignore[index]
+    again = Accounting(batch_size=4)
+    again.load_state(accounting.state(0, 0))
+    assert again.game("g").reported == counters.reported
+    old = accounting.state(0, 0)
+    old["games"] = {"g": [500]}  # type: ignore[index]  # a state from before any report
+    again.load_state(old)
+    assert again.game("g").served_version == 500

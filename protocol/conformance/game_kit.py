@@ -18,6 +18,7 @@ import numpy as np
 import zmq
 
 from protocol.conformance.report import Check, Report
+from protocol.fields import schema
 from protocol.messages import (
     Ack, Bye, EnvSpec, GetWeights, Hello, Message, Transitions, Weights, WeightsMsg, Welcome,
     arch_for,
@@ -265,9 +266,7 @@ def _await_hello(channel: LearnerChannel, timeout: float) -> Hello | None:
 
 
 def _same(a: Transitions, b: Transitions) -> bool:
-    """Two Transitions messages carry the same transitions (blocked_seconds may differ)."""
-    for name in ("frames", "actions", "rewards", "terminated", "truncated", "episode_start",
-                 "first_frames", "branch", "epsilon", "outcome"):
-        if not np.array_equal(getattr(a, name), getattr(b, name)):
-            return False
-    return a.seq == b.seq and a.game_id == b.game_id
+    """Two Transitions messages carry the same transitions: every field equal but what the game
+    reports about itself (``Transitions.reports``: blocked_seconds may differ)."""
+    return all(np.array_equal(getattr(a, name), getattr(b, name))
+               for name, _, _, _ in schema(Transitions) if name not in Transitions.reports())
