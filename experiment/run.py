@@ -174,6 +174,13 @@ def game_seed(seed: int, index: int) -> int:
     return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
 
 
+def reply_timeout(config: RunConfig) -> float:
+    """[s] how long a run's game waits for any reply but the first Welcome (PROTOCOL.md section
+    9's ``peer_timeout``): longer than the learner's idle timeout, so that with several games the
+    learner drops a dead one before the others give up on it."""
+    return 2 * config.learner.idle_timeout
+
+
 def run_game(config: RunConfig, endpoint: str | None = None, index: int = 0,
              settings: ProcessSettings | None = None, **options: Any) -> dict:
     """Game ``index`` of the run (id ``game-INDEX``): play the run's frames against the learner
@@ -191,10 +198,7 @@ def run_game(config: RunConfig, endpoint: str | None = None, index: int = 0,
         if settings.record_dir else None
     client = GameClient(config.env, config.acting, seed=game_seed(config.seed, index),
                         config_hash=config_hash(config), endpoint=endpoint,
-                        game_id=f"game-{index}",
-                        # Longer than the learner's idle timeout: with several games, the
-                        # learner must drop a dead one before the others give up on it.
-                        reply_timeout=2 * config.learner.idle_timeout,
+                        game_id=f"game-{index}", reply_timeout=reply_timeout(config),
                         progress=settings.progress, recorder=recorder,
                         security=settings.security)
     return client.run(config.total_frames)

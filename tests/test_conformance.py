@@ -13,7 +13,9 @@ from experiment.run import free_endpoint, run_game
 from game.config import env_spec
 from game.policy import EpsilonSchedule
 from learner.backends import BACKENDS
-from protocol.conformance import check_game, check_learner, format_checks
+from protocol.conformance import (
+    check_game, check_learner, format_checks, game_check_count, learner_check_count,
+)
 from protocol.fields import PROTOCOL_VERSION
 from tests.test_split_training import ROOT, short_config
 
@@ -33,7 +35,8 @@ BROKEN_LEARNERS = {
 
 
 def _learner_checks(tmp_path, backend: str = "numpy-dqn", patch: str = "", **more):  # type: ignore[no-untyped-def]
-    """Start a learner (the reference one, or broken by ``patch``) and run the kit on it."""
+    """Start a learner (the reference one, or broken by ``patch``) and run the kit on it; also
+    the count of checks the kit says a conforming learner gets for that config."""
     config = short_config(**more)
     path = tmp_path / "c.json"
     save_config(config, path)
@@ -59,27 +62,30 @@ def _learner_checks(tmp_path, backend: str = "numpy-dqn", patch: str = "", **mor
         if patch:
             learner.terminate()
         out, _ = learner.communicate(timeout=60)
-    return checks, "".join(said) + out, learner.returncode
+    count = learner_check_count(config.learner.games, config.acting.mode,
+                                config.acting.weight_period)
+    return checks, "".join(said) + out, learner.returncode, count
 
 
 @pytest.mark.parametrize("backend", sorted(BACKENDS))
 def test_shipped_backends_pass_the_learner_checks(backend, tmp_path):
-    checks, out, code = _learner_checks(tmp_path, backend)
+    checks, out, code, count = _learner_checks(tmp_path, backend)
     assert all(c.passed for c in checks), format_checks(checks) + "\n" + out
     # The kit's scripted game says Bye long before the config's budget: the learner ends, and
     # says (exit 1) that the run is incomplete.
-    assert len(checks) >= 46 and code == 1 and "the run is incomplete" in out, out
+    assert len(checks) == count == 49 and code == 1 and "the run is incomplete" in out, out
     assert any("§11 a game that reconnects" in c.name for c in checks)
 
 
 @pytest.mark.parametrize("more", [{"learner.games": 2}, {"acting.mode": "async"}],
                          ids=["two-games", "async"])
 def test_the_reference_learner_passes_with_two_games_and_in_async_mode(more, tmp_path):
-    checks, out, code = _learner_checks(tmp_path, **more)
+    checks, out, code, count = _learner_checks(tmp_path, **more)
     assert all(c.passed for c in checks), format_checks(checks) + "\n" + out
     assert code == 1 and "the run is incomplete" in out, out  # the kit's games stop short
+    assert len(checks) == count  # what PROTOCOL.md section 13 states
     if "learner.games" in more:
-        assert sum("(lockstep)" in c.name for c in checks) == 3
+        assert sum("(lockstep)" in c.name for c in checks) == 4
 
 
 @pytest.mark.parametrize("broken, more, failing", [
@@ -88,7 +94,7 @@ def test_the_reference_learner_passes_with_two_games_and_in_async_mode(more, tmp
     ("stale-latest", {}, "§6 GetWeights(-1) is answered at once"),
 ], ids=["no-lockstep", "no-resume", "stale-latest"])
 def test_the_kit_catches_a_learner_broken_in_each_new_family(broken, more, failing, tmp_path):
-    checks, out, _ = _learner_checks(tmp_path, patch=BROKEN_LEARNERS[broken], **more)
+    checks, out, _, _ = _learner_checks(tmp_path, patch=BROKEN_LEARNERS[broken], **more)
     failed = [c.name for c in checks if not c.passed]
     assert any(failing in name for name in failed), format_checks(checks) + "\n" + out
     assert len(failed) <= 6, format_checks(checks)  # the rest of the learner still passes
@@ -114,7 +120,8 @@ def test_the_real_game_passes_the_game_checks(mode):
     thread.join(60)
     checks = result["checks"]
     assert all(c.passed for c in checks), format_checks(checks)
-    assert len(checks) >= 11 and summary["reconnects"] == 1  # the kit's learner restarted once
+    # Every check a conforming game gets (PROTOCOL.md section 13); the kit's learner restarted once.
+    assert len(checks) == game_check_count() and summary["reconnects"] == 1
     acting = next(c for c in checks if "acts on the weights" in c.name)
     assert "§11 after coming back it sends its held messages again, the very same ones" in {
         c.name for c in checks}
@@ -168,7 +175,7 @@ def _scripted_game(endpoint: str, spec, frames: int, K: int, lag: int, on_time: 
         welcome = channel.recv(10, "welcome")
         credit, arch = welcome.credit, welcome.arch
         weights = {0: welcome.weights.params}
-        rng, seq, waiting = np.random.default_rng(0), 0, None
+        rng, seq, waiting, ended = np.random.default_rng(0), 0, None, 0
 
         def take(msg) -> None:  # type: ignore[no-untyped-def]
             nonlocal credit, waiting
@@ -200,7 +207,8 @@ def _scripted_game(endpoint: str, spec, frames: int, K: int, lag: int, on_time: 
             batch.branch[:] = 0
             channel.send(batch)
             seq += 50
-        channel.send(Bye(game_id="game-0", frames=frames, episodes=0))
+            ended += int((batch.terminated | batch.truncated).sum())  # section 4: Bye.episodes
+        channel.send(Bye(game_id="game-0", frames=frames, episodes=ended))
         channel.recv(10, "the final ack")
     finally:
         channel.close()

@@ -98,7 +98,7 @@ def check_game(endpoint: str, spec: EnvSpec, weight_period: int, weight_lag: int
         async_ok, asked_at = True, []
         window = (frames, frames)  # what a restart may lose: requests sent into the dead socket
         observations = _Observations(spec)
-        exploit = follows = telling = 0
+        exploit = follows = telling = ended = 0  # ended: episodes its transitions ended
         wrong: list[int] = []
         backlog: list[Message] = []
         bye = None
@@ -135,6 +135,7 @@ def check_game(endpoint: str, spec: EnvSpec, weight_period: int, weight_lag: int
                     continue
                 within_credit &= msg.seq + n <= credit
                 contiguous &= msg.seq == next_seq
+                ended += int((msg.terminated | msg.truncated).sum())
                 for t, s in enumerate(observations.states(msg), msg.seq):
                     if msg.branch[t - msg.seq] != 0 or s is None:
                         continue
@@ -234,6 +235,8 @@ def check_game(endpoint: str, spec: EnvSpec, weight_period: int, weight_lag: int
                         if not exploit else ""))
         report.check("§4 its Bye counts every frame", bye is not None and bye.frames == next_seq
                      == frames, f"Bye {bye and bye.frames}, received {next_seq}, expected {frames}")
+        report.check("§4 its Bye counts the episodes its transitions ended", bye is not None
+                     and bye.episodes == ended, f"Bye {bye and bye.episodes}, ended {ended}")
         if bye is not None:
             channel.send(game, Ack(next_seq=next_seq, credit=next_seq, durable_seq=next_seq))
     finally:

@@ -1,10 +1,10 @@
 """The learner kit: a scripted game that checks a learner endpoint (``check_learner``).
 
-What it checks, in order, is listed in ``protocol/conformance/__init__.py``; each check's name
-starts with the PROTOCOL.md section it tests. It sends what a game may send, and what a game
-must not (every invalid golden vector, oversized, split and garbled frames, out-of-order and
-foreign batches), and checks each reply. With several games (``games``) it also plays the
-lockstep rounds of section 6 (``_check_lockstep``).
+What it checks, in order, is listed and counted (``learner_check_count``) in
+``protocol/conformance/__init__.py``; each check's name starts with the PROTOCOL.md section it
+tests. It sends what a game may send, and what a game must not (every invalid golden vector,
+oversized, split and garbled frames, out-of-order and foreign batches), and checks each reply.
+With several games it also plays the lockstep rounds of section 6 (``_check_lockstep``).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from protocol.messages import (
     Ack, Bye, EnvSpec, Error, GetWeights, Hello, Message, Transitions, Weights, WeightsMsg,
     Welcome, check_weights,
 )
-from protocol.models import ArchSpec, param_shapes
+from protocol.models import ArchSpec
 from protocol.transport import GameChannel, PeerLost, PeerTimeout, RemoteError
 
 
@@ -58,11 +58,10 @@ def check_learner(endpoint: str, spec: EnvSpec, config_hash: str, seed: int = 0,
     report, rng = Report(), np.random.default_rng(seed)
     channel = GameChannel(endpoint, "conformance")
     opened = [channel]  # every channel the kit opens, closed at the end
-
     granted = [0]  # the highest credit any Ack has carried
 
     def ask(payload: bytes | Message | list[bytes] | None, skip_acks: bool = False,
-            via: GameChannel | None = None, wait: float | None = None) -> Message | None:
+            via: GameChannel | None = None) -> Message | None:
         """Send, and return the reply; with ``skip_acks``, the first reply that is not an Ack
         (late Acks of earlier batches may come first)."""
         ch = via or channel
@@ -72,7 +71,7 @@ def check_learner(endpoint: str, spec: EnvSpec, config_hash: str, seed: int = 0,
             ch.sock.send(payload)
         elif payload is not None:
             ch.send(payload)
-        while ch.poll(timeout if wait is None else wait):
+        while ch.poll(timeout):
             reply = decode(ch.sock.recv())
             if isinstance(reply, Ack):
                 if ch is channel:
@@ -93,29 +92,40 @@ def check_learner(endpoint: str, spec: EnvSpec, config_hash: str, seed: int = 0,
         opened.append(GameChannel(endpoint, game_id))
         return opened[-1]
 
+    replied: list[tuple[str, Message | None, str]] = []  # (what, reply, its in_reply_to)
+
+    def refused(what: str, payload: bytes | Message | list[bytes], code: str,
+                in_reply_to: str) -> None:
+        reply = ask(payload)
+        replied.append((what, reply, in_reply_to))
+        report.check(f"{what} gets Error({code})", error(reply, code), repr(reply)[:120])
+
     try:
         # Section 3 and 4, before any session: every invalid golden vector gets its code.
-        for vector in _invalid_vectors():
-            reply = ask(bytes.fromhex(vector["hex"]))
-            report.check(f"§3 {vector['what']} gets Error({vector['code']})",
-                         error(reply, vector["code"]), repr(reply)[:120])
-        reply = ask(b"\x00" * (max_bytes + 1))
-        report.check(f"§3 a frame over the size limit ({max_bytes:,} bytes) gets "
-                     f"Error(too_large)", error(reply, "too_large"), repr(reply)[:120])
-        reply = ask([encode(GetWeights(version=0)), encode(GetWeights(version=0))])
-        report.check("§2 a message in two ZeroMQ frames gets Error(bad_encoding)",
-                     error(reply, "bad_encoding"), repr(reply)[:120])
-        reply = ask(b"\x93not msgpack\xff")
-        report.check("§3 garbage gets Error(bad_encoding)", error(reply, "bad_encoding"),
-                     repr(reply)[:120])
-        newer = msgpack.packb({"v": PROTOCOL_VERSION + 1, "kind": "hello", "body": {}},
-                              use_bin_type=True)
-        reply = ask(newer)
-        report.check("§3 a newer protocol version gets Error(bad_version)",
-                     error(reply, "bad_version"), repr(reply)[:120])
-        reply = ask(GetWeights(version=0))
-        report.check("§5 a message before Hello gets Error(out_of_order)",
-                     error(reply, "out_of_order"), repr(reply)[:120])
+        for vector in invalid_vectors():
+            frame = bytes.fromhex(vector["hex"])
+            refused(f"§3 {vector['what']}", frame, vector["code"], _in_reply_to(frame))
+        refused(f"§3 a frame over the size limit ({max_bytes:,} bytes)",
+                b"\x00" * (max_bytes + 1), "too_large", "")
+        refused("§2 a message in two ZeroMQ frames",
+                [encode(GetWeights(version=0)), encode(GetWeights(version=0))], "bad_encoding", "")
+        refused("§3 garbage", b"\x93not msgpack\xff", "bad_encoding", "")
+        refused("§3 a newer protocol version", msgpack.packb(
+            {"v": PROTOCOL_VERSION + 1, "kind": "hello", "body": {}}, use_bin_type=True),
+            "bad_version", "")
+        below = msgpack.unpackb(encode(hello("conformance")))
+        below["body"]["held_from"] = -1
+        refused("§4 a Hello with held_from -1", msgpack.packb(below, use_bin_type=True),
+                "bad_field", "hello")
+        refused("§5 a message before Hello", GetWeights(version=0), "out_of_order",
+                "get_weights")
+        refused("§2 transitions naming another game_id before Hello (the session is checked "
+                "before the sender)", random_transitions(spec, "someone-else", 0, 2, rng, False),
+                "out_of_order", "transitions")
+        wrong = [f"{what}: {getattr(reply, 'in_reply_to', reply)!r}, expected {want!r}"
+                 for what, reply, want in replied if getattr(reply, "in_reply_to", None) != want]
+        report.check("§4 each Error names the offending kind in in_reply_to, or \"\" when the "
+                     "frame got no further than its envelope", not wrong, "; ".join(wrong)[:300])
         welcome = ask(hello("conformance"))
         if not report.check("§5 Hello gets a Welcome", isinstance(welcome, Welcome),
                             repr(welcome)[:200]):
@@ -156,6 +166,19 @@ def check_learner(endpoint: str, spec: EnvSpec, config_hash: str, seed: int = 0,
         if games > 1 and mode == "deterministic":  # async has no rounds
             others = _check_lockstep(report, spec, hello, channel, new_channel, K, state, rng,
                                      games, timeout)
+            stream(K - 1)  # one short of 2K, then a batch across it
+            seq = state["sent"]
+            channel.send(random_transitions(spec, "conformance", seq, 2, rng, state["open"]))
+            channel.sock.send(_BARRIER)
+            reply = ask(None, True)
+            crossed = error(reply, "bad_field") and getattr(reply, "in_reply_to", "") == \
+                "transitions"
+            report.check(f"§4 (lockstep) a batch across a multiple of K ({seq}..{seq + 1}) gets "
+                         f"Error(bad_field)", crossed, repr(reply)[:120])
+            if crossed:
+                ask(None, True)  # the barrier's own Error
+            else:  # taken in: the script goes on past it
+                state["sent"] += 2
         elif games == 1:
             reply = ask(hello("conformance-2"), True, via=new_channel("conformance-2"))
             report.check("§5 a new game_id beyond the run's places (games = 1) gets "
@@ -182,7 +205,8 @@ def check_learner(endpoint: str, spec: EnvSpec, config_hash: str, seed: int = 0,
                      error(reply, "mismatch"), repr(reply)[:120])
         latest = sent // K * K  # still kept: at or above processed - lag - K
         reply = ask(GetWeights(version=latest))
-        report.check(f"§6 GetWeights({latest}) answers version {latest} in the layout",
+        held_back = " (the finished games hold no version back)" if others else ""
+        report.check(f"§6 GetWeights({latest}) answers version {latest} in the layout{held_back}",
                      isinstance(reply, WeightsMsg) and reply.weights.version == latest
                      and _layout_ok(reply.weights, arch), repr(reply)[:120])
         if K > 1:
@@ -294,8 +318,7 @@ def _check_lockstep(  # type: ignore[no-untyped-def]
     channel.send(GetWeights(version=K))
     # A barrier, not a timer: a GetWeights(-2) gets Error(bad_field) at once, and the replies
     # on one connection keep their order, so a WeightsMsg before that Error came too early.
-    channel.sock.send(msgpack.packb({"v": PROTOCOL_VERSION, "kind": "get_weights",
-                                     "body": {"version": -2}}, use_bin_type=True))
+    channel.sock.send(_BARRIER)
     early: Message | None = None
     while True:
         if not channel.poll(timeout):
@@ -335,21 +358,35 @@ def _check_lockstep(  # type: ignore[no-untyped-def]
         while isinstance(msg, Ack) and msg.credit != msg.next_seq:
             msg = game["ch"].recv(timeout, "the final ack")
         byes.append(isinstance(msg, Ack) and msg.next_seq == K)
-    report.check(f"§6 (lockstep) the other {games - 1} game(s) end with Bye after {K} frames",
-                 all(byes), str(byes))
+    report.check(f"§6 (lockstep) the other {games - 1} game(s) end with Bye after {K} frames "
+                 f"(a Bye takes no turn in a round)", all(byes), str(byes))
     while main["acked"] < K:
         absorb(main, channel.recv(timeout, "acks"))
     state.update(credit=main["credit"], sent=K, acked=main["acked"], open=main["open"])
     return K * (games - 1)
 
 
-def _invalid_vectors() -> list[dict]:  # type: ignore[type-arg]
+_BARRIER = msgpack.packb({"v": PROTOCOL_VERSION, "kind": "get_weights", "body": {"version": -2}},
+                         use_bin_type=True)  # answered at once with Error(bad_field)
+
+
+def _in_reply_to(frame: bytes) -> str:
+    """The in_reply_to a receiver answers ``frame`` with: the reference decoder's."""
+    try:
+        decode(frame)
+    except ProtocolError as exc:
+        return exc.in_reply_to
+    return ""
+
+
+def invalid_vectors() -> list[dict]:  # type: ignore[type-arg]
     return json.loads((Path(__file__).parents[1] / "vectors" / "invalid.json").read_text())
 
 
 def _layout_ok(weights: Weights, arch: ArchSpec) -> bool:
+    """The arch's parameter names and shapes, in wire order (``check_weights``)."""
     try:
         check_weights(weights, arch)
-    except Exception:
+    except ProtocolError:
         return False
-    return list(weights.params) == [name for name, _ in param_shapes(arch)]
+    return True
