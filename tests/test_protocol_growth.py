@@ -37,11 +37,15 @@ def next_revision(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(codec.MESSAGE_TYPES, "ack", AckWithRate)
 
 
-def test_no_field_of_today_is_optional_and_the_revision_derives_from_the_fields() -> None:
-    # Every field of version 2 is on the wire: a body without one is refused (invalid.json's
-    # "a missing field" leaves out Ack.durable_seq).
-    assert all(not optional(cls) for cls in wire_structs()), [optional(c) for c in wire_structs()]
-    assert PROTOCOL_REVISION == 0
+def test_the_fields_of_version_2_are_required_and_the_revision_is_the_newest_optional() -> None:
+    # Every field that version 2 began with is on the wire: a body without one is refused
+    # (invalid.json's "a missing field" leaves out Ack.durable_seq). Optional ones came later.
+    required = {"Hello": {"next_seq", "held_from"}, "Welcome": {"resume_seq"},
+                "Ack": {"durable_seq"}}
+    for cls in wire_structs():
+        assert not required.get(cls.__name__, set()) & set(optional(cls)), cls.__name__
+    revisions = [r.since[1] for cls in wire_structs() for *_, r in codec.schema(cls) if r.since]
+    assert PROTOCOL_REVISION == max(revisions, default=0)
 
 
 def test_a_peer_of_the_previous_revision_is_understood(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -90,13 +94,18 @@ def test_an_optional_field_says_when_it_came_and_what_it_defaults_to(since, defa
         rule(since=since) if default is rule else rule(default=default, since=since)
 
 
-def test_the_golden_messages_put_every_field_on_the_wire() -> None:
+def test_the_golden_messages_put_every_required_field_on_the_wire() -> None:
     for msg in valid_messages():
-        assert on_wire(msg) == [name for name, *_ in codec.schema(type(msg))], type(msg).kind
+        required = [name for name, *_ in codec.schema(type(msg)) if name not in optional(type(msg))]
+        assert [name for name in on_wire(msg) if name in required] == required, type(msg).kind
 
 
 def test_the_derived_lists_of_transitions() -> None:
-    assert Transitions.per_transition() == (
-        "frames", "actions", "rewards", "terminated", "truncated", "episode_start", "branch",
-        "epsilon", "outcome")
-    assert Transitions.reports() == ("blocked_seconds",)
+    # What they must hold, not a copy of them: a field added to Transitions joins them.
+    schema = codec.schema(Transitions)
+    arrays = [name for name, kind, *_ in schema if kind == "array"]
+    assert Transitions.per_transition() == tuple(a for a in arrays if a != "first_frames")
+    assert {"frames", "actions", "rewards", "terminated", "truncated", "episode_start",
+            "branch", "epsilon", "outcome"} <= set(Transitions.per_transition())
+    assert "blocked_seconds" in Transitions.reports()
+    assert not {"game_id", "seq", *arrays} & set(Transitions.reports())
