@@ -191,6 +191,7 @@ def flags(*bits: int) -> dict[str, Any]:
     return array(bits, "|b1")
 
 
+V = PROTOCOL_VERSION  # every version below derives from it
 BAD: list[tuple[str, Callable[[], bytes], str, str]] = [
     # (case, bytes, code, text the message must contain)
     ("empty", lambda: b"", "bad_encoding", "msgpack"),
@@ -201,17 +202,13 @@ BAD: list[tuple[str, Callable[[], bytes], str, str]] = [
     ("ext type", envelope(v=PROTOCOL_VERSION, kind="ack", body=msgpack.ExtType(5, b"x")), "bad_encoding", "ext"),
     ("timestamp ext", envelope(v=PROTOCOL_VERSION, kind="ack", body={"next_seq": msgpack.Timestamp(1, 0), "credit": 1}),
      "bad_encoding", "timestamp"),
-    ("envelope is a list", lambda: pack([PROTOCOL_VERSION, "hello", {}]), "bad_encoding",
-     "expected a map"),
+    ("envelope is a list", lambda: pack([V, "hello", {}]), "bad_encoding", "expected a map"),
     ("envelope lacks v", envelope(kind="ack", body={}), "bad_encoding", "'v'"),
     ("extra top-level key", bad(HELLO, lambda t: t.update(extra=1)), "bad_encoding", "'extra'"),
     ("body is a list", envelope(v=PROTOCOL_VERSION, kind="ack", body=[1, 2]), "bad_encoding", "body"),
-    ("the next version", bad(HELLO, lambda t: t.update(v=PROTOCOL_VERSION + 1)), "bad_version",
-     f"got {PROTOCOL_VERSION + 1}"),
-    ("the previous version", bad(HELLO, lambda t: t.update(v=PROTOCOL_VERSION - 1)),
-     "bad_version", f"got {PROTOCOL_VERSION - 1}"),
-    ("version as str", bad(HELLO, lambda t: t.update(v=str(PROTOCOL_VERSION))), "bad_version",
-     f"'{PROTOCOL_VERSION}'"),
+    ("the next version", bad(HELLO, lambda t: t.update(v=V + 1)), "bad_version", f"got {V + 1}"),
+    ("the previous version", bad(HELLO, lambda t: t.update(v=V - 1)), "bad_version", f"got {V - 1}"),
+    ("version as str", bad(HELLO, lambda t: t.update(v=str(V))), "bad_version", f"'{V}'"),
     ("version as bool", bad(HELLO, lambda t: t.update(v=True)), "bad_version", "True"),
     ("unknown kind", bad(HELLO, lambda t: t.update(kind="hullo")), "unknown_kind", "'hullo'"),
     ("kind not a str", bad(HELLO, lambda t: t.update(kind=3)), "unknown_kind", "3"),
