@@ -20,7 +20,7 @@ import numpy as np
 
 from experiment.config import load_config
 from experiment.evaluate import play_episodes
-from experiment.run import DONE
+from experiment.design import DONE
 from game.env import CollisionAvoidanceEnv
 from game.policy import greedy
 from protocol.checkpoint import load_weights

@@ -28,7 +28,7 @@ from experiment.config import load_config
 from experiment.evaluate import play_episodes
 from experiment.evaluator import EVAL_LOG, better, read_points
 from experiment.holding import Holding, holding, over_seeds
-from experiment.run import DONE
+from experiment.design import DONE
 from game.env import CollisionAvoidanceEnv
 from game.policy import greedy
 from protocol.checkpoint import load_weights

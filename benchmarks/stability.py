@@ -28,9 +28,10 @@ from pathlib import Path
 from experiment.config import (
     RunConfig, from_dict, quick_profile, save_config, to_dict, with_overrides,
 )
+from experiment.design import DONE
 from experiment.evaluator import EVAL_LOG, read_points
 from experiment.holding import COLLAPSE_HIGH, COLLAPSE_LOW, HOLD_LEVEL, holding, over_seeds
-from experiment.run import DONE, ROOT
+from experiment.run import ROOT
 
 MARKS = (20_000, 40_000, 60_000)
 

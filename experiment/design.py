@@ -46,11 +46,34 @@ from experiment import paper
 from experiment.config import (
     RunConfig, config_hash, paper_profile, pixels_profile, quick_profile, with_overrides,
 )
-from experiment.load import Configuration
-from experiment.run import DONE
 from experiment.spec import SCHEDULED, TWIN_SUFFIX
 from game.policy import EpsilonSchedule, TransferSchedule
 from learner.backends import DEFAULT_BACKEND
+
+DONE = "DONE"  # marker file of a complete run directory, written last by ``train``
+
+
+@dataclass(frozen=True)
+class Configuration:
+    """One configuration of a target task: what an experiment runs (from
+    :func:`configurations`) and experiment.json records (read back by ``experiment/load.py``)."""
+
+    name: str  # directory name under runs/<task>/
+    label: str  # legend label
+    # "bootstrap", "copy_expert", "transfer" or "copy_matched" (copy expert with ε-greedy's
+    # random-action rate matched to ε_T-greedy's ε(1 − p(t)) under the transfer fields below)
+    kind: str
+    transfer_period: int | None = None  # [frames] as run (the paper's period × frame_scale)
+    paper_transfer_period: int | None = None  # [frames] the paper's period it stands for
+    transfer_belief: float | None = None  # β0
+    top_k: int | None = None  # the transfer action is one of the expert's top k
+    # A frozen twin: the configuration named here, with the student never updated (the same
+    # schedule, seeds and layouts), so that learning = that configuration − this one.
+    twin_of: str = ""
+    # Run-config fields this configuration sets beside its kind's (a spec's ``set`` table, e.g.
+    # the replay ablation's ``learner.replay_capacity``), as sorted (dotted path, value) pairs.
+    overrides: tuple[tuple[str, object], ...] = ()
+
 
 CONFIGURATION_NAMES = ("bootstrap", "copy_expert",
                        *(f"transfer_{tag}" for tag in paper.TRANSFER_PERIODS))

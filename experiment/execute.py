@@ -12,8 +12,8 @@ from pathlib import Path
 from typing import Any
 
 from experiment.config import config_hash, save_config
-from experiment.design import Run
-from experiment.run import DONE, ROOT
+from experiment.design import DONE, Run
+from experiment.run import ROOT
 from protocol.checkpoint import foreign_entries
 from experiment.tally import Overall, run_frames
 from protocol.progress import ProgressLine

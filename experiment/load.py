@@ -24,27 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-
-@dataclass(frozen=True)
-class Configuration:
-    """One configuration of a target task: what an experiment runs (from
-    :func:`experiment.design.configurations`) and experiment.json records."""
-
-    name: str  # directory name under runs/<task>/
-    label: str  # legend label
-    # "bootstrap", "copy_expert", "transfer" or "copy_matched" (copy expert with ε-greedy's
-    # random-action rate matched to ε_T-greedy's ε(1 − p(t)) under the transfer fields below)
-    kind: str
-    transfer_period: int | None = None  # [frames] as run (the paper's period × frame_scale)
-    paper_transfer_period: int | None = None  # [frames] the paper's period it stands for
-    transfer_belief: float | None = None  # β0
-    top_k: int | None = None  # the transfer action is one of the expert's top k
-    # A frozen twin: the configuration named here, with the student never updated (the same
-    # schedule, seeds and layouts), so that learning = that configuration − this one.
-    twin_of: str = ""
-    # Run-config fields this configuration sets beside its kind's (a spec's ``set`` table, e.g.
-    # the replay ablation's ``learner.replay_capacity``), as sorted (dotted path, value) pairs.
-    overrides: tuple[tuple[str, object], ...] = ()
+from experiment.design import DONE, Configuration
 
 
 @dataclass(frozen=True)
@@ -134,7 +114,7 @@ def read_run(run_dir: Path, name: str, seed: int) -> RunData | str:
         return "no run directory"
     if not episodes.is_file():
         return "episodes.jsonl missing"
-    if not (run_dir / "DONE").exists():
+    if not (run_dir / DONE).exists():
         return "DONE marker absent (run incomplete)"
     found = _read_jsonl(episodes)
     if isinstance(found, str):

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from experiment.config import RunConfig, config_hash, save_config
+from experiment.design import DONE
 from experiment.keys import KEYS_DIR, own_keys, run_keys  # noqa: F401 (run_keys: benchmarks)
 from experiment.settings import ProcessSettings
 from learner.backends import DEFAULT_BACKEND
@@ -38,7 +39,6 @@ from protocol.provenance import record
 
 ROOT = Path(__file__).resolve().parents[1]
 PARENT_ENV = "TRL_PARENT_PID"
-DONE = "DONE"  # marker file of a complete run directory
 
 
 class RunFailed(RuntimeError):

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from experiment.config import config_hash, quick_profile, with_overrides
 from experiment.design import Run
-from experiment.run import DONE
+from experiment.design import DONE
 from experiment.tally import Overall
 
 FRAMES = 10_000

@@ -15,7 +15,7 @@ from experiment.config import load_config, quick_profile, with_overrides
 from experiment.design import ExperimentProfile
 from experiment.experiment import run_experiment
 from experiment.evaluator import weights_digest
-from experiment.load import Configuration
+from experiment.design import Configuration
 from experiment.report import write_report
 from protocol.checkpoint import load_weights
 
