@@ -5,11 +5,11 @@ This file declares the commands of a run's processes (``train``, ``learner``, ``
 ``evaluator``) and two small tools (``keys``, ``config-diff``); the other commands are declared
 beside their work and added at the end: ``evaluate``, ``plot`` and ``demo``
 (``experiment/tools.py``), ``bench`` (``benchmarks/cli.py``), ``replay``
-(``experiment/replay.py``), ``experiment``, ``report`` and ``conformance``
-(``experiment/commands.py``). The options several commands share,
-and how a command fails, are in ``experiment/options.py``; what the config options resolve to,
-and the process settings a command hands on, in ``experiment/settings.py``. A command imports its
-work only when it runs, so ``--help`` and a game process load no learner framework.
+(``experiment/runs/video.py``), ``experiment``, ``report`` and ``conformance``
+(``experiment/commands.py``). The options several commands share, and how a command fails, are in
+``experiment/options.py``; what the config options resolve to, and the process settings a command
+hands on, in ``experiment/runs/settings.py``. A command imports its work only when it runs, so
+``--help`` and a game process load no learner framework.
 """
 
 from __future__ import annotations
@@ -31,10 +31,10 @@ from experiment.options import (  # noqa: E402
     game_refused, insecure_option, key_path, no_auth_option, portable_kernels_option,
     progress_option, resolve, resume_option, run_dir_option, warn_unauthenticated,
 )
-from experiment.replay import replay  # noqa: E402
+from experiment.runs.video import replay  # noqa: E402
 from experiment.tools import demo, evaluate, plot  # noqa: E402
 from experiment.watch import watch  # noqa: E402
-from experiment.settings import ConfigChoice, ProcessSettings  # noqa: E402
+from experiment.runs.settings import ConfigChoice, ProcessSettings  # noqa: E402
 from protocol.fields import DEFAULT_ENDPOINT  # noqa: E402
 
 
@@ -49,8 +49,8 @@ def cli() -> None:
 @click.argument("second", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 def config_diff(first: Path, second: Path) -> None:
     """The fields in which two config.json files differ (why their config hashes differ)."""
-    from experiment.config import config_diff as diff
-    from experiment.config import config_hash, load_config
+    from experiment.design.config import config_diff as diff
+    from experiment.design.config import config_hash, load_config
 
     try:
         a, b = load_config(first), load_config(second)
@@ -107,16 +107,18 @@ def train(choice: ConfigChoice, run_dir: Path | None, endpoint: str | None, devi
 
     With --resume RUN_DIR the learner goes on from its newest state and new game processes go on
     from its count, each with a new episode."""
-    from experiment.run import RunFailed, watch_parent
-    from experiment.run import train as run_train
+    from experiment.runs.run import RunFailed, watch_parent
+    from experiment.runs.run import train as run_train
 
     watch_parent()  # a train started by a Ray task ends with that task's worker
     config, run_dir, backend = resolve(choice, resume_dir, run_dir, backend)
     click.echo(f"run directory: {run_dir}" + (" (resumed)" if resume_dir else ""))
     games_on_ray = None
     if ray_address:
-        from experiment.cluster import ClusterError, check_fits, connect, node_address, start_game
-        from experiment.run import free_endpoint
+        from experiment.runs.cluster import (
+            ClusterError, check_fits, connect, node_address, start_game,
+        )
+        from experiment.runs.run import free_endpoint
 
         try:
             ray = connect(ray_address)
@@ -134,7 +136,7 @@ def train(choice: ConfigChoice, run_dir: Path | None, endpoint: str | None, devi
                             start_game=games_on_ray)
     except RunFailed as exc:
         fail(str(exc))
-    from experiment.headline import train_headline
+    from experiment.analysis.headline import train_headline
 
     click.echo("\n".join(train_headline(summary, run_dir)))
 
@@ -171,7 +173,7 @@ def learner(choice: ConfigChoice, run_dir: Path | None, endpoint: str, device: s
     Without --keys it makes the run's own CURVE keys in RUN_DIR/keys, as train does, and admits
     only the games holding them (a game started with --config RUN_DIR/config.json, --run-dir
     RUN_DIR or --record-dir RUN_DIR finds its key there)."""
-    from experiment.run import run_learner, watch_parent
+    from experiment.runs.run import run_learner, watch_parent
     from learner.backends import BACKENDS, DEFAULT_BACKEND, DESCRIPTIONS
     from learner.lock import RunLocked
     from learner.server import LearnerStopped
@@ -266,8 +268,8 @@ def game(choice: ConfigChoice, connect: str, index: int, record_dir: Path | None
 
     Without --keys it connects with the run's own keys: game-INDEX's in RUN_DIR/keys, made by
     the learner (waiting up to five minutes for a learner that is starting)."""
-    from experiment.keys import KEYS_DIR, KEYS_WAIT, game_keys
-    from experiment.run import run_game, watch_parent
+    from experiment.runs.keys import KEYS_DIR, KEYS_WAIT, game_keys
+    from experiment.runs.run import run_game, watch_parent
     from protocol.fields import ProtocolError
     import zmq
 
@@ -322,9 +324,9 @@ def evaluator(run_dir: Path, follow: bool, idle_timeout: float, niceness: int) -
     """Evaluate a run's weights at its evaluation points (RUN_DIR/eval/) into RUN_DIR/eval.jsonl
     and keep the best in checkpoints/best.safetensors. train starts one; by hand, start it beside
     a learner started with the run's config."""
-    from experiment.config import load_config
-    from experiment.evaluator import Evaluator
-    from experiment.run import watch_parent
+    from experiment.design.config import load_config
+    from experiment.runs.evaluator import Evaluator
+    from experiment.runs.run import watch_parent
     from protocol.checkpoint import CheckpointError
 
     watch_parent()
@@ -342,7 +344,7 @@ def evaluator(run_dir: Path, follow: bool, idle_timeout: float, niceness: int) -
         best = evaluator.best
         kept = "" if best is None else (f", best {best['success_rate']:.0%} at "
                                         f"{best['frame']:,} ({run_dir / 'checkpoints' / 'best.safetensors'})")
-        from experiment.holding import fall, holding
+        from experiment.analysis.holding import fall, holding
 
         click.echo(f"evaluator: {len(points)} points in {run_dir / 'eval.jsonl'}; last "
                    f"{points[-1]['success_rate']:.0%} at {points[-1]['frame']:,} frames{kept}; "
@@ -353,7 +355,7 @@ cli.add_command(bench)  # benchmarks/cli.py
 cli.add_command(conformance)  # experiment/commands.py
 cli.add_command(experiment)
 cli.add_command(report)
-cli.add_command(replay)  # experiment/replay.py
+cli.add_command(replay)  # experiment/runs/video.py
 cli.add_command(evaluate)  # experiment/tools.py
 cli.add_command(plot)
 cli.add_command(demo)

@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from experiment.config import load_config
-from experiment.evaluate import play_episodes
-from experiment.design import DONE
+from experiment.design.config import load_config
+from experiment.runs.evaluate import play_episodes
+from experiment.design.plan import DONE
 from game.env import CollisionAvoidanceEnv
 from game.policy import greedy
 from protocol.checkpoint import load_weights

@@ -1,9 +1,9 @@
 """Busy time per process of ``train`` runs: CPU seconds against wall seconds, read from /proc.
 
 ``runs`` ``launch.py train`` commands are started at once as children of this process (as
-``experiment`` starts its runs, ``experiment/execute.py``), and a sampler reads /proc every
+``experiment`` starts its runs, ``experiment/runs/execute.py``), and a sampler reads /proc every
 ``INTERVAL`` seconds until they have all exited: for the run's ``train`` process and every
-descendant (its learner, games and evaluator, ``experiment/run.py``) the CPU seconds (user +
+descendant (its learner, games and evaluator, ``experiment/runs/run.py``) the CPU seconds (user +
 system, fields 14 and 15 of ``/proc/PID/stat``), the start (field 22) and the peak resident memory
 (``VmHWM`` of ``/proc/PID/status``). Nothing in the processes changes: what is measured is the
 code that runs in an experiment.
@@ -205,7 +205,7 @@ def table(result: dict) -> str:
 def experiment_eval_period() -> int:
     """[frames] between evaluation points in the quick experiment's target runs (most of its
     runs): the period that gives a bench run the same evaluation per training frame."""
-    from experiment.design import PROFILES, budget
+    from experiment.design.plan import PROFILES, budget
 
     profile = PROFILES["quick"]
     return max(1, budget(profile) // profile.eval_points)

@@ -27,7 +27,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from experiment.config import RunConfig, quick_profile, with_overrides
+from experiment.design.config import RunConfig, quick_profile, with_overrides
 from learner.backends import DEFAULT_BACKEND
 
 POINT_TASKS = ("source", "target")
@@ -35,7 +35,7 @@ POINT_TASKS = ("source", "target")
 
 def one_run(config: RunConfig, warmup: int, backend: str) -> tuple[float, float, int]:
     """(frames/s after warmup, wall seconds, evaluation points) of one ``train``."""
-    from experiment.run import train
+    from experiment.runs.run import train
 
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = Path(tmp) / "run"
@@ -81,7 +81,7 @@ def point_main(checkpoint: Path | None = None, repeats: int = 7) -> dict[str, fl
 
     from benchmarks.common import cpu_model
     from benchmarks.steering_net import ARCH, steering_params
-    from experiment.evaluate import check_fits, obs_mode_of, play
+    from experiment.runs.evaluate import check_fits, obs_mode_of, play
     from protocol.checkpoint import load_weights
 
     config = quick_profile()
@@ -124,7 +124,7 @@ def point_main(checkpoint: Path | None = None, repeats: int = 7) -> dict[str, fl
 def rounding_line(arch, params, task, episodes, seed, n_rays, np) -> str:  # type: ignore[no-untyped-def]
     """How a plain GEMM over the observations of the reference's episodes rounds against the
     batch-of-one forward, and how ``forward_rows`` does (it must not differ)."""
-    from experiment.evaluate import greedy_policy, play_episodes
+    from experiment.runs.evaluate import greedy_policy, play_episodes
     from game.env import CollisionAvoidanceEnv
     from protocol.models import forward, forward_rows
 

@@ -35,7 +35,7 @@ BATCHES = 8  # distinct random batches, used in turn (their sampling is not what
 def update_sequence(updates: int, model=None):  # type: ignore[no-untyped-def]
     """``updates`` NumpyDQN updates of the quick profile's rays network on fixed batches from
     ``default_rng(0)``; returns the model (a given ``model`` goes on from where it is)."""
-    from experiment.config import quick_profile
+    from experiment.design.config import quick_profile
     from learner.backends.numpy_dqn import NumpyDQN
     from learner.replay import Batch
     from protocol.models import ArchSpec
@@ -58,7 +58,7 @@ def update_sequence(updates: int, model=None):  # type: ignore[no-untyped-def]
 
 def sequence_digest(model) -> str:  # type: ignore[no-untyped-def]
     """The evaluator's digest of the model's weights (``weights_sha256`` in eval.jsonl)."""
-    from experiment.evaluator import weights_digest
+    from experiment.runs.evaluator import weights_digest
 
     return weights_digest(model.params())
 

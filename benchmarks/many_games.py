@@ -14,8 +14,8 @@ import statistics
 import tempfile
 from pathlib import Path
 
-from experiment.config import quick_profile, with_overrides
-from experiment.run import train
+from experiment.design.config import quick_profile, with_overrides
+from experiment.runs.run import train
 
 
 def _rate(games: int, frames: int) -> float:

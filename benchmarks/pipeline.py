@@ -24,15 +24,15 @@ from pathlib import Path
 
 import numpy as np
 
-from experiment.config import PROFILES, RunConfig, with_overrides
-from experiment.run import free_endpoint
+from experiment.design.config import PROFILES, RunConfig, with_overrides
+from experiment.runs.run import free_endpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def null_learner(endpoint: str, config_json: str) -> None:
     """Acks everything at once and answers every GetWeights with the initial weights."""
-    from experiment.config import from_dict
+    from experiment.design.config import from_dict
     from game.config import env_spec
     from protocol.messages import (
         Ack, Bye, GetWeights, Hello, Transitions, Weights, WeightsMsg, Welcome, arch_for,
@@ -68,8 +68,8 @@ def null_learner(endpoint: str, config_json: str) -> None:
 
 
 def game_alone(config: RunConfig, frames: int) -> float:
-    from experiment.config import to_dict
-    from experiment.run import run_game
+    from experiment.design.config import to_dict
+    from experiment.runs.run import run_game
 
     endpoint = free_endpoint()
     code = (f"import sys; sys.path.insert(0, {str(ROOT)!r});"
@@ -145,7 +145,7 @@ def record_batches(config: RunConfig, frames: int) -> list:  # type: ignore[type
 
 
 def end_to_end(config: RunConfig, warmup: int) -> float:
-    from experiment.run import train
+    from experiment.runs.run import train
 
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = Path(tmp) / "run"

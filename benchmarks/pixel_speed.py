@@ -38,7 +38,7 @@ def make_agent(network: str, channels_last: bool = True):  # type: ignore[no-unt
     """The pixels profile's TorchDQN for ``network`` on the CPU, optionally in NCHW."""
     import torch
 
-    from experiment.config import pixels_profile
+    from experiment.design.config import pixels_profile
     from learner.backends.torch_dqn import TorchDQN
     from protocol.models import ArchSpec
 

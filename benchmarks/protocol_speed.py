@@ -30,7 +30,7 @@ WINDOW = 2_000  # [frames] credit window, as the learner's default
 
 
 def _security(keys: str, role: str):  # type: ignore[no-untyped-def]
-    """CURVE keys of ``experiment.run.run_keys`` in directory ``keys`` ("" : none)."""
+    """CURVE keys of ``experiment.runs.run.run_keys`` in directory ``keys`` ("" : none)."""
     if not keys:
         return None
     from protocol.security import ClientKeys, Security, ServerKeys
@@ -100,7 +100,7 @@ def send(endpoint: str, total: int, batch: int, keys: str = "") -> float:
 
 
 def run_once(total: int, batch: int, keys: str = "") -> float:
-    from experiment.run import free_endpoint
+    from experiment.runs.run import free_endpoint
 
     endpoint = free_endpoint()
     code = (f"import sys; sys.path.insert(0, {str(ROOT)!r});"
@@ -119,7 +119,7 @@ def main(frames: int = 100_000, repeats: int = 5) -> list[dict[str, object]]:
           f"median of {repeats}")
     import tempfile
 
-    from experiment.run import run_keys
+    from experiment.runs.run import run_keys
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:

@@ -8,12 +8,12 @@ point; writing them changes nothing of what is trained) and plays, at every poin
 * **ensemble of the last K**: the greedy action of the mean Q of the snapshots at F, F - 2,500,
   ..., K of them (fewer at the start), on the same evaluation layouts;
 * **best so far**: the snapshot that the evaluator ranked best among the points up to F
-  (``experiment.evaluator.better``), and, for a fair comparison, the latest weights, both on
+  (``experiment.runs.evaluator.better``), and, for a fair comparison, the latest weights, both on
   *held-out* layouts (``eval.layout_seed`` + 1): the best point was chosen on the evaluation
   layouts, so scoring it there again would be biased upwards.
 
-Each curve's figures (``experiment.holding``: late mean and lowest point, collapses) are printed
-per run and over the runs, and written to ``OUT/snapshots.json``.
+Each curve's figures (``experiment.analysis.holding``: late mean and lowest point, collapses) are
+printed per run and over the runs, and written to ``OUT/snapshots.json``.
 """
 
 from __future__ import annotations
@@ -24,11 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from experiment.config import load_config
-from experiment.evaluate import play_episodes
-from experiment.evaluator import EVAL_LOG, better, read_points
-from experiment.holding import Holding, holding, over_seeds
-from experiment.design import DONE
+from experiment.design.config import load_config
+from experiment.runs.evaluate import play_episodes
+from experiment.runs.evaluator import EVAL_LOG, better, read_points
+from experiment.analysis.holding import Holding, holding, over_seeds
+from experiment.design.plan import DONE
 from game.env import CollisionAvoidanceEnv
 from game.policy import greedy
 from protocol.checkpoint import load_weights

@@ -1,12 +1,12 @@
 """Does learning hold? Train several seeds and read their evaluation curves (issue 11's targets).
 
-``python launch.py bench stability --seeds 10 --frames 60000 --backend numpy-dqn`` trains seeds
-0..9 of the quick profile, one ``train`` after another, into ``OUT/s<seed>/`` (complete runs are
-kept and skipped when rerun), then prints for each seed the evaluator's greedy success at 20k,
-40k and 60k frames, the lowest point from ``hold_from`` frames on and the share of those points at
-or above ``level``, the frame of its collapse (``experiment.holding``: it reached 50% and later
-fell to 10% or below) and its lowest point after its first 90%; over the seeds, the collapse
-count, the late points at 90% or more, the mean and lowest late points; then the two targets:
+``python launch.py bench stability --seeds 10 --frames 60000 --backend numpy-dqn`` trains seeds 0..9
+of the quick profile, one ``train`` after another, into ``OUT/s<seed>/`` (complete runs are kept and
+skipped when rerun), then prints for each seed the evaluator's greedy success at 20k, 40k and 60k
+frames, the lowest point from ``hold_from`` frames on and the share of those points at or above
+``level``, the frame of its collapse (``experiment.analysis.holding``: it reached 50% and later fell
+to 10% or below) and its lowest point after its first 90%; over the seeds, the collapse count, the
+late points at 90% or more, the mean and lowest late points; then the two targets:
 
 * every point from 40,000 to 60,000 frames at >= 90%, in at least 9 of 10 seeds (60k runs);
 * >= 90% at >= 90% of the points after 40,000 frames, in at least 4 of 5 seeds (longer runs).
@@ -25,13 +25,13 @@ import sys
 import time
 from pathlib import Path
 
-from experiment.config import (
+from experiment.design.config import (
     RunConfig, from_dict, quick_profile, save_config, to_dict, with_overrides,
 )
-from experiment.design import DONE
-from experiment.evaluator import EVAL_LOG, read_points
-from experiment.holding import COLLAPSE_HIGH, COLLAPSE_LOW, HOLD_LEVEL, holding, over_seeds
-from experiment.run import ROOT
+from experiment.design.plan import DONE
+from experiment.runs.evaluator import EVAL_LOG, read_points
+from experiment.analysis.holding import COLLAPSE_HIGH, COLLAPSE_LOW, HOLD_LEVEL, holding, over_seeds
+from experiment.runs.run import ROOT
 
 MARKS = (20_000, 40_000, 60_000)
 
@@ -73,7 +73,8 @@ def train_seeds(out: Path, seeds: list[int], frames: int, backend: str,
 def summarise(out: Path, level: float = HOLD_LEVEL, hold_from: int = 40_000,
               hold_to: int | None = None) -> dict[str, object]:
     """The table and the targets' counts for the runs in ``out`` (``s<seed>/eval.jsonl``), with
-    each run's collapse (``experiment.holding``) and the lowest point after its first 90%."""
+    each run's collapse (``experiment.analysis.holding``) and the lowest point after its first 90%.
+    """
     rows, figures, late = [], [], []
     for run_dir in sorted(out.glob("s*"), key=lambda p: int(p.name[1:]) if p.name[1:].isdigit()
                           else -1):

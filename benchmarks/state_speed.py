@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from learner.replay import FrameReplay
-from experiment.run import ROOT
+from experiment.runs.run import ROOT
 from learner.state import load_state, save_state
 from protocol.models import ArchSpec, init_params
 

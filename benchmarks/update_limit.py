@@ -226,7 +226,7 @@ def main(repeats: int = 5, device: str = "cpu") -> list[dict[str, object]]:
     import torch
 
     from benchmarks.common import cpu_model
-    from experiment.config import quick_profile, pixels_profile
+    from experiment.design.config import quick_profile, pixels_profile
 
     torch.set_num_threads(1)
     rays_cfg, pixel_cfg = quick_profile().learner.dqn, pixels_profile().learner.dqn

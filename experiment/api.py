@@ -6,14 +6,17 @@ entry point), so that what a script gets is what the command line gets:
 ==================  ============================  ===============================================
 function            command                       code path
 ==================  ============================  ===============================================
-:func:`train`       ``train``                     ``experiment.settings.resumed`` (the config of
-                                                  the options), ``experiment.run.train`` (a
-                                                  learner, a game and an evaluator as child
-                                                  processes, then the final evaluation)
-:func:`load_policy` (``evaluate``'s loading)      ``experiment.candidates.load_network``: a
+:func:`train`       ``train``                     ``experiment.runs.settings.resumed`` (the
+                                                  config of the options),
+                                                  ``experiment.runs.run.train`` (a learner, a
+                                                  game and an evaluator as child processes, then
+                                                  the final evaluation)
+:func:`load_policy` (``evaluate``'s loading)      ``experiment.runs.candidates.load_network``: a
                                                   weights file or a learner state, numpy only
-:func:`evaluate`    ``evaluate``                  ``experiment.evaluate.evaluate`` / ``play``
-:func:`record_video` ``replay --checkpoint``      ``experiment.replay.rollout``, ``game.video``
+:func:`evaluate`    ``evaluate``                  ``experiment.runs.evaluate.evaluate`` /
+                                                  ``play``
+:func:`record_video` ``replay --checkpoint``      ``experiment.runs.video.rollout``,
+                                                  ``game.video``
 ==================  ============================  ===============================================
 
 A one-minute example (2 cores; a numpy learner, no torch)::
@@ -24,10 +27,10 @@ A one-minute example (2 cores; a numpy learner, no torch)::
     print(api.evaluate(policy, task="source", episodes=100)["success_rate"])
     api.record_video(policy, "hello.mp4", task="source", seed=0)
 
-Errors are the command line's, as exceptions: ``experiment.run.RunFailed`` when a child process
-of a run fails, ``protocol.checkpoint.CheckpointError`` for a missing or unfitting network,
+Errors are the command line's, as exceptions: ``experiment.runs.run.RunFailed`` when a child
+process of a run fails, ``protocol.checkpoint.CheckpointError`` for a missing or unfitting network,
 ValueError naming the field for a config value a config refuses,
-``experiment.settings.OptionConflict`` for options that cannot go together.
+``experiment.runs.settings.OptionConflict`` for options that cannot go together.
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from experiment.evaluate import EVAL_SEED, obs_mode_of
+from experiment.runs.evaluate import EVAL_SEED, obs_mode_of
 from protocol.models import ArchSpec
 
 PathLike = str | Path
@@ -71,7 +74,7 @@ class TrainResult:
 
     def headline(self) -> list[str]:
         """The lines ``launch.py train`` ends with: times, the curve, final against best."""
-        from experiment.headline import train_headline
+        from experiment.analysis.headline import train_headline
 
         return train_headline(self.summary, self.run_dir)
 
@@ -94,8 +97,8 @@ def train(*, profile: str = "quick", task: str | None = None, obs: str | None = 
         >>> run.summary["frames"], run.final_checkpoint.is_file()
         (1500, True)
     """
-    from experiment.run import train as run_train
-    from experiment.settings import ConfigChoice, ProcessSettings, resumed
+    from experiment.runs.run import train as run_train
+    from experiment.runs.settings import ConfigChoice, ProcessSettings, resumed
     from learner.backends import BACKENDS
     from learner.config import DEFAULT_DEVICE
 
@@ -165,7 +168,7 @@ def load_policy(checkpoint: PathLike) -> Policy:
         >>> 0 <= policy.act(observation) < 7
         True
     """
-    from experiment.candidates import load_network
+    from experiment.runs.candidates import load_network
     from protocol.models import check_params
 
     arch, params, _ = load_network(Path(checkpoint))
@@ -186,7 +189,7 @@ def evaluate(policy: Policy | PathLike, task: str = "source", episodes: int = 10
         >>> 0.0 <= result["success_rate"] <= 1.0, sum(result["outcomes"].values())
         (True, 20)
     """
-    from experiment.evaluate import check_fits, play
+    from experiment.runs.evaluate import check_fits, play
 
     if not isinstance(policy, Policy):
         policy = load_policy(policy)
@@ -214,7 +217,7 @@ def record_video(checkpoint: Policy | PathLike, path: PathLike, task: str = "sou
         >>> video["outcome"] in ("goal", "collision", "timeout"), video["path"].is_file()
         (True, True)
     """
-    from experiment.replay import _short, rollout  # _short: the panel's width for the name
+    from experiment.runs.video import _short, rollout  # _short: the panel's width for the name
     from game.recording import resimulate
     from game.video import VIDEO_SUFFIXES, render_frames, write_video
 

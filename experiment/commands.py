@@ -1,7 +1,7 @@
 """``launch.py experiment``, ``report`` and ``conformance``: the commands beside a run's own
 processes. ``experiment`` runs the paper's experiment (``experiment/experiment.py``) and writes
 its report; ``report`` writes the report again from what an experiment directory holds
-(``experiment/report.py``); ``conformance`` checks another implementation's learner or game
+(``experiment/report/write.py``); ``conformance`` checks another implementation's learner or game
 against the protocol (``protocol/conformance/``). Each imports its work only when it runs."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from pathlib import Path
 import click
 
 from experiment.options import check_backend, fail, portable_kernels_option, progress_option
-from experiment.spec import PROFILE_NAMES, profile_help
+from experiment.design.spec import PROFILE_NAMES, profile_help
 from protocol.fields import DEFAULT_ENDPOINT
 
 
@@ -30,7 +30,7 @@ from protocol.fields import DEFAULT_ENDPOINT
                                                           "(default: the profile's).")
 @click.option("--parallel", type=click.IntRange(min=1), default=None,
               help="Runs at once (each is a game and a learner process)  [default: as many "
-                   "as keep every core busy, printed at start (experiment/cores.py); with "
+                   "as keep every core busy, printed at start (experiment/runs/cores.py); with "
                    "--ray, as many as the cluster holds]")
 @click.option("--ray", "ray_address", is_flag=False, flag_value="local", default=None,
               metavar="[ADDRESS]", help="Run every incomplete run as a Ray task: on the cluster "
@@ -68,15 +68,15 @@ def experiment(profile, spec_path, exp_dir, seeds, parallel, ray_address, cpus_p
     report. Rerun to resume."""
     from dataclasses import replace
 
-    from experiment.config import apply_settings
-    from experiment.design import PROFILES
-    from experiment.execute import ExperimentRefused
+    from experiment.design.config import apply_settings
+    from experiment.design.plan import PROFILES
+    from experiment.runs.execute import ExperimentRefused
     from experiment.experiment import run_experiment
     from protocol.checkpoint import CheckpointError
 
     if spec_path is not None:
-        from experiment.design import profile_from_spec
-        from experiment.spec import SpecError
+        from experiment.design.plan import profile_from_spec
+        from experiment.design.spec import SpecError
 
         try:
             chosen = profile_from_spec(spec_path)
@@ -87,7 +87,7 @@ def experiment(profile, spec_path, exp_dir, seeds, parallel, ray_address, cpus_p
         chosen = PROFILES[profile]
     exp_dir = exp_dir or Path("runs") / f"experiment-{profile}"
     if settings:
-        from experiment.limits import check_memory
+        from experiment.runs.limits import check_memory
 
         try:
             chosen = replace(chosen, base=apply_settings(chosen.base, settings))
@@ -96,10 +96,10 @@ def experiment(profile, spec_path, exp_dir, seeds, parallel, ray_address, cpus_p
             raise click.BadParameter(str(exc), param_hint="--set") from None
     on_ray = None
     if ray_address and not print_commands:
-        from experiment.cluster import (
+        from experiment.runs.cluster import (
             ClusterError, check_fits, check_resources, cluster_slots, connect,
         )
-        from experiment.execute import OnRay
+        from experiment.runs.execute import OnRay
 
         gpus = gpus_per_run if gpus_per_run is not None else \
             1.0 if chosen.base_name == "paper" else 0.0
@@ -114,7 +114,7 @@ def experiment(profile, spec_path, exp_dir, seeds, parallel, ray_address, cpus_p
         click.echo(f"experiment: on Ray ({ray_address}), {parallel} run(s) at once, each "
                    f"{cpus_per_run:g} CPU(s)" + (f" and {gpus:g} GPU(s)" if gpus else ""))
     if parallel is None and not print_commands:
-        from experiment.cores import choose
+        from experiment.runs.cores import choose
 
         parallel, why = choose(chosen.base)
         click.echo(f"experiment: {why}")
@@ -139,8 +139,8 @@ def experiment(profile, spec_path, exp_dir, seeds, parallel, ray_address, cpus_p
 
 def _write_report(exp_dir: Path, resamples: int = 2000, out: Path | None = None,
                   force: bool = False) -> None:
-    from experiment.load import ExperimentUnreadable
-    from experiment.report import ReportRefused, write_report
+    from experiment.analysis.load import ExperimentUnreadable
+    from experiment.report.write import ReportRefused, write_report
 
     click.echo("report: analysing the runs and simulating the decision rules' error rates "
                "(about a minute) ...")
@@ -181,7 +181,7 @@ def conformance() -> None:
               help="The config.json the learner was started with.")
 def conformance_learner(endpoint: str, config_path: Path) -> None:
     """Drive the learner at ENDPOINT as a scripted game and print each check."""
-    from experiment.config import config_hash, load_config
+    from experiment.design.config import config_hash, load_config
     from game.config import env_spec
     from protocol.conformance import check_learner
 
@@ -202,7 +202,7 @@ def conformance_learner(endpoint: str, config_path: Path) -> None:
               help="The config.json the game is started with.")
 def conformance_game(endpoint: str, config_path: Path) -> None:
     """Act as a scripted learner on ENDPOINT and check the game that connects."""
-    from experiment.config import load_config
+    from experiment.design.config import load_config
     from game.config import env_spec
     from protocol.conformance import check_game
 

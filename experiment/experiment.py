@@ -1,8 +1,8 @@
 """The paper's experiment: source-task experts, then target tasks under six configurations.
 
-The design (configurations, experts and tasks, profiles) is ``experiment/design.py``'s; running
-the runs is ``experiment/execute.py``'s; the levels and the experts' own figures are
-``experiment/levels.py``'s. This module puts them together.
+The design (configurations, experts and tasks, profiles) is ``experiment/design/plan.py``'s; running
+the runs is ``experiment/runs/execute.py``'s; the levels and the experts' own figures are
+``experiment/runs/levels.py``'s. This module puts them together.
 
 Layout of the experiment directory
     ``experiment.json`` (profile, scale, the command, experts, tasks with their seeds and
@@ -23,15 +23,15 @@ import shlex
 from dataclasses import replace
 from pathlib import Path
 
-from experiment import paper
-from experiment.config import save_config, with_overrides
-from experiment.design import (
+from experiment.design import paper
+from experiment.design.config import save_config, with_overrides
+from experiment.design.plan import (
     PROFILES, ExperimentProfile, Run, TargetTask, budget, configurations, plan,
 )
-from experiment.execute import ExperimentRefused, OnRay, check_safe, execute
-from experiment.spec import SCHEDULED
-from experiment.tally import Overall
-from experiment.levels import expert_digest, expert_summary, task_levels
+from experiment.runs.execute import ExperimentRefused, OnRay, check_safe, execute
+from experiment.design.spec import SCHEDULED
+from experiment.runs.tally import Overall
+from experiment.runs.levels import expert_digest, expert_summary, task_levels
 from learner.config import DEFAULT_DEVICE
 from protocol.checkpoint import CheckpointError
 from protocol.progress import ProgressLine
@@ -99,7 +99,7 @@ def run_experiment(exp_dir: Path, profile_name: str | ExperimentProfile = "quick
     if backend:
         profile = replace(profile, backend=backend)
     if expert is not None:  # before anything is written: a missing or damaged one stops here
-        from experiment.evaluate import check_fits, obs_mode_of
+        from experiment.runs.evaluate import check_fits, obs_mode_of
         from protocol.checkpoint import load_weights
 
         if not Path(expert).is_file():
@@ -151,7 +151,7 @@ def run_experiment(exp_dir: Path, profile_name: str | ExperimentProfile = "quick
                 print(" ".join(shlex.quote(arg) for arg in run.command("python", DEFAULT_DEVICE)))
         print(f"# then: python launch.py report {shlex.quote(str(exp_dir))}")
         return []
-    # One count and one ETA over both phases (experiment/tally.py).
+    # One count and one ETA over both phases (experiment/runs/tally.py).
     overall = Overall([("experts", own), ("target runs", runs)] if own else [("runs", runs)])
     if own:
         failed = execute(own, parallel, line, on_ray, overall)

@@ -4,11 +4,11 @@ into one line, and :func:`fail`, the one way a command ends in an error.
 
 Choices and defaults come from the code that owns them, typed once: the tasks
 (``game.world.TASKS``), the observation modes (``game.env.OBS_MODES``), the profiles
-(``experiment.config.PROFILES``), the devices and their default (``learner.config``), the default
-backend (``learner.backends.DEFAULT_BACKEND``). Each option keeps the name, help text and default
-the user has always seen. The config options arrive in a command as one
-:class:`experiment.settings.ConfigChoice`, resolved by :func:`resolve`; what they say is checked
-there, not here.
+(``experiment.design.config.PROFILES``), the devices and their default (``learner.config``), the
+default backend (``learner.backends.DEFAULT_BACKEND``). Each option keeps the name, help text and
+default the user has always seen. The config options arrive in a command as one
+:class:`experiment.runs.settings.ConfigChoice`, resolved by :func:`resolve`; what they say is
+checked there, not here.
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ from typing import TYPE_CHECKING, Any
 
 import click
 
-from experiment.config import PROFILES, RunConfig
-from experiment.settings import ConfigChoice, OptionConflict, resumed
+from experiment.design.config import PROFILES, RunConfig
+from experiment.runs.settings import ConfigChoice, OptionConflict, resumed
 from game.env import OBS_MODES
 from game.world import TASKS
 from learner.backends import DEFAULT_BACKEND
@@ -107,7 +107,7 @@ def config_options(f: Callable[..., Any]) -> Callable[..., Any]:
 
 def resolve(choice: ConfigChoice, resume_dir: Path | None = None, run_dir: Path | None = None,
             backend: str | None = None) -> tuple[RunConfig, Path, str]:
-    """:func:`experiment.settings.resumed`, its refusals as click's usage errors (a conflict)
+    """:func:`experiment.runs.settings.resumed`, its refusals as click's usage errors (a conflict)
     and bad-parameter errors (a value)."""
     try:
         return resumed(choice, resume_dir, run_dir, backend)
@@ -211,7 +211,7 @@ def game_refused(exc: Exception, config: RunConfig) -> str:
     import shlex
     import tempfile
 
-    from experiment.config import config_hash, save_config
+    from experiment.design.config import config_hash, save_config
 
     path = Path(tempfile.gettempdir()) / f"trl-game-config-{config_hash(config)}.json"
     save_config(config, path)

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import click
 
-from experiment.candidates import DEFAULT_TASK_HELP, task_for
-from experiment.evaluate import EVAL_SEED
+from experiment.runs.candidates import DEFAULT_TASK_HELP, task_for
+from experiment.runs.evaluate import EVAL_SEED
 from experiment.options import TASK_NAMES, fail
 from game.env import OBS_MODES
 from game.rays import DEFAULT_N_RAYS
@@ -26,7 +26,7 @@ from game.rays import DEFAULT_N_RAYS
               help="Rays, for a rays network.")
 def evaluate(checkpoint, task, episodes, seed, n_rays) -> None:  # type: ignore[no-untyped-def]
     """Run greedy episodes with a saved network (or a learner state's) and print the success rate."""
-    from experiment.evaluate import evaluate as run_evaluate
+    from experiment.runs.evaluate import evaluate as run_evaluate
     from protocol.checkpoint import CheckpointError
 
     task, why = task_for(checkpoint, task)
@@ -52,7 +52,7 @@ def evaluate(checkpoint, task, episodes, seed, n_rays) -> None:  # type: ignore[
 def plot(run_dirs: tuple[Path, ...], out: Path, labels: tuple[str, ...], smooth: float) -> None:
     """Training return (per episode and smoothed) and evaluation success against frames, for one
     run or several overlaid."""
-    from experiment.curves import plot_runs
+    from experiment.report.curves import plot_runs
 
     if labels and len(labels) != len(run_dirs):
         raise click.UsageError(f"{len(labels)} --label for {len(run_dirs)} run directories")
@@ -61,7 +61,7 @@ def plot(run_dirs: tuple[Path, ...], out: Path, labels: tuple[str, ...], smooth:
     except ValueError as exc:
         fail(str(exc))
     click.echo(f"wrote {out}")
-    from experiment.evaluator import EVAL_LOG, read_points
+    from experiment.runs.evaluator import EVAL_LOG, read_points
 
     for run_dir in run_dirs:
         if not read_points(run_dir / EVAL_LOG):
@@ -84,7 +84,7 @@ def demo(task: str, obs: str, episodes: int, seed: int) -> None:
     """Play a few episodes with uniformly random actions and print their outcomes."""
     import numpy as np
 
-    from experiment.evaluate import play_episodes, random_policy
+    from experiment.runs.evaluate import play_episodes, random_policy
     from game.env import CollisionAvoidanceEnv
 
     env = CollisionAvoidanceEnv(task, obs)

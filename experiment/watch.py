@@ -1,6 +1,6 @@
 """``watch``: an agent driving, live, in a window.
 
-Each episode is one greedy rollout of the checkpoint (``experiment/replay.py``'s ``rollout``, on
+Each episode is one greedy rollout of the checkpoint (``experiment/runs/video.py``'s ``rollout``, on
 a layout drawn from its seed), drawn frame by frame as the videos draw it (``game/video.py``'s
 ``render_frames``: the scene, the path so far, the step, the Q value, the outcome) and shown at
 ``fps`` in a pygame window. Closing the window or Esc stops it.
@@ -43,7 +43,7 @@ def show(checkpoint: Path, task: str, seeds: list[int], fps: float, driver: str,
     os.environ["SDL_VIDEODRIVER"] = driver  # SDL reads it when the display starts, below
     import pygame
 
-    from experiment.replay import rollout
+    from experiment.runs.video import rollout
     from game.recording import resimulate
     from game.video import render_frames
 

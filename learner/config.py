@@ -4,7 +4,7 @@
 Choices the paper leaves open, and why:
 
 * ``target_update_period`` 1,000 updates: the usual hard sync of DQN-family code at this scale.
-  The quick profile (``experiment/config.py``) averages instead (``target_tau`` 0.005 every
+  The quick profile (``experiment/design/config.py``) averages instead (``target_tau`` 0.005 every
   update), acts with that average (``policy_net`` "target") and uses advantage learning
   (``al_alpha`` 0.9): its evaluation curves swung between 100% and 0% greedy success without
   them (README, "Learning that holds").
@@ -42,7 +42,7 @@ MAX_N_STEP = 100  # [steps] bound of DQNConfig.n_step
 MAX_LAYERS, MAX_UNITS = 64, 16_384  # bounds of DQNConfig.hidden (16,384² floats: 1 GB a layer)
 MAX_GAMES = 256  # bound of LearnerConfig.games: each is a process, a key pair and a replay shard
 # Fields added after runs were kept: at their default they are left out of the config hash, so a
-# run written before them keeps its hash (``experiment.config.config_hash``).
+# run written before them keeps its hash (``experiment.design.config.config_hash``).
 LATER = {"later": True}
 
 

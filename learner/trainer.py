@@ -83,7 +83,7 @@ class Trainer:
                 self.save(f"frames_{self.frames:09d}")
             if self.eval_period and self.frames % self.eval_period == 0:
                 # The weights after exactly this many frames' updates, for the evaluator
-                # (experiment/evaluator.py); nothing of the run reads them back.
+                # (experiment/runs/evaluator.py); nothing of the run reads them back.
                 self.save_to(snapshot_path(self.run_dir, self.frames))
 
     def update(self) -> None:

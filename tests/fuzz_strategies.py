@@ -18,7 +18,7 @@ import numpy as np
 from hypothesis import HealthCheck, Phase, settings
 from hypothesis import strategies as st
 
-from experiment.config import config_hash, quick_profile, with_overrides
+from experiment.design.config import config_hash, quick_profile, with_overrides
 from game.config import env_spec
 from game.policy import EpsilonSchedule
 from protocol.codec import encode

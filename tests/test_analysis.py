@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from experiment.analysis import auc, episode_time, fill, grid_means, on_grid
-from experiment.claims import PairedTest, size_against
-from experiment.paired import (
+from experiment.analysis.measures import auc, episode_time, fill, grid_means, on_grid
+from experiment.analysis.claims import PairedTest, size_against
+from experiment.analysis.paired import (
     group_difference, holm, mean_difference, sign_flip_p, speedup_test, variance_test,
 )
-from experiment.simulate import error_rates, holm_fwer, sign_flip_rates, variance_rates
-from experiment.stats import Interval
+from experiment.analysis.simulate import error_rates, holm_fwer, sign_flip_rates, variance_rates
+from experiment.analysis.stats import Interval
 
 
 def test_grid_means_put_each_episode_in_the_block_where_it_ends() -> None:
@@ -127,8 +127,8 @@ def test_the_mean_of_several_against_one_permutes_labels_within_seeds() -> None:
 
 
 def test_the_expanded_percentile_interval_keeps_its_coverage_at_ten_seeds() -> None:
-    from experiment.paired import interval_percentiles
-    from experiment.simulate import bootstrap_coverage
+    from experiment.analysis.paired import interval_percentiles
+    from experiment.analysis.simulate import bootstrap_coverage
 
     low, high = interval_percentiles(10)  # z = sqrt(10/9) * t(0.975, 9) = 2.384
     assert low == pytest.approx(0.856, abs=0.01) and high == pytest.approx(100 - low)

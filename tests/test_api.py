@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 from experiment import api
-from experiment.evaluate import evaluate as cli_evaluate
-from experiment.replay import rollout
-from experiment.settings import OptionConflict
+from experiment.runs.evaluate import evaluate as cli_evaluate
+from experiment.runs.video import rollout
+from experiment.runs.settings import OptionConflict
 from protocol.checkpoint import CheckpointError
 
 

@@ -14,11 +14,11 @@ import math
 import numpy as np
 import pytest
 
-import experiment.evaluate as evaluate_module
+import experiment.runs.evaluate as evaluate_module
 from benchmarks.steering_net import ARCH, steering_params
-from experiment.config import EvalConfig
-from experiment.evaluate import evaluate, greedy_many, layouts_of, play, play_greedy
-from experiment.evaluator import EVAL_LOG, Evaluator, snapshot_path
+from experiment.design.config import EvalConfig
+from experiment.runs.evaluate import evaluate, greedy_many, layouts_of, play, play_greedy
+from experiment.runs.evaluator import EVAL_LOG, Evaluator, snapshot_path
 from game.batch import EpisodeBatch, wrap_angles
 from game.env import CollisionAvoidanceEnv
 from game.rays import RayCaster

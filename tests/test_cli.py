@@ -35,7 +35,7 @@ def test_demo_prints_one_line_per_episode():
 
 
 def test_config_file_and_overrides_do_not_mix(tmp_path):
-    from experiment.config import quick_profile, save_config
+    from experiment.design.config import quick_profile, save_config
 
     save_config(quick_profile(), tmp_path / "c.json")
     result = CliRunner().invoke(cli, ["game", "--config", str(tmp_path / "c.json"), "--seed", "3"])
@@ -48,7 +48,7 @@ def test_a_missing_checkpoint_is_a_clear_error(tmp_path):
 
 
 def test_game_process_never_imports_torch():
-    code = ("import sys, launch, game.client, experiment.run, experiment.evaluate, "
+    code = ("import sys, launch, game.client, experiment.runs.run, experiment.runs.evaluate, "
             "protocol.checkpoint; print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
                          check=True)
@@ -56,7 +56,7 @@ def test_game_process_never_imports_torch():
 
 
 def test_learner_process_never_imports_pygame():
-    code = ("import sys, launch, learner.server, learner.backends.torch_dqn, experiment.run; "
+    code = ("import sys, launch, learner.server, learner.backends.torch_dqn, experiment.runs.run; "
             "print('pygame' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
                          check=True)

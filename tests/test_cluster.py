@@ -1,4 +1,4 @@
-"""Ray as the cluster engine (experiment/cluster.py), on a local Ray instance started inside a
+"""Ray as the cluster engine (experiment/runs/cluster.py), on a local Ray instance started inside a
 network namespace that has only loopback: every socket, Ray's and ours, is on 127.0.0.1 (Ray
 ignores a loopback node address and probes for an outside one; here there is none). Each Ray
 run is checked against the same run without Ray: identical in deterministic mode."""
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from experiment.config import save_config
+from experiment.design.config import save_config
 from protocol.checkpoint import load_weights
 from tests.test_split_training import ROOT, short_config
 
@@ -59,8 +59,8 @@ def params_bytes(path: Path) -> bytes:
 TINY = """
 import functools
 import experiment.experiment as E
-from experiment.config import quick_profile, with_overrides
-from experiment.design import ExperimentProfile, TargetTask
+from experiment.design.config import quick_profile, with_overrides
+from experiment.design.plan import ExperimentProfile, TargetTask
 # The expert's and the tasks' reference levels from 10 episodes, not 300: the runs are the test.
 E.expert_summary = functools.partial(E.expert_summary, episodes=10)
 E.task_levels = functools.partial(E.task_levels, episodes=10)
@@ -79,8 +79,8 @@ def test_a_tiny_experiment_on_ray_is_the_same_as_without(tmp_path: Path) -> None
     script = textwrap.dedent(TINY) + textwrap.dedent("""
         import sys
         from pathlib import Path
-        from experiment.cluster import cluster_slots, connect
-        from experiment.execute import OnRay
+        from experiment.runs.cluster import cluster_slots, connect
+        from experiment.runs.execute import OnRay
         from experiment.experiment import run_experiment
         on_ray = None
         if sys.argv[2] == "ray":
@@ -124,10 +124,10 @@ def test_a_failed_run_on_ray_is_reported_and_the_others_go_on(tmp_path: Path) ->
     script = textwrap.dedent("""
         import sys
         from pathlib import Path
-        from experiment.cluster import connect
-        from experiment.config import with_overrides
-        from experiment.design import Run
-        from experiment.execute import OnRay, execute
+        from experiment.runs.cluster import connect
+        from experiment.design.config import with_overrides
+        from experiment.design.plan import Run
+        from experiment.runs.execute import OnRay, execute
         from protocol.progress import ProgressLine
         from tests.test_split_training import short_config
         out = Path(sys.argv[1])
@@ -139,7 +139,7 @@ def test_a_failed_run_on_ray_is_reported_and_the_others_go_on(tmp_path: Path) ->
         ray = connect(None)
         failed = execute(runs, 2, ProgressLine(False), OnRay(ray, 1.0, 0.0))
         print("failed", failed)
-        from experiment.cluster import ClusterError, check_fits
+        from experiment.runs.cluster import ClusterError, check_fits
         for cpus, gpus, tasks in ((64.0, 0.0, 1), (1.0, 1.0, 1), (1.0, 0.0, 64)):
             try:  # never submitted: Ray would keep it pending for ever
                 check_fits(ray, cpus, gpus, tasks)

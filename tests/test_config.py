@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from experiment.config import (
+from experiment.design.config import (
     PROFILES, config_hash, load_config, quick_profile, save_config, to_dict, with_overrides,
 )
 from learner.config import DQNConfig
@@ -141,7 +141,7 @@ def test_protocol_md_worked_example_is_what_the_code_computes() -> None:
 
 
 def test_set_overrides_any_field_type_checked_and_named() -> None:
-    from experiment.config import apply_settings
+    from experiment.design.config import apply_settings
 
     config = apply_settings(quick_profile(), ["learner.dqn.lr=0.0005", "env.task=target",
                                               "learner.dqn.hidden=[64, 32]", "acting.mode=async",
@@ -176,7 +176,7 @@ def test_set_reaches_every_run_of_an_experiment(tmp_path: Path) -> None:
 def test_config_diff_names_the_fields_that_make_two_hashes_differ(tmp_path: Path) -> None:
     from click.testing import CliRunner
 
-    from experiment.config import apply_settings, config_diff
+    from experiment.design.config import apply_settings, config_diff
     from launch import cli
 
     other = apply_settings(quick_profile(), ["seed=2", "learner.dqn.lr=0.0005"])

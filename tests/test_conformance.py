@@ -8,8 +8,8 @@ import threading
 
 import pytest
 
-from experiment.config import config_hash, save_config
-from experiment.run import free_endpoint, run_game
+from experiment.design.config import config_hash, save_config
+from experiment.runs.run import free_endpoint, run_game
 from game.config import env_spec
 from game.policy import EpsilonSchedule
 from learner.backends import BACKENDS

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import zmq
 
-from experiment.config import quick_profile, save_config, with_overrides
-from experiment.run import free_endpoint
+from experiment.design.config import quick_profile, save_config, with_overrides
+from experiment.runs.run import free_endpoint
 from protocol.gate import PENDING_CAP, ConnectionGate
 from protocol.transport import _local_address
 

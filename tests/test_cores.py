@@ -1,5 +1,5 @@
-"""experiment/cores.py: how many runs an experiment starts at once (cores, a run's measured cost,
-memory), and the ``experiment`` command's use of it (an explicit --parallel wins)."""
+"""experiment/runs/cores.py: how many runs an experiment starts at once (cores, a run's measured
+cost, memory), and the ``experiment`` command's use of it (an explicit --parallel wins)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import pytest
 from click.testing import CliRunner
 
 from experiment import commands
-from experiment.config import pixels_profile, quick_profile, with_overrides
-from experiment.cores import MEASURED, RunCost, choose, runs_at_once
+from experiment.design.config import pixels_profile, quick_profile, with_overrides
+from experiment.runs.cores import MEASURED, RunCost, choose, runs_at_once
 
 GIB = 2**30
 
@@ -70,7 +70,7 @@ def _experiment(monkeypatch, args):
 
 def test_experiment_starts_the_chosen_runs_unless_told(monkeypatch, tmp_path):
     calls, output = _experiment(monkeypatch, ["--out", str(tmp_path / "a")])
-    from experiment.design import PROFILES
+    from experiment.design.plan import PROFILES
 
     chosen, why = choose(PROFILES["smoke"].base)
     assert calls == [chosen] and f"experiment: {why}" in output

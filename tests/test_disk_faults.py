@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from experiment.config import quick_profile, save_config, with_overrides
+from experiment.design.config import quick_profile, save_config, with_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
 LAUNCH = [sys.executable, str(ROOT / "launch.py")]

@@ -1,11 +1,11 @@
-"""The one episode loop (``experiment.evaluate.play_episodes``) that demo, a task's levels,
+"""The one episode loop (``experiment.runs.evaluate.play_episodes``) that demo, a task's levels,
 greedy evaluation and a fresh greedy replay share: it plays as the loops it replaced did, and
 keeps what each of them needs."""
 
 import numpy as np
 import pytest
 
-from experiment.evaluate import constant_policy, play_episodes, random_policy
+from experiment.runs.evaluate import constant_policy, play_episodes, random_policy
 from game.env import CollisionAvoidanceEnv
 
 
@@ -53,7 +53,7 @@ def test_an_episode_keeps_its_layout_steps_and_values():
 
 
 def test_the_greedy_policy_takes_the_best_action_and_reports_its_value():
-    from experiment.evaluate import greedy_policy
+    from experiment.runs.evaluate import greedy_policy
     from protocol.models import ArchSpec, init_params, q_values
 
     arch = ArchSpec("dueling_mlp", (27,), 7, (16,))

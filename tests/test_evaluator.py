@@ -11,12 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiment.config import EvalConfig, save_config
-from experiment.evaluate import play, wilson_interval
-from experiment.evaluator import (
+from experiment.design.config import EvalConfig, save_config
+from experiment.runs.evaluate import play, wilson_interval
+from experiment.runs.evaluator import (
     BEST, EVAL_LOG, Evaluator, better, pending, read_points, snapshot_path, weights_digest,
 )
-from experiment.run import train
+from experiment.runs.run import train
 from protocol.checkpoint import load_weights, save_weights
 from protocol.models import ArchSpec, init_params
 from tests.test_resume import BACKEND, episode_rows, interrupted_run, resume_config

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from experiment.config import quick_profile, with_overrides
-from experiment.design import ExperimentProfile, TargetTask, budget
+from experiment.design.config import quick_profile, with_overrides
+from experiment.design.plan import ExperimentProfile, TargetTask, budget
 from experiment.experiment import run_experiment
 from protocol.provenance import MACHINE_FILE, describe, kernel_set
 
@@ -133,7 +133,7 @@ def test_print_commands_lists_one_train_command_per_run_not_yet_complete(tiny, t
 
 
 def test_report_has_every_figure_and_table(tiny):
-    from experiment.report import write_report
+    from experiment.report.write import write_report
 
     report = write_report(tiny, resamples=200, sims=200, variance_sims=10)
     text = report.read_text()
@@ -182,7 +182,7 @@ def test_a_run_whose_learner_dies_is_reported_the_others_go_on_and_a_rerun_redoe
 
 
 def test_the_quick_profile_plans_six_experts_twenty_seeds_and_frozen_twins(tmp_path):
-    from experiment.design import PROFILES, plan
+    from experiment.design.plan import PROFILES, plan
     from experiment.experiment import expert_runs
 
     profile = PROFILES["quick"]
@@ -209,7 +209,7 @@ def test_the_quick_profile_plans_six_experts_twenty_seeds_and_frozen_twins(tmp_p
 
 
 def test_the_pixels_profile_is_the_quick_question_on_pixels_with_the_papers_network(tmp_path):
-    from experiment.design import PROFILES, plan
+    from experiment.design.plan import PROFILES, plan
     from experiment.experiment import expert_runs
 
     pixels, quick = PROFILES["pixels"], PROFILES["edition2"]  # the rays study it was paired with
@@ -233,9 +233,9 @@ def test_the_pixels_profile_is_the_quick_question_on_pixels_with_the_papers_netw
 def test_nothing_that_is_not_an_incomplete_runs_is_destroyed(tmp_path):
     from click.testing import CliRunner
 
-    from experiment.design import plan
+    from experiment.design.plan import plan
 
-    from experiment.execute import ExperimentRefused, check_safe
+    from experiment.runs.execute import ExperimentRefused, check_safe
 
     from experiment.experiment import expert_runs
     from launch import cli
@@ -274,8 +274,8 @@ def test_nothing_that_is_not_an_incomplete_runs_is_destroyed(tmp_path):
 
 def test_the_time_left_is_projected_before_the_first_run_ends(tmp_path):
     """Before any run has ended, a running run's share of its frames gives the estimate."""
-    from experiment.design import Run
-    from experiment.execute import _projected
+    from experiment.design.plan import Run
+    from experiment.runs.execute import _projected
 
     config = with_overrides(TINY.base, total_frames=1_000)
     run = Run("a/seed_0", config, tmp_path / "a")

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import zmq
 
-from experiment.config import config_hash, quick_profile, with_overrides
-from experiment.run import free_endpoint
+from experiment.design.config import config_hash, quick_profile, with_overrides
+from experiment.runs.run import free_endpoint
 from game.client import GameClient
 from game.config import env_spec
 from protocol.codec import decode, encode

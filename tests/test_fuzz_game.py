@@ -30,7 +30,7 @@ import zmq
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from experiment.run import free_endpoint
+from experiment.runs.run import free_endpoint
 from fuzz_strategies import (
     FUZZ_BUDGET_S, GAME_ALLOWED, GAME_ARCH, GAME_CONFIG, GAME_FUZZ, GAME_K, GAME_MESSAGES,
     GAME_PER_EXAMPLE, GAME_STEP, HANG_S, SETTINGS, SPEC, STOP, Fuzz, SetupError, pack, require,

@@ -44,8 +44,8 @@ import zmq
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from experiment.config import config_hash, save_config, with_overrides
-from experiment.run import free_endpoint
+from experiment.design.config import config_hash, save_config, with_overrides
+from experiment.runs.run import free_endpoint
 from fuzz_strategies import (
     CONFIG, FUZZ_BUDGET_S, GOOD, GOOD_FRAMES, HASH, K, LEARNER_FUZZ, LEARNER_MESSAGES, MAX_BYTES,
     MAX_OVERSIZE, MODE, OUTCOME_REWARD, PER_EXAMPLE, PREFIX, ROOT, SESSION, SESSION_FRAMES,

@@ -1,10 +1,10 @@
-"""experiment.holding: collapses, the lowest point after the first 90%, the late window."""
+"""experiment.analysis.holding: collapses, the lowest point after the first 90%, the late window."""
 
 from __future__ import annotations
 
 import pytest
 
-from experiment.holding import holding, over_seeds
+from experiment.analysis.holding import holding, over_seeds
 
 
 def curve(rates: list[float], step: int = 2_500) -> list[dict]:

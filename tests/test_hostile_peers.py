@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 import zmq
 
-from experiment.config import quick_profile, save_config, with_overrides
-from experiment.run import free_endpoint
+from experiment.design.config import quick_profile, save_config, with_overrides
+from experiment.runs.run import free_endpoint
 from protocol import Error, Hello, decode, encode
 from protocol.codec import MAX_OBJECTS
 from protocol.fields import printable
@@ -158,7 +158,7 @@ def test_weights_that_go_non_finite_end_the_run_with_an_error_not_nan_weights(tm
                                                                              capfd) -> None:
     import numpy as np
 
-    from experiment.run import RunFailed, train
+    from experiment.runs.run import RunFailed, train
     from protocol.checkpoint import load_weights
 
     # Adam at 1e30: the first step throws the weights to ~1e30, the next forward overflows.
@@ -186,7 +186,7 @@ def test_strangers_on_loopback_can_neither_squat_a_game_id_nor_take_a_place(tmp_
     import json
     import threading
 
-    from experiment.run import train
+    from experiment.runs.run import train
     from protocol import EnvSpec
     from game.config import env_spec
 
@@ -237,7 +237,7 @@ def test_an_impostors_hello_is_answered_and_the_learner_goes_on(config_path: Pat
     """Hand-started, without keys: a Hello whose game_id is not its routing id used to stop the
     learner (exit 1) before its game joined. Now it is answered and the real game trains."""
     from game.config import env_spec
-    from experiment.config import load_config
+    from experiment.design.config import load_config
 
     endpoint = free_endpoint()
     learner = _learner(config_path, tmp_path / "run", endpoint)

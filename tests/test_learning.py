@@ -23,10 +23,10 @@ import json
 
 import numpy as np
 
-from experiment.config import quick_profile, with_overrides
-from experiment.evaluate import play
-from experiment.evaluator import EVAL_LOG, read_points
-from experiment.run import train
+from experiment.design.config import quick_profile, with_overrides
+from experiment.runs.evaluate import play
+from experiment.runs.evaluator import EVAL_LOG, read_points
+from experiment.runs.run import train
 from game.config import env_spec
 from game.policy import EpsilonSchedule
 from learner.metrics import read_episodes

@@ -11,8 +11,8 @@ import pytest
 
 from benchmarks.action_gaps import run_gaps
 from benchmarks.snapshot_policies import main, run_curves
-from experiment.config import quick_profile, save_config, with_overrides
-from experiment.evaluate import play
+from experiment.design.config import quick_profile, save_config, with_overrides
+from experiment.runs.evaluate import play
 from game.config import env_spec
 from protocol.checkpoint import save_weights
 from protocol.messages import arch_for
@@ -62,7 +62,7 @@ def test_gaps_are_the_best_two_q_values_apart_along_the_greedy_path(tmp_path) ->
     final = run / "checkpoints" / "final.safetensors"
     (run / "checkpoints" / "frames_000002500.safetensors").rename(final)
     gaps, starts, clear = run_gaps(run)
-    from experiment.evaluate import play_episodes
+    from experiment.runs.evaluate import play_episodes
     from game.env import CollisionAvoidanceEnv
     from protocol.checkpoint import load_weights
     from protocol.models import forward

@@ -1,5 +1,5 @@
 """evaluate on a run stopped early: a learner state's network, and what is there instead of a
-missing final.safetensors (experiment/candidates.py, issue 29)."""
+missing final.safetensors (experiment/runs/candidates.py, issue 29)."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiment.candidates import load_network
-from experiment.config import quick_profile, save_config
+from experiment.runs.candidates import load_network
+from experiment.design.config import quick_profile, save_config
 from game.config import env_spec
 from learner.backends import make_backend
 from learner.state import save_state

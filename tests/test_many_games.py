@@ -10,8 +10,8 @@ import sys
 import time
 from pathlib import Path
 
-from experiment.config import save_config
-from experiment.run import free_endpoint, game_seed, train
+from experiment.design.config import save_config
+from experiment.runs.run import free_endpoint, game_seed, train
 from protocol.checkpoint import load_weights
 from tests.test_split_training import ROOT, short_config
 

@@ -5,11 +5,11 @@ from __future__ import annotations
 import pytest
 
 import game.uplink
-from experiment.config import quick_profile
-from experiment.keys import KEYS_WAIT
+from experiment.design.config import quick_profile
+from experiment.runs.keys import KEYS_WAIT
 from game.client import HANDSHAKE_WAIT, GameClient
 from protocol.transport import PeerTimeout
-from experiment.run import free_endpoint
+from experiment.runs.run import free_endpoint
 
 
 def test_start_up_waits_are_long_enough_for_a_loaded_machine() -> None:
@@ -57,7 +57,7 @@ def test_train_says_it_waits_for_the_evaluator_and_keeps_that_time_apart(tmp_pat
     import io
     import time
 
-    from experiment.waiting import wait_for
+    from experiment.runs.waiting import wait_for
     from protocol.checkpoint import snapshot_path
     from protocol.progress import ProgressLine
 
@@ -82,7 +82,7 @@ def test_train_says_it_waits_for_the_evaluator_and_keeps_that_time_apart(tmp_pat
 def test_an_evaluator_left_behind_goes_on_at_the_ordinary_priority(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
     import time
 
-    from experiment.waiting import wait_for
+    from experiment.runs.waiting import wait_for
     from protocol.checkpoint import snapshot_path
     from protocol.progress import ProgressLine
 
@@ -112,7 +112,7 @@ def test_an_evaluator_left_behind_goes_on_at_the_ordinary_priority(tmp_path, cap
 
 
 def test_a_failed_child_is_named_at_once(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from experiment.waiting import wait_for
+    from experiment.runs.waiting import wait_for
     from protocol.progress import ProgressLine
 
     failure, _ = wait_for({"learner": FakeChild(lambda: False), "game": FakeChild(lambda: True, 3),
@@ -121,7 +121,7 @@ def test_a_failed_child_is_named_at_once(tmp_path) -> None:  # type: ignore[no-u
 
 
 def test_the_evaluator_line_gives_a_pace_once_a_point_was_played_in_the_wait() -> None:
-    from experiment.waiting import evaluator_line
+    from experiment.runs.waiting import evaluator_line
 
     assert "~" not in evaluator_line(9, 30.0, 0)
     assert "9 snapshots left, ~90 s more" in evaluator_line(9, 30.0, 3)
@@ -141,7 +141,7 @@ def _summary(final: float, best: float | None, after: float = 0.0) -> dict:  # t
 
 
 def test_the_headline_names_best_when_it_beat_the_final_weights(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from experiment.headline import train_headline
+    from experiment.analysis.headline import train_headline
 
     lines = train_headline(_summary(0.0, 1.0), tmp_path)
     assert "final weights: 0% success" in lines[-2]
@@ -153,7 +153,7 @@ def test_the_headline_names_best_when_it_beat_the_final_weights(tmp_path) -> Non
 
 
 def test_the_headline_does_not_count_the_evaluators_wait_as_training(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from experiment.headline import train_headline
+    from experiment.analysis.headline import train_headline
 
     first = train_headline(_summary(1.0, None, after=183.0), tmp_path)[0]
     assert "in 238 s; the evaluator finished 183 s after the training" in first
@@ -168,7 +168,7 @@ def test_a_refused_games_hint_names_a_config_file_that_exists(tmp_path, monkeypa
 
     from click.testing import CliRunner
 
-    from experiment.config import config_hash, save_config, with_overrides
+    from experiment.design.config import config_hash, save_config, with_overrides
     from experiment.options import game_refused
     from launch import cli
     from protocol.messages import Error

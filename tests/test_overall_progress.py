@@ -1,4 +1,4 @@
-"""The experiment's progress line over all its phases (experiment/tally.py, issue 29)."""
+"""The experiment's progress line over all its phases (experiment/runs/tally.py, issue 29)."""
 
 from __future__ import annotations
 
@@ -6,10 +6,10 @@ import json
 import time
 from pathlib import Path
 
-from experiment.config import config_hash, quick_profile, with_overrides
-from experiment.design import Run
-from experiment.design import DONE
-from experiment.tally import Overall
+from experiment.design.config import config_hash, quick_profile, with_overrides
+from experiment.design.plan import Run
+from experiment.design.plan import DONE
+from experiment.runs.tally import Overall
 
 FRAMES = 10_000
 

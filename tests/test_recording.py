@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from experiment.replay import rollout
+from experiment.runs.video import rollout
 from game.env import CollisionAvoidanceEnv
 from game.policy import EXPLOIT, EXPLORE, TRANSFER
 from game.recording import (

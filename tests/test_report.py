@@ -14,8 +14,8 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
-from experiment.load import load_experiment
-from experiment.report import ReportRefused, complete_runs, write_report
+from experiment.analysis.load import load_experiment
+from experiment.report.write import ReportRefused, complete_runs, write_report
 
 RANDOM, PLATEAU = -905.3, 120.4
 BUDGET = 20_000  # [frames]

@@ -13,13 +13,13 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from experiment import figures  # noqa: E402
-from experiment.claims import ALPHA  # noqa: E402
-from experiment.paired import (  # noqa: E402
+from experiment.report import figures  # noqa: E402
+from experiment.analysis.claims import ALPHA  # noqa: E402
+from experiment.analysis.paired import (  # noqa: E402
     group_difference, mean_difference, permutation_floor, sign_flip_floor,
 )
-from experiment.report import write_report  # noqa: E402
-from experiment.tables import seeds_needed  # noqa: E402
+from experiment.report.write import write_report  # noqa: E402
+from experiment.report.tables import seeds_needed  # noqa: E402
 from tests.test_report import FAST, NUMBERS_ONLY, make_experiment  # noqa: E402
 
 

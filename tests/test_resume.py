@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiment.config import save_config
-from experiment.run import free_endpoint, train
+from experiment.design.config import save_config
+from experiment.runs.run import free_endpoint, train
 from learner.metrics import read_episodes
 from learner.state import latest_state, list_states, load_state, save_state
 from protocol.checkpoint import CheckpointError
@@ -359,7 +359,7 @@ def test_train_reports_a_dead_learner_and_resumes(tmp_path):
                            timeout=300)
     assert again.returncode == 0, again.stdout + again.stderr
     # The closing lines grade the curve, not only the final weights: its best point and file,
-    # and whether it collapsed (experiment.holding), from the evaluator and from train.
+    # and whether it collapsed (experiment.analysis.holding), from the evaluator and from train.
     assert re.search(r"evaluation curve: 2 points, best \d+% at frame [\d,]+ \(.*best\.safetensors"
                      r"\), (no collapse|collapsed at frame)", again.stdout), again.stdout
     assert re.search(r"evaluator: 2 points .*; (no collapse|collapsed at frame)", again.stderr), \

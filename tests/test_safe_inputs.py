@@ -62,7 +62,7 @@ def test_a_refused_experiment_leaves_its_manifest_as_it_was(tmp_path):
     """An experiment refused because a run directory holds a foreign file (here: a complete
     run under another backend) must not rewrite experiment.json with the refused command."""
     from experiment.experiment import run_experiment
-    from experiment.execute import ExperimentRefused
+    from experiment.runs.execute import ExperimentRefused
     from tests.test_experiment import TINY
 
     exp = tmp_path / "exp"

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from experiment.config import save_config
-from experiment.run import free_endpoint
+from experiment.design.config import save_config
+from experiment.runs.run import free_endpoint
 from learner.lock import LOCK_FILE, RunLock, RunLocked
 from tests.test_split_training import short_config
 
@@ -184,7 +184,7 @@ def test_the_readmes_hand_started_run_has_keys_and_a_strangers_hello_takes_no_pl
     import zmq
 
     from game.config import env_spec
-    from experiment.config import load_config
+    from experiment.design.config import load_config
     from protocol.codec import encode
     from protocol.messages import Hello
 
@@ -206,7 +206,7 @@ def test_the_readmes_hand_started_run_has_keys_and_a_strangers_hello_takes_no_pl
         stranger.setsockopt(zmq.LINGER, 0)
         stranger.connect(endpoint)
         config = load_config(run_dir / "config.json")
-        from experiment.config import config_hash
+        from experiment.design.config import config_hash
 
         stranger.send(encode(Hello(game_id="game-0", seed=0, config_hash=config_hash(config),
                                    mode="deterministic", env=env_spec(config.env), next_seq=0,
@@ -267,7 +267,7 @@ def test_a_flood_of_get_weights_gets_one_reply_per_version(tmp_path):
     them: one reply (the weights of that version), not 1,500 of the network's size."""
     import zmq
 
-    from experiment.config import config_hash, load_config
+    from experiment.design.config import config_hash, load_config
     from game.config import env_spec
     from protocol.codec import decode, encode
     from protocol.messages import Error, GetWeights, Hello, Welcome, WeightsMsg

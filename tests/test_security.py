@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from experiment.run import free_endpoint
+from experiment.runs.run import free_endpoint
 from launch import cli
 from protocol.messages import GetWeights, Weights, WeightsMsg
 from protocol.models import ArchSpec, init_params

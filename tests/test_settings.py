@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from experiment.config import load_config, quick_profile, save_config, with_overrides
-from experiment.settings import (
+from experiment.design.config import load_config, quick_profile, save_config, with_overrides
+from experiment.runs.settings import (
     ConfigChoice, OptionConflict, ProcessSettings, resolve_config, resumed,
 )
 from learner.backends import BACKENDS, DEFAULT_BACKEND

@@ -12,8 +12,8 @@ import numpy as np
 from click.testing import CliRunner
 from PIL import Image
 
-from experiment.candidates import DEFAULT_TASK_HELP, task_for
-from experiment.evaluate import evaluate, play
+from experiment.runs.candidates import DEFAULT_TASK_HELP, task_for
+from experiment.runs.evaluate import evaluate, play
 from game.recording import EpisodeRecorder
 from launch import cli
 from learner.backends import BACKENDS, DEFAULT_BACKEND, DESCRIPTIONS

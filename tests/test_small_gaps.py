@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiment.config import quick_profile, save_config, to_dict
+from experiment.design.config import quick_profile, save_config, to_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 LAUNCH = [sys.executable, str(ROOT / "launch.py")]
@@ -118,8 +118,8 @@ def test_each_gap_is_one_line_before_anything_runs(place: Path, case: str) -> No
 
 
 def test_a_state_with_a_valid_digest_but_a_missing_key_is_a_clear_error(tmp_path: Path) -> None:
-    from experiment.run import train
-    from experiment.config import with_overrides
+    from experiment.runs.run import train
+    from experiment.design.config import with_overrides
     from learner.state import list_states, load_state, save_state
 
     config = with_overrides(quick_profile(), **{

@@ -1,4 +1,4 @@
-"""Experiment spec files (experiment/spec.py, experiment/specs/*.toml)."""
+"""Experiment spec files (experiment/design/spec.py, experiment/specs/*.toml)."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from experiment import paper
-from experiment.config import config_hash, with_overrides
-from experiment.design import PROFILES, configurations, plan, profile_from_spec
-from experiment.spec import SPECS, SpecError, read_spec, shipped
+from experiment.design import paper
+from experiment.design.config import config_hash, with_overrides
+from experiment.design.plan import PROFILES, configurations, plan, profile_from_spec
+from experiment.design.spec import SPECS, SpecError, read_spec, shipped
 
 EXPERTS = [Path(f"/x/e{k}.safetensors") for k in range(3)]
 
@@ -139,7 +139,7 @@ def test_the_experiment_command_takes_a_spec_and_refuses_a_wrong_one_in_one_line
 
 def test_every_shipped_profile_brings_its_own_help():
     """--profile's help is the spec files' summaries: a new spec file brings its line."""
-    from experiment.spec import PROFILE_NAMES, profile_help
+    from experiment.design.spec import PROFILE_NAMES, profile_help
 
     text = profile_help()
     for name in PROFILE_NAMES:

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiment.config import config_hash, quick_profile, save_config, with_overrides
-from experiment.run import free_endpoint, train
+from experiment.design.config import config_hash, quick_profile, save_config, with_overrides
+from experiment.runs.run import free_endpoint, train
 from protocol.checkpoint import load_weights
 from learner.metrics import read_episodes
 
@@ -181,8 +181,8 @@ def test_train_reports_a_dead_child_and_leaves_no_orphan(tmp_path):
     config = short_config(total_frames=200_000)
     run_dir = tmp_path / "dead"
     script = (f"import sys; sys.path.insert(0, {str(ROOT)!r});"
-              "from experiment.run import train, RunFailed;"
-              "from experiment.config import load_config;"
+              "from experiment.runs.run import train, RunFailed;"
+              "from experiment.design.config import load_config;"
               f"c = load_config({str(tmp_path / 'c.json')!r});"
               f"train(c, __import__('pathlib').Path({str(run_dir)!r}), device='cpu', progress=False)")
     save_config(config, tmp_path / "c.json")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from experiment.stats import smooth
+from experiment.analysis.stats import smooth
 
 
 @pytest.mark.parametrize("x, factor, expected", [

@@ -29,8 +29,8 @@ def test_crc32c_and_the_record_format(tmp_path: Path) -> None:
 
 
 def test_a_run_writes_training_learner_and_evaluation_curves(tmp_path: Path) -> None:
-    from experiment.config import quick_profile, with_overrides
-    from experiment.run import train
+    from experiment.design.config import quick_profile, with_overrides
+    from experiment.runs.run import train
     from learner.metrics import read_episodes
 
     config = with_overrides(quick_profile(), **{

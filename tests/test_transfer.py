@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from experiment.config import quick_profile, with_overrides
-from experiment.design import PROFILES, configurations, target_config
-from experiment.run import build_backend
+from experiment.design.config import quick_profile, with_overrides
+from experiment.design.plan import PROFILES, configurations, target_config
+from experiment.runs.run import build_backend
 from game.config import env_spec
 from protocol.checkpoint import CheckpointError, save_weights
 from protocol.messages import arch_for

@@ -11,12 +11,12 @@ from pathlib import Path
 
 import pytest
 
-from experiment.config import load_config, quick_profile, with_overrides
-from experiment.design import ExperimentProfile
+from experiment.design.config import load_config, quick_profile, with_overrides
+from experiment.design.plan import ExperimentProfile
 from experiment.experiment import run_experiment
-from experiment.evaluator import weights_digest
-from experiment.design import Configuration
-from experiment.report import write_report
+from experiment.runs.evaluator import weights_digest
+from experiment.design.plan import Configuration
+from experiment.report.write import write_report
 from protocol.checkpoint import load_weights
 
 # Frame scale 0.0004: a target run has 1,720 frames, learning from frame 300, ε annealed by

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from benchmarks.update_limit import cnn_flops, flops, mlp_gemms, numpy_bare
-from experiment.config import pixels_profile, quick_profile
+from experiment.design.config import pixels_profile, quick_profile
 from learner.config import DQNConfig
 from protocol.models import ArchSpec
 

@@ -90,8 +90,8 @@ def test_forward_vectors_hold_for_numpy_and_torch(case) -> None:  # type: ignore
 
 
 def test_a_real_learner_answers_every_invalid_vector_with_its_code(tmp_path: Path) -> None:
-    from experiment.config import quick_profile, save_config
-    from experiment.run import free_endpoint
+    from experiment.design.config import quick_profile, save_config
+    from experiment.runs.run import free_endpoint
 
     config = tmp_path / "config.json"
     save_config(quick_profile(), config)

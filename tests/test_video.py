@@ -13,7 +13,7 @@ import pytest
 from click.testing import CliRunner
 from PIL import Image, ImageSequence
 
-from experiment.replay import replay as replay_command
+from experiment.runs.video import replay as replay_command
 from game.policy import EXPLOIT, EXPLORE, TRANSFER
 from game.recording import EpisodeRecorder, Recording, resimulate
 from game.render import AGENT, GOAL, OBSTACLE
@@ -176,7 +176,7 @@ def test_replay_command_plays_a_fresh_greedy_episode(tmp_path):
     # Labelled by what played it: the checkpoint and the layout's seed, not "eval episode 0".
     assert made.output.startswith(f"{out}: a fresh greedy episode of {mlp} (trained 0 frames), "
                                   "layout seed 4,") and out.stat().st_size > 0
-    from experiment.replay import rollout
+    from experiment.runs.video import rollout
     from game.recording import resimulate
     from game.video import render_frames
 

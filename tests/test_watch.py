@@ -33,7 +33,7 @@ def checkpoint(tmp_path: Path) -> Path:
 
 
 def test_the_window_loop_shows_every_frame_of_each_episode(tmp_path: Path) -> None:
-    from experiment.replay import rollout
+    from experiment.runs.video import rollout
     from game.recording import resimulate
     from game.video import render_frames
 
