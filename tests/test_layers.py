@@ -20,8 +20,10 @@ launch.py       anything (the top)
 
 Inside ``protocol`` each module imports only modules below it in ``PROTOCOL_LAYERS``, the order
 in which a reader of another language would implement the protocol. A package (the
-conformance kit, the golden vectors) is one layer: its modules may import one another. And no
-import circle anywhere, of any length, except those named in ``KNOWN_CIRCLES``.
+conformance kit, the golden vectors) is one layer: its modules may import one another. Inside
+``experiment`` each module imports only its own room and the rooms below it in
+``EXPERIMENT_ROOMS`` (design, runs, analysis, report, then the commands at the top): no arrow
+back up. And no import circle anywhere, of any length, except those named in ``KNOWN_CIRCLES``.
 
 An import names the module it loads: ``from protocol.codec import encode`` is an edge to
 ``protocol.codec``; ``from protocol import codec`` is an edge to ``protocol.codec`` as well (a
@@ -78,6 +80,16 @@ PROTOCOL_LAYERS = (
     "protocol.conformance",  # the conformance kit (a package)
 )
 """protocol's modules, lowest first: each imports only modules before it."""
+
+EXPERIMENT_ROOMS = (
+    "experiment.design",    # the paper's constants, run configs and profiles, spec files, the plan
+    "experiment.runs",      # a run's processes, playing episodes, many runs (here or on Ray)
+    "experiment.analysis",  # reading runs and deciding what they show (measures, tests, claims)
+    "experiment.report",    # the figures, the tables, REPORT.md and metrics.json
+    "experiment",           # the top: the commands, the experiment as a whole, the Python API
+)
+"""experiment's rooms, lowest first: each module imports only its own room and those before it.
+A room is a subpackage of ``experiment``; a module directly in ``experiment/`` is of the top."""
 
 KNOWN_CIRCLES: tuple[frozenset[str], ...] = ()
 """Import circles that exist now and are being removed; any other circle fails the test, and
@@ -212,6 +224,23 @@ def layer(module: str) -> int | None:
     return None
 
 
+def experiment_room(module: str, modules: Collection[str]) -> str:
+    """The room of an ``experiment`` module: ``experiment.runs.run`` -> ``experiment.runs``;
+    ``experiment.api`` -> ``experiment`` (the top); a subpackage is a room of its own."""
+    parts = module.split(".")
+    if len(parts) > 2:
+        return ".".join(parts[:2])
+    if len(parts) == 2 and any(m.startswith(module + ".") for m in modules):
+        return module  # a subpackage's own __init__
+    return "experiment"
+
+
+def experiment_layer(module: str, modules: Collection[str]) -> int | None:
+    """The position of an experiment module's room in EXPERIMENT_ROOMS; None if undeclared."""
+    name = experiment_room(module, modules)
+    return EXPERIMENT_ROOMS.index(name) if name in EXPERIMENT_ROOMS else None
+
+
 GRAPH = import_graph()
 
 
@@ -264,6 +293,21 @@ def test_the_walk_sees_the_repository():
     assert "protocol.messages" in GRAPH["protocol.vectors"]  # inside functions only
     for side in ("game", "learner"):  # both processes speak the protocol
         assert any(room(t) == "protocol" for m in GRAPH if room(m) == side for t in GRAPH[m])
+    # Every room of experiment holds modules, and edges between the rooms are found.
+    assert {experiment_room(m, GRAPH) for m in GRAPH if room(m) == "experiment"} == set(
+        EXPERIMENT_ROOMS)
+    assert "experiment.design.plan" in GRAPH["experiment.runs.execute"]
+    assert "experiment.analysis.load" in GRAPH["experiment.report.write"]
+    assert "experiment.report.write" in GRAPH["experiment.commands"]  # inside a function
+
+
+@pytest.mark.parametrize("module, expected", [
+    ("experiment.runs.run", "experiment.runs"), ("experiment.runs", "experiment.runs"),
+    ("experiment.api", "experiment"), ("experiment", "experiment"),
+    ("experiment.design.plan", "experiment.design"),
+])
+def test_an_experiment_module_is_in_its_subpackages_room(module, expected):
+    assert experiment_room(module, GRAPH) == expected
 
 
 # ------------------------------------------------------------------------------ the rules
@@ -299,6 +343,29 @@ def test_protocol_modules_import_only_layers_below_them():
                 wrong.append(f"{module} (layer {layer(module)}) imports {target} "
                              f"(layer {below})")
     assert not sorted(wrong), "\n".join(sorted(wrong))
+
+
+def test_every_experiment_module_is_in_a_declared_room():
+    undeclared = sorted({experiment_room(m, GRAPH) for m in GRAPH if room(m) == "experiment"
+                         and experiment_layer(m, GRAPH) is None})
+    assert not undeclared, f"add {undeclared} to EXPERIMENT_ROOMS, where it belongs"
+
+
+def test_experiment_rooms_import_only_rooms_below_them():
+    """No arrow back up: the design knows nothing of runs, a run nothing of its analysis, the
+    analysis nothing of the report, and nothing below the top imports a command."""
+    wrong = []
+    for module, targets in GRAPH.items():
+        if room(module) != "experiment" or experiment_layer(module, GRAPH) is None:
+            continue
+        for target in targets:
+            if room(target) != "experiment":
+                continue
+            below = experiment_layer(target, GRAPH)
+            if below is not None and below > experiment_layer(module, GRAPH):
+                wrong.append(f"{module} ({experiment_room(module, GRAPH)}) imports {target} "
+                             f"({experiment_room(target, GRAPH)})")
+    assert not wrong, "\n".join(sorted(wrong))
 
 
 def test_no_import_circle():
