@@ -234,7 +234,7 @@ def bench_soak(frames: int, backend: str, run_dir: Path, interval: float) -> Non
 @click.option("--repeats", type=click.IntRange(min=1), default=5, show_default=True)
 def bench_video(repeats: int) -> None:
     """Seconds to render and encode a 300-step episode to MP4."""
-    from game.video import benchmark
+    from benchmarks.video_speed import benchmark
 
     result = benchmark(300, repeats)
     click.echo(f"300-step episode to MP4 ({result['frames']} frames): median "

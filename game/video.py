@@ -39,11 +39,7 @@ initialised here (``pygame.font.init()``), and ``game.render`` hides pygame's im
 
 from __future__ import annotations
 
-import dataclasses
 import functools
-import statistics
-import tempfile
-import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
@@ -52,9 +48,9 @@ import imageio.v3 as iio
 import numpy as np
 
 from game.policy import BRANCH_NAMES, EXPLOIT, EXPLORE, TRANSFER
-from game.recording import Recording, Replay, resimulate
+from game.recording import Recording, Replay
 from game.render import AGENT, BACKGROUND, GOAL, HEADING, OBSTACLE, Renderer, pygame
-from game.world import ACTIONS, TASKS, Layout
+from game.world import ACTIONS
 
 PANEL_HEIGHT = 64  # [px at scale 1] below the scene; 400 + 64 = 464 = 29 macro blocks of 16
 BRANCH_COLOURS = {EXPLOIT: (80, 190, 255), EXPLORE: (255, 225, 50), TRANSFER: (235, 95, 235)}
@@ -275,41 +271,3 @@ def _even_sized(frame: np.ndarray) -> np.ndarray:
     if h % 2 == 0 and w % 2 == 0:
         return frame
     return np.pad(frame, ((0, h % 2), (0, w % 2), (0, 0)))
-
-
-# ------------------------------------------------------------------------------- benchmark
-def benchmark_recording(steps: int = 300) -> Recording:
-    """A ``steps``-step episode that survives to its step limit: the agent circles near its start.
-
-    Action 0 turns on a circle of radius v / (2 sin(ω / 2)) ≈ 14 px, clear of walls and of the
-    obstacle; branches and ε vary so that every part of the overlay is drawn.
-    """
-    task = dataclasses.replace(TASKS["source"], name="benchmark", step_limit=steps)
-    rng = np.random.default_rng(0)
-    return Recording(
-        task=task, obs="rays", n_rays=24, episode=1230, frames=456_789, kind="train",
-        layout=Layout(np.array([[200.0, 200.0, 30.0]])), actions=(0,) * steps,
-        epsilon=tuple(np.linspace(0.5, 0.4, steps).tolist()),
-        branch=tuple(rng.integers(3, size=steps).tolist()),
-        q_max=tuple(rng.normal(10.0, 3.0, size=steps).tolist()), outcome="timeout",
-        collided_with=None, episode_return=-float(steps))
-
-
-def benchmark(steps: int = 300, repeats: int = 3) -> dict[str, float]:
-    """Seconds to render a ``steps``-step episode, and to render and encode it to MP4 (medians)."""
-    replay = resimulate(benchmark_recording(steps))
-    render_s, total_s, size = [], [], 0
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "benchmark.mp4"
-        for _ in range(repeats):
-            started = time.perf_counter()
-            frames = sum(1 for _ in render_frames(replay))
-            render_s.append(time.perf_counter() - started)
-            started = time.perf_counter()
-            write_video(render_frames(replay), out)
-            total_s.append(time.perf_counter() - started)
-            size = out.stat().st_size
-    return {"steps": steps, "frames": frames, "repeats": repeats,
-            "render_seconds": statistics.median(render_s),
-            "render_encode_seconds": statistics.median(total_s),
-            "mp4_bytes": size}
