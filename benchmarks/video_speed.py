@@ -37,16 +37,16 @@ def benchmark_recording(steps: int = 300) -> Recording:
 
 def benchmark(steps: int = 300, repeats: int = 3) -> dict[str, float]:
     """Seconds to render a ``steps``-step episode, and to render and encode it to MP4 (medians)."""
-    replay = resimulate(benchmark_recording(steps))
+    episode = resimulate(benchmark_recording(steps))
     render_s, total_s, size = [], [], 0
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "benchmark.mp4"
         for _ in range(repeats):
             started = time.perf_counter()
-            frames = sum(1 for _ in render_frames(replay))
+            frames = sum(1 for _ in render_frames(episode))
             render_s.append(time.perf_counter() - started)
             started = time.perf_counter()
-            write_video(render_frames(replay), out)
+            write_video(render_frames(episode), out)
             total_s.append(time.perf_counter() - started)
             size = out.stat().st_size
     return {"steps": steps, "frames": frames, "repeats": repeats,

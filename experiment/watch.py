@@ -52,8 +52,8 @@ def show(checkpoint: Path, task: str, seeds: list[int], fps: float, driver: str,
     try:
         clock, screen, shown = pygame.time.Clock(), None, 0
         for seed in seeds:
-            replay = resimulate(rollout(checkpoint, task, seed))
-            for frame in render_frames(replay, hold_seconds=hold_seconds, fps=fps,
+            episode = resimulate(rollout(checkpoint, task, seed))
+            for frame in render_frames(episode, hold_seconds=hold_seconds, fps=fps,
                                        title=f"seed {seed}"):
                 if screen is None:
                     screen = pygame.display.set_mode((frame.shape[1], frame.shape[0]))

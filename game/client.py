@@ -82,7 +82,7 @@ class GameClient:
         except BaseException:
             self.uplink.close()  # the socket is open already: a refused expert leaks none
             raise
-        self.recorder = recorder  # keeps every N-th episode for replays (game/recording.py)
+        self.recorder = recorder  # keeps every N-th episode for videos (game/recording.py)
 
     def run(self, total_frames: int) -> dict[str, float]:
         """Play, stream and refresh until ``total_frames``; returns a summary."""

@@ -25,7 +25,7 @@ Arguments
     ``n_rays``: rays for ``obs="rays"`` (default 24).
 
 ``reset(seed=s)`` re-seeds the layout generator, so the same seed gives the same layout;
-``reset(options={"layout": Layout})`` replays a given layout (used by episode replays).
+``reset(options={"layout": Layout})`` plays a given layout again (used to re-simulate recordings).
 """
 
 from __future__ import annotations

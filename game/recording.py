@@ -225,7 +225,7 @@ class EpisodeRecorder:
         self._head = None
         if float(episode_return) != self._reward_sum:
             # Rewards are small integers, so any summation order gives the same float: a
-            # difference is a bug in the calling loop, and the recording would not replay.
+            # difference is a bug in the calling loop, and the recording would not re-simulate.
             raise ValueError(f"episode {episode}: episode_return {episode_return} is not the sum "
                              f"of the step rewards ({self._reward_sum})")
         recording = Recording(
@@ -311,7 +311,7 @@ def find_recording(run_dir: Path, episode: int, kind: str = "train") -> Recordin
 
 # ------------------------------------------------------------------------------- re-simulation
 @dataclass(frozen=True)
-class Replay:
+class Resimulation:
     """A re-simulated recording: the agent's pose before every step and after the last."""
 
     recording: Recording
@@ -332,7 +332,7 @@ class Replay:
         return self.recording.steps
 
 
-def resimulate(recording: Recording) -> Replay:
+def resimulate(recording: Recording) -> Resimulation:
     """Re-run the episode; RecordingError unless outcome and return equal the recorded ones."""
     r = recording
     # Physics does not depend on the observation mode: rays keep pygame out of re-simulation.
@@ -356,5 +356,5 @@ def resimulate(recording: Recording) -> Replay:
                              f"outcome {got[0]} ({got[1]}) with return {got[2]}, recorded "
                              f"{want[0]} ({want[1]}) with return {want[2]}")
     rewards_array = np.array(rewards, dtype=np.float64)
-    return Replay(recording=r, poses=np.array(poses, dtype=np.float64), rewards=rewards_array,
-                  returns=np.cumsum(rewards_array))
+    return Resimulation(recording=r, poses=np.array(poses, dtype=np.float64),
+                        rewards=rewards_array, returns=np.cumsum(rewards_array))

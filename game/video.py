@@ -48,7 +48,7 @@ import imageio.v3 as iio
 import numpy as np
 
 from game.policy import BRANCH_NAMES, EXPLOIT, EXPLORE, TRANSFER
-from game.recording import Recording, Replay
+from game.recording import Recording, Resimulation
 from game.render import AGENT, BACKGROUND, GOAL, HEADING, OBSTACLE, Renderer, pygame
 from game.world import ACTIONS
 
@@ -87,7 +87,7 @@ def _even(n: int) -> int:
     return n + n % 2
 
 
-def render_frames(replay: Replay, scale: float = 1.0, hold_seconds: float = 1.0,
+def render_frames(episode: Resimulation, scale: float = 1.0, hold_seconds: float = 1.0,
                   fps: float = 30, title: str | None = None,
                   source: str | None = None) -> Iterator[np.ndarray]:
     """The episode's frames, (H, W, 3) uint8 each (module docstring). ``title`` replaces
@@ -97,8 +97,8 @@ def render_frames(replay: Replay, scale: float = 1.0, hold_seconds: float = 1.0,
         raise ValueError(f"scale must be >= 1 (frames at least the window's size), got {scale}")
     if hold_seconds < 0 or fps <= 0:
         raise ValueError(f"hold_seconds must be >= 0 and fps > 0, got {hold_seconds} and {fps}")
-    rec = replay.recording
-    renderer = Renderer(replay.task, scale)
+    rec = episode.recording
+    renderer = Renderer(episode.task, scale)
     w, h = renderer.rgb_size
     panel = round(PANEL_HEIGHT * scale)
     width, height = _even(w), _even(h + panel)
@@ -107,14 +107,14 @@ def render_frames(replay: Replay, scale: float = 1.0, hold_seconds: float = 1.0,
     # own drawing steps are reused (not rgb_frame) so that the agent is drawn over the path and
     # no frame is converted to an array and back.
     scene = pygame.Surface((w, h), depth=24)
-    renderer._draw_static(scene, (w, h), replay.layout, _SCENE_COLOURS)
+    renderer._draw_static(scene, (w, h), episode.layout, _SCENE_COLOURS)
     text = _Text()
     small, large = round(19 * scale), round(72 * scale)
     pad, row = round(8 * scale), round(19 * scale)
     rows = [h + round(6 * scale) + i * row for i in range(3)]
     title = title or f"{rec.kind} episode {rec.episode:,}"
     task_name = f"{rec.task.name} task"
-    sx, sy = w / replay.task.world_size[0], h / replay.task.world_size[1]
+    sx, sy = w / episode.task.world_size[0], h / episode.task.world_size[1]
     trail = max(1, round(2 * scale))
 
     def to_screen(pose: np.ndarray) -> tuple[float, float]:
@@ -123,10 +123,10 @@ def render_frames(replay: Replay, scale: float = 1.0, hold_seconds: float = 1.0,
     def draw(t: int) -> None:
         """The scene at pose t and the panel; t == steps is the final state."""
         canvas.blit(scene, (0, 0))
-        renderer._draw_agent(canvas, (w, h), replay.poses[t], _SCENE_COLOURS)
+        renderer._draw_agent(canvas, (w, h), episode.poses[t], _SCENE_COLOURS)
         canvas.fill(_PANEL_BG, pygame.Rect(0, h, width, height - h))
         final = t == rec.steps
-        ret = replay.returns[t - 1] if t else 0.0
+        ret = episode.returns[t - 1] if t else 0.0
         canvas.blit(text(title, small, _TEXT), (pad, rows[0]))
         where = source if source is not None else f"frame {rec.frames + t:,}"
         right = (f"end after {rec.steps} steps" if final else
@@ -156,10 +156,10 @@ def render_frames(replay: Replay, scale: float = 1.0, hold_seconds: float = 1.0,
         draw(t)
         yield _pixels(canvas, width, height)
         colour = tuple(int(PATH_SHADE * c) for c in BRANCH_COLOURS[rec.branch[t]])
-        pygame.draw.line(scene, colour, to_screen(replay.poses[t]), to_screen(replay.poses[t + 1]),
-                         trail)
+        pygame.draw.line(scene, colour, to_screen(episode.poses[t]),
+                         to_screen(episode.poses[t + 1]), trail)
     draw(rec.steps)
-    _draw_outcome(canvas, text, rec, replay.poses[-1], w, h, large, small)
+    _draw_outcome(canvas, text, rec, episode.poses[-1], w, h, large, small)
     last = _pixels(canvas, width, height)
     for _ in range(round(hold_seconds * fps)):
         yield last  # read-only, so handing out the same array is safe

@@ -1,5 +1,5 @@
 """The one episode loop (``experiment.runs.evaluate.play_episodes``) that demo, a task's levels,
-greedy evaluation and a fresh greedy replay share: it plays as the loops it replaced did, and
+greedy evaluation and a fresh greedy video share: it plays as the loops it replaced did, and
 keeps what each of them needs."""
 
 import numpy as np

@@ -53,10 +53,10 @@ def test_recorded_episodes_reproduce_exactly(tmp_path):
             for r in recordings] == played
     assert {outcome for _, outcome, *_ in played} >= {"goal", "collision"}
     for recording in recordings:
-        replay = resimulate(recording)
-        assert replay.poses.shape == (recording.steps + 1, 3)
-        assert replay.returns[-1] == recording.episode_return
-        assert tuple(replay.poses[0]) == TASKS["source"].start
+        played = resimulate(recording)
+        assert played.poses.shape == (recording.steps + 1, 3)
+        assert played.returns[-1] == recording.episode_return
+        assert tuple(played.poses[0]) == TASKS["source"].start
     frames = [r.frames for r in recordings]
     assert frames[0] == 0 and all(b - a == r.steps for a, b, r in
                                   zip(frames, frames[1:], recordings))

@@ -9,7 +9,7 @@
   runs; each game is a Ray task that needs nothing on its node but the repository: its config,
   its CURVE secret key and the learner's public key travel as the task's arguments, are written
   to a private temporary directory (0700) on the node and removed when the game ends; game 0's
-  replay recordings come back as the task's result and are appended to RUN_DIR/recordings.
+  episode recordings come back as the task's result and are appended to RUN_DIR/recordings.
 
 What Ray's own channel protects: a task's arguments and results travel over Ray's gRPC and
 object store, which are encrypted and authenticated only when the cluster is started with TLS

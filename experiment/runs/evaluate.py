@@ -3,7 +3,7 @@ loop, and greedy evaluation of a network, one episode at a time or all together.
 
 :func:`play_episodes` is the loop that ``demo``, a task's levels (a uniform-random and a
 straight-ahead policy, ``experiment/runs/levels.py``), greedy evaluation (:func:`play`) and a fresh
-greedy replay (``experiment/runs/video.py``) all run: reset with ``seed`` once, then a plain reset
+greedy video (``experiment/runs/video.py``) all run: reset with ``seed`` once, then a plain reset
 before each further episode, and step a policy until the episode is terminated or truncated.
 Layouts are drawn from ``seed``: the same seed gives the same layouts, whatever the policy does
 (the environment draws a layout only at a reset). A policy that draws random actions takes its
@@ -238,7 +238,7 @@ def evaluate(checkpoint: Path, task: str = "source", episodes: int = 100, seed: 
              n_rays: int = DEFAULT_N_RAYS, record_dir: Path | None = None) -> dict[str, object]:
     """:func:`play` of a checkpoint file, or of a learner state's online network; a missing one
     names what its run holds instead (``experiment/runs/candidates.py``). With ``record_dir`` (a run
-    directory) every episode is recorded there as an "eval" replay."""
+    directory) every episode is recorded there as an "eval" recording."""
     from experiment.runs.candidates import load_network
     from game.recording import EpisodeRecorder
 

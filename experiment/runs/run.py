@@ -179,7 +179,7 @@ def run_game(config: RunConfig, endpoint: str | None = None, index: int = 0,
     """Game ``index`` of the run (id ``game-INDEX``): play the run's frames against the learner
     at ``endpoint`` (else ``settings.endpoint``); ``options`` replace fields of ``settings``
     (:meth:`ProcessSettings.of`). With ``settings.record_dir``, every ``record_every``-th
-    training episode is recorded there for replays."""
+    training episode is recorded there (for ``replay``'s videos)."""
     from game.client import GameClient
     from game.recording import EpisodeRecorder
     from protocol.fields import DEFAULT_ENDPOINT
@@ -291,7 +291,7 @@ def train(config: RunConfig, run_dir: Path, settings: ProcessSettings | None = N
 
 def final_evaluation(config: RunConfig, run_dir: Path, final: str) -> dict:  # type: ignore[type-arg]
     """``{"eval": ...}``: the final weights played greedily on the run's final layouts (recorded
-    as "eval" replays), and, where the evaluator kept a best point, ``"eval_best"``: its weights
+    as "eval" recordings), and, where the evaluator kept a best point, ``"eval_best"``: its weights
     on the same layouts, so that the two are compared like for like. Both go to eval.json (the
     final's as before, best's under ``"best"``)."""
     from experiment.runs.evaluate import EVAL_SEED, evaluate
@@ -354,7 +354,7 @@ def _train(config: RunConfig, run_dir: Path, settings: ProcessSettings, lock: An
                                      (keys / f"game-{index}.key_secret").read_text(),
                                      (keys / "learner.key").read_text(), record_every)
             continue
-        # Game 0 records the replays: one writer per recordings file.
+        # Game 0 records the episodes: one writer per recordings file.
         recording = ["--record-dir", str(run_dir), "--record-every", str(record_every)] \
             if index == 0 else []
         procs[name] = launch_child(
