@@ -8,6 +8,7 @@ import pytest
 from click.testing import CliRunner
 
 from launch import cli
+from learner.backends import BACKENDS, DEFAULT_BACKEND, DESCRIPTIONS
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -123,3 +124,26 @@ def test_train_and_learner_refuse_a_directory_that_is_not_theirs_to_overwrite(tm
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 1 and "holds a finished run" in result.stderr
     assert (finished / "eval.jsonl").read_text() == "{}\n"  # its evaluation was not cleared
+
+
+def test_list_backends_names_and_describes_each():
+    assert set(DESCRIPTIONS) == set(BACKENDS)  # a new backend needs its line
+    out = CliRunner().invoke(cli, ["learner", "--list-backends"]).output
+    lines = out.strip().splitlines()
+    assert [line.split()[0] for line in lines] == sorted(BACKENDS)
+    for line in lines:
+        name = line.split()[0]
+        assert DESCRIPTIONS[name] in line and ":" not in line.split(maxsplit=1)[0]
+        assert ("(the default)" in line) == (name == DEFAULT_BACKEND)
+    assert "learner.backends" not in out
+
+
+def test_every_commands_short_help_fits_the_top_level_help():
+    out = CliRunner().invoke(cli, ["--help"]).output
+    rows = out.split("Commands:")[1].strip().splitlines()
+    assert len(rows) == len(cli.commands)
+    for row in rows:
+        name, text = row.split(maxsplit=1)
+        assert not text.endswith("...") and text.endswith("."), row
+        assert len(text.split()) >= 4, row  # a phrase, not a clipped "Figs."
+

@@ -20,8 +20,10 @@ from game.render import AGENT, GOAL, OBSTACLE
 from game.video import (BRANCH_COLOURS, PANEL_HEIGHT, PATH_SHADE, gif_duration, render_frames,
                         write_video)
 from game.world import TASKS, Layout
+from launch import cli
 from protocol.checkpoint import save_weights
 from protocol.models import ArchSpec, init_params
+from tests.test_candidates import ARCH, finished_run
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = 30  # straight up at 10 px per frame from y = 40: the goal (y >= 340) at step 30
@@ -199,3 +201,22 @@ def test_rendering_loads_pygame_quietly():
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
                          check=True)
     assert out.stdout.strip() == "False"  # recording and re-simulation need no pygame
+
+
+def test_replay_list_shows_the_frames_the_evaluated_weights_were_trained_on(tmp_path):
+    from experiment.runs.evaluate import evaluate, play  # greedy episodes, recorded
+
+    run, weights = finished_run(tmp_path)
+    evaluate(weights, task="target", episodes=2, seed=1, record_dir=run)
+    out = CliRunner().invoke(cli, ["replay", str(run), "--list", "--kind", "eval"]).output
+    rows = [line.split() for line in out.splitlines() if line.startswith("eval")]
+    assert len(rows) == 2 and all(row[2] == "5,000" for row in rows), out
+    assert "the frames its weights were trained on" in out
+    # A recording that does not say (frames 0, as every evaluation episode was recorded before)
+    old = tmp_path / "old"
+    recorder = EpisodeRecorder(old, 1, task="target", obs="rays", n_rays=24)
+    play(ARCH, init_params(ARCH, np.random.default_rng(0)), "target", 1, 1, recorder=recorder)
+    recorder.close()
+    out = CliRunner().invoke(cli, ["replay", str(old), "--list"]).output
+    row = next(line.split() for line in out.splitlines() if line.startswith("eval"))
+    assert row[2] == "n/a", out
