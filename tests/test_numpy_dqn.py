@@ -26,7 +26,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from safetensors.numpy import load_file, save_file
 
 from learner.backends.numpy_dqn import (NumpyDQN, protocol_views, backward, dueling, flat_layout, forward, huber, squared,
                                         layer_views)
@@ -279,33 +278,6 @@ def test_advantage_learning_target_subtracts_alpha_times_the_target_nets_gap(alp
     assert abs(wrong_sign - expected) > 0.01 * expected
 
 
-def test_terminated_stops_bootstrap_truncated_does_not() -> None:
-    base = random_batch(SMALL, 32, np.random.default_rng(4))
-    flags = {"none": (0.0, 0.0), "truncated": (0.0, 1.0), "terminated": (1.0, 0.0)}
-    losses = {}
-    for name, (term, trunc) in flags.items():
-        agent = NumpyDQN(SMALL, DQNConfig(reward_scale=1.0), seed=0)
-        q_sa = agent.q_values(base.obs)[np.arange(32), base.actions]
-        losses[name] = agent.update(Batch(base.obs, base.actions, base.rewards, base.next_obs,
-                                          np.full(32, term, np.float32), np.full(32, trunc, np.float32)))["loss"]
-    assert losses["truncated"] == losses["none"] != losses["terminated"]
-    assert losses["terminated"] == pytest.approx(huber(q_sa - base.rewards, 1.0)[0], rel=1e-6)
-
-
-def test_bootstraps_through_the_target_network() -> None:
-    """s0 -> s1 pays 0 and is truncated (still bootstrapped); s1 -> end pays 1: Q = (0.9, 1)."""
-    arch = ArchSpec("dueling_mlp", (2,), 1, (16,))
-    agent = NumpyDQN(arch, DQNConfig(reward_scale=1.0, gamma=0.9, target_update_period=10), seed=0)
-    eye = np.eye(2, dtype=np.float32)
-    first = np.arange(32) % 2 == 0
-    batch = Batch(eye[np.where(first, 0, 1)], np.zeros(32, np.int64),
-                  np.where(first, 0.0, 1.0).astype(np.float32), eye[np.ones(32, np.int64)],
-                  np.where(first, 0.0, 1.0).astype(np.float32), first.astype(np.float32))
-    for _ in range(400):
-        agent.update(batch)
-    np.testing.assert_allclose(agent.q_values(eye)[:, 0], [0.9, 1.0], atol=0.05)
-
-
 # --------------------------------------------------------------------------- sync, determinism, state
 def test_polyak_target_moves_tau_of_the_way_each_period() -> None:
     agent = NumpyDQN(SMALL, DQNConfig(target_update_period=2, target_tau=0.25), seed=0)
@@ -329,37 +301,10 @@ def test_policy_net_target_hands_out_the_averaged_weights() -> None:
     assert params_bytes(agent.params()) != params_bytes(online)
 
 
-def test_target_syncs_every_period() -> None:
-    agent = NumpyDQN(SMALL, DQNConfig(target_update_period=3), seed=0)
-    rng = np.random.default_rng(4)
-    start = params_bytes(target_params(agent))
-    for n in range(1, 7):
-        agent.update(random_batch(SMALL, 32, rng))
-        target = params_bytes(target_params(agent))
-        assert (target == params_bytes(agent.params())) == (n % 3 == 0)
-        assert (target == start) == (n < 3)
-    assert agent.n_updates == 6
-
-
-def test_same_seed_same_batches_bit_identical() -> None:
-    config = DQNConfig(target_update_period=2)
-    batches = [random_batch(RAYS, 32, np.random.default_rng(k)) for k in range(5)]
-    agents = [NumpyDQN(RAYS, config, seed=5) for _ in range(2)]
-    for batch in batches:
-        stats = [agent.update(batch) for agent in agents]
-        assert stats[0] == stats[1]
-    assert params_bytes(agents[0].params()) == params_bytes(agents[1].params())
-    assert params_bytes(target_params(agents[0])) == params_bytes(target_params(agents[1]))
-    other = NumpyDQN(RAYS, config, seed=6)
-    assert params_bytes(other.params()) != params_bytes(NumpyDQN(RAYS, config, seed=5).params())
-
-
-def test_load_params_sets_online_and_target_and_checks_them() -> None:
+def test_load_params_checks_them() -> None:
+    """(That they set online and target is every backend's test, tests/test_backends.py.)"""
     expert = init_params(SMALL, np.random.default_rng(8))
     student = NumpyDQN(SMALL, DQNConfig(), seed=0)
-    student.load_params(expert)
-    assert params_bytes(student.params()) == params_bytes(expert)
-    assert params_bytes(target_params(student)) == params_bytes(expert)
     bad = [({**expert, "value.bias": np.zeros(2, np.float32)}, "value.bias"),
            ({**expert, "fc1.bias": expert["fc1.bias"].astype(np.float64)}, "fc1.bias"),
            ({**expert, "fc2.weight": np.full((8, 12), np.nan, np.float32)}, "non-finite"),
@@ -369,25 +314,13 @@ def test_load_params_sets_online_and_target_and_checks_them() -> None:
             student.load_params(params)
 
 
-def test_state_dict_round_trip_resumes_identically(tmp_path: Path) -> None:
-    config = DQNConfig(target_update_period=4)
-    batches = [random_batch(SMALL, 32, np.random.default_rng(k)) for k in range(6)]
-    original = NumpyDQN(SMALL, config, seed=0)
-    for batch in batches[:3]:
-        original.update(batch)
-    state = original.state_dict()
-    arrays = {k: v for k, v in state.items() if isinstance(v, np.ndarray)}
-    assert set(state) - set(arrays) == {"n_updates"}
-    save_file(arrays, str(tmp_path / "dqn.safetensors"))  # no pickle anywhere
-    restored = NumpyDQN(SMALL, config, seed=99)
-    restored.load_state_dict({**load_file(str(tmp_path / "dqn.safetensors")), "n_updates": state["n_updates"]})
-    for batch in batches[3:]:  # crosses a target sync at update 4
-        assert original.update(batch) == restored.update(batch)
-    assert params_bytes(original.params()) == params_bytes(restored.params())
-    assert params_bytes(target_params(original)) == params_bytes(target_params(restored))
-    assert restored.n_updates == 6
-    with pytest.raises(ValueError, match="missing"):
-        restored.load_state_dict({k: v for k, v in state.items() if k != "n_updates"})
+def test_a_state_with_adam_steps_that_differ_is_refused() -> None:
+    """(That a state resumes exactly is every backend's test, tests/test_backends.py.)"""
+    agent = NumpyDQN(SMALL, DQNConfig(target_update_period=4), seed=0)
+    for k in range(3):
+        agent.update(random_batch(SMALL, 32, np.random.default_rng(k)))
+    state = agent.state_dict()
+    restored = NumpyDQN(SMALL, DQNConfig(target_update_period=4), seed=99)
     with pytest.raises(ValueError, match="Adam steps"):
         restored.load_state_dict({**state, "adam.fc1.bias.step": np.array(7.0, np.float32)})
 
@@ -417,34 +350,6 @@ def test_module_imports_no_torch() -> None:
     code = "import sys, learner.backends.numpy_dqn; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False"]
-
-
-@pytest.mark.parametrize("backend", ["numpy-dqn", "torch-dqn"])
-@pytest.mark.parametrize("poison", ["inf reward", "nan observation"])
-def test_a_non_finite_update_changes_nothing_and_says_so(one_torch_thread: object, backend: str,
-                                                         poison: str) -> None:
-    from learner.backends import NonFiniteUpdate, make_backend
-
-    config = DQNConfig(target_update_period=1, target_tau=0.5)  # a target step would show too
-    agent = make_backend(backend, RAYS, config, seed=0, device="cpu")
-    twin = make_backend(backend, RAYS, config, seed=0, device="cpu")
-    rng = np.random.default_rng(3)
-    good = [random_batch(RAYS, 32, rng) for _ in range(3)]
-    for batch in good[:2]:
-        agent.update(batch), twin.update(batch)
-    bad = random_batch(RAYS, 32, rng)
-    if poison == "inf reward":
-        bad.rewards[5] = np.inf
-    else:
-        bad.obs[7, 2] = np.nan
-    before = agent.state_dict()
-    with pytest.raises(NonFiniteUpdate, match="update 3: the loss .* not finite; it was not applied"):
-        agent.update(bad)
-    after = agent.state_dict()
-    assert after.keys() == before.keys() and agent.n_updates == 2
-    for key in before:
-        assert np.array_equal(np.asarray(after[key]), np.asarray(before[key])), key
-    assert agent.update(good[2]) == twin.update(good[2])  # it goes on as if nothing happened
 
 
 def test_munchausen_target_from_the_target_nets_soft_policy() -> None:

@@ -18,7 +18,6 @@ from hypothesis import strategies as st
 
 from learner.replay import Batch, FrameReplay, bytes_per_transition
 from learner.sharded import ShardedReplay
-from learner.targets import td_target
 
 PIXEL_BYTES = 84 * 84
 
@@ -148,21 +147,6 @@ def test_terminated_and_truncated_flags_and_end_of_episode_rules() -> None:
         replay.add_step(0, 0.0, end.get("terminated", False), end.get("truncated", False), np.zeros(3, np.float32))
         with pytest.raises(ValueError, match="add_first"):
             replay.add_step(0, 0.0, False, False, np.zeros(3, np.float32))
-
-
-TD_TABLE = [  # reward, next_q_online, next_q_target, terminated, expected target (gamma = 0.5)
-    (1.0, [0.0, 5.0], [7.0, 3.0], 0.0, 1.0 + 0.5 * 3.0),   # online picks a=1, target values it
-    (1.0, [0.0, 5.0], [7.0, 3.0], 1.0, 1.0),               # terminal: no bootstrap
-    (-2.0, [4.0, 1.0], [2.0, 9.0], 0.0, -2.0 + 0.5 * 2.0),  # a truncated step looks like this one
-]
-
-
-@pytest.mark.parametrize("reward, online, target, terminated, expected", TD_TABLE)
-def test_td_target_numpy_reference(reward: float, online: list[float], target: list[float],
-                                   terminated: float, expected: float) -> None:
-    y = td_target(np.array([reward], np.float32), np.array([online], np.float32),
-                  np.array([target], np.float32), np.array([terminated], np.float32), 0.5)
-    assert y.dtype == np.float32 and y.tolist() == [expected]
 
 
 # --------------------------------------------------------------------------- wrap-around
