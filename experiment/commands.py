@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import click
 
@@ -173,47 +175,53 @@ def conformance() -> None:
     """Check a learner or a game endpoint (yours, in any language) against the protocol."""
 
 
-@conformance.command("learner")
-@click.option("--endpoint", default=DEFAULT_ENDPOINT, show_default=True,
-              help="The learner's endpoint.")
-@click.option("--config", "config_path", required=True,
-              type=click.Path(exists=True, dir_okay=False, path_type=Path),
-              help="The config.json the learner was started with.")
-def conformance_learner(endpoint: str, config_path: Path) -> None:
-    """Drive the learner at ENDPOINT as a scripted game and print each check."""
-    from experiment.design.config import config_hash, load_config
+def _kit_command(side: str, endpoint_help: str, config_help: str, doc: str,
+                 run: Callable[[str, Any], list]) -> click.Command:  # type: ignore[type-arg]
+    """``conformance SIDE``: the endpoint and the config.json of the process checked, then
+    ``run(endpoint, config)``'s checks printed, exit 1 if one failed; a refusal (a ValueError,
+    e.g. a non-loopback endpoint, protocol/security.py) is one line. Both kits' commands are
+    made here, so the two cannot drift apart."""
+
+    @conformance.command(side, help=doc)
+    @click.option("--endpoint", default=DEFAULT_ENDPOINT, show_default=True, help=endpoint_help)
+    @click.option("--config", "config_path", required=True,
+                  type=click.Path(exists=True, dir_okay=False, path_type=Path), help=config_help)
+    def command(endpoint: str, config_path: Path) -> None:
+        from experiment.design.config import load_config
+
+        try:
+            checks = run(endpoint, load_config(config_path))
+        except ValueError as exc:
+            fail(f"conformance: {exc}")
+        _print_checks(checks)
+
+    return command
+
+
+def _check_learner(endpoint: str, config: Any) -> list:  # type: ignore[type-arg]
+    from experiment.design.config import config_hash
     from game.config import env_spec
     from protocol.conformance import check_learner
 
-    try:
-        config = load_config(config_path)
-        checks = check_learner(endpoint, env_spec(config.env), config_hash(config),
-                               mode=config.acting.mode, games=config.learner.games)
-    except ValueError as exc:  # e.g. a non-loopback endpoint (protocol/security.py)
-        fail(f"conformance: {exc}")
-    _print_checks(checks)
+    return check_learner(endpoint, env_spec(config.env), config_hash(config),
+                         mode=config.acting.mode, games=config.learner.games)
 
 
-@conformance.command("game")
-@click.option("--endpoint", default=DEFAULT_ENDPOINT, show_default=True,
-              help="The endpoint to bind; start the game with --connect to it.")
-@click.option("--config", "config_path", required=True,
-              type=click.Path(exists=True, dir_okay=False, path_type=Path),
-              help="The config.json the game is started with.")
-def conformance_game(endpoint: str, config_path: Path) -> None:
-    """Act as a scripted learner on ENDPOINT and check the game that connects."""
-    from experiment.design.config import load_config
+def _check_game(endpoint: str, config: Any) -> list:  # type: ignore[type-arg]
     from game.config import env_spec
     from protocol.conformance import check_game
 
-    try:
-        config = load_config(config_path)
-        checks = check_game(endpoint, env_spec(config.env), config.acting.weight_period,
-                            config.acting.weight_lag, config.total_frames,
-                            mode=config.acting.mode)
-    except ValueError as exc:
-        fail(f"conformance: {exc}")
-    _print_checks(checks)
+    return check_game(endpoint, env_spec(config.env), config.acting.weight_period,
+                      config.acting.weight_lag, config.total_frames, mode=config.acting.mode)
+
+
+conformance_learner = _kit_command(
+    "learner", "The learner's endpoint.", "The config.json the learner was started with.",
+    "Drive the learner at ENDPOINT as a scripted game and print each check.", _check_learner)
+conformance_game = _kit_command(
+    "game", "The endpoint to bind; start the game with --connect to it.",
+    "The config.json the game is started with.",
+    "Act as a scripted learner on ENDPOINT and check the game that connects.", _check_game)
 
 
 def _print_checks(checks) -> None:  # type: ignore[no-untyped-def]
