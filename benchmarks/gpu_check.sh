@@ -12,7 +12,8 @@
 #   1. the learner's updates/s on the GPU against a bare torch loop, for both pixel networks
 #      (bench learner --device cuda);
 #   2. a 20,000-frame pixel train on cuda (the pixels profile, numpy-dqn never: torch-dqn);
-#   3. the torch backend's test file on cuda (tests/test_torch_dqn.py).
+#   3. the torch backend's tests on cuda (tests/test_torch_dqn.py, and what every backend must
+#      do: tests/test_backends.py, tests/test_targets.py).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 WHEELS=.gpu-wheels
@@ -47,8 +48,9 @@ run)
         echo "== 2. a 20,000-frame pixel train on cuda"
         timeout 210 python launch.py train --profile pixels --frames 20000 --device cuda \
             --backend torch-dqn --run-dir "$OUT/pixel-train" --no-progress || echo "FAILED 2"
-        echo "== 3. tests/test_torch_dqn.py"
+        echo "== 3. tests/test_torch_dqn.py tests/test_backends.py tests/test_targets.py"
         timeout 90 python -m pytest -q -p no:cacheprovider tests/test_torch_dqn.py \
+            tests/test_backends.py tests/test_targets.py \
             || echo "FAILED 3"
     } 2>&1 | tee "$OUT/gpu-check.log"
     grep -q "^FAILED" "$OUT/gpu-check.log" && failed=1

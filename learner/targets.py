@@ -1,5 +1,5 @@
 """The TD targets, in numpy: the reference of both backends (numpy_dqn trains with these; the
-torch backend has twins in torch, held to these by tests/test_torch_dqn.py).
+torch backend has twins in torch, held to these by tests/test_targets.py).
 
 ``td_target`` is double DQN's, with a per-transition ``gamma`` for k-step returns
 (``learner.replay.Batch.discount``); ``munchausen_target`` is Munchausen DQN's

@@ -1,5 +1,5 @@
 """The TD targets in torch: twins of `learner.targets` (numpy, the reference), held to it by
-tests/test_torch_dqn.py. Both torch-dqn paths (autograd and `torch_mlp`'s) compute y with these."""
+tests/test_targets.py. Both torch-dqn paths (autograd and `torch_mlp`'s) compute y with these."""
 
 from __future__ import annotations
 
