@@ -2,7 +2,10 @@
 
 import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
+
+import pytest
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
@@ -21,3 +24,20 @@ import signal  # noqa: E402
 
 if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+@pytest.fixture
+def one_torch_thread() -> Iterator[object]:
+    """Torch on one thread for the test, the caller's setting restored after; the torch module,
+    or None where torch is not installed. Tiny nets gain nothing from threads, and on a busy
+    2-core runner torch's spinning worker threads made a 200-update test 10x slower. A module
+    whose every test wants it says ``pytestmark = pytest.mark.usefixtures("one_torch_thread")``."""
+    try:
+        import torch
+    except ImportError:
+        yield None
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield torch
+    torch.set_num_threads(before)

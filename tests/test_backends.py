@@ -8,7 +8,6 @@ test_torch_dqn.py."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -28,19 +27,7 @@ PAPER = ArchSpec("mnih2013_dueling_cnn", (4, 84, 84), 5)  # the paper's network 
 NAMES = sorted(BACKENDS)
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread() -> Iterator[None]:
-    """Tiny nets gain nothing from threads, and on a busy 2-core runner torch's spinning
-    worker threads made a 200-update test 10x slower; restore the caller's setting after."""
-    try:
-        import torch
-    except ImportError:
-        yield
-        return
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 
 def backend(name: str, arch: ArchSpec, config: DQNConfig, seed: int = 0) -> Backend:

@@ -5,11 +5,9 @@ the loss, and the same state to resume from."""
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
-import torch
 
 from learner.backends.torch_dqn import DQNConfig, TorchDQN
 from learner.replay import Batch
@@ -20,12 +18,7 @@ DEEP = ArchSpec("dueling_mlp", (9,), 3, (16, 16, 8))
 QUICK = DQNConfig(al_alpha=0.9, target_update_period=1, target_tau=0.005, policy_net="target")
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 
 def batch(arch: ArchSpec, n: int, rng: np.random.Generator, k_step: bool = False,
