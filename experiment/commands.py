@@ -1,19 +1,21 @@
 """``launch.py experiment``, ``report`` and ``conformance``: the commands beside a run's own
 processes. ``experiment`` runs the paper's experiment (``experiment/experiment.py``) and writes
 its report; ``report`` writes the report again from what an experiment directory holds
-(``experiment/report.py``); ``conformance`` checks another implementation's learner or game
+(``experiment/report/write.py``); ``conformance`` checks another implementation's learner or game
 against the protocol (``protocol/conformance/``). Each imports its work only when it runs."""
 
 from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import click
 
 from experiment.options import check_backend, fail, portable_kernels_option, progress_option
-from experiment.spec import PROFILE_NAMES, profile_help
+from experiment.design.spec import PROFILE_NAMES, profile_help
 from protocol.fields import DEFAULT_ENDPOINT
 
 
@@ -30,7 +32,7 @@ from protocol.fields import DEFAULT_ENDPOINT
                                                           "(default: the profile's).")
 @click.option("--parallel", type=click.IntRange(min=1), default=None,
               help="Runs at once (each is a game and a learner process)  [default: as many "
-                   "as keep every core busy, printed at start (experiment/cores.py); with "
+                   "as keep every core busy, printed at start (experiment/runs/cores.py); with "
                    "--ray, as many as the cluster holds]")
 @click.option("--ray", "ray_address", is_flag=False, flag_value="local", default=None,
               metavar="[ADDRESS]", help="Run every incomplete run as a Ray task: on the cluster "
@@ -68,15 +70,15 @@ def experiment(profile, spec_path, exp_dir, seeds, parallel, ray_address, cpus_p
     report. Rerun to resume."""
     from dataclasses import replace
 
-    from experiment.config import apply_settings
-    from experiment.design import PROFILES
-    from experiment.execute import ExperimentRefused
+    from experiment.design.config import apply_settings
+    from experiment.design.plan import PROFILES
+    from experiment.runs.execute import ExperimentRefused
     from experiment.experiment import run_experiment
     from protocol.checkpoint import CheckpointError
 
     if spec_path is not None:
-        from experiment.design import profile_from_spec
-        from experiment.spec import SpecError
+        from experiment.design.plan import profile_from_spec
+        from experiment.design.spec import SpecError
 
         try:
             chosen = profile_from_spec(spec_path)
@@ -87,7 +89,7 @@ def experiment(profile, spec_path, exp_dir, seeds, parallel, ray_address, cpus_p
         chosen = PROFILES[profile]
     exp_dir = exp_dir or Path("runs") / f"experiment-{profile}"
     if settings:
-        from experiment.limits import check_memory
+        from experiment.runs.limits import check_memory
 
         try:
             chosen = replace(chosen, base=apply_settings(chosen.base, settings))
@@ -96,10 +98,10 @@ def experiment(profile, spec_path, exp_dir, seeds, parallel, ray_address, cpus_p
             raise click.BadParameter(str(exc), param_hint="--set") from None
     on_ray = None
     if ray_address and not print_commands:
-        from experiment.cluster import (
+        from experiment.runs.cluster import (
             ClusterError, check_fits, check_resources, cluster_slots, connect,
         )
-        from experiment.execute import OnRay
+        from experiment.runs.execute import OnRay
 
         gpus = gpus_per_run if gpus_per_run is not None else \
             1.0 if chosen.base_name == "paper" else 0.0
@@ -114,7 +116,7 @@ def experiment(profile, spec_path, exp_dir, seeds, parallel, ray_address, cpus_p
         click.echo(f"experiment: on Ray ({ray_address}), {parallel} run(s) at once, each "
                    f"{cpus_per_run:g} CPU(s)" + (f" and {gpus:g} GPU(s)" if gpus else ""))
     if parallel is None and not print_commands:
-        from experiment.cores import choose
+        from experiment.runs.cores import choose
 
         parallel, why = choose(chosen.base)
         click.echo(f"experiment: {why}")
@@ -139,8 +141,8 @@ def experiment(profile, spec_path, exp_dir, seeds, parallel, ray_address, cpus_p
 
 def _write_report(exp_dir: Path, resamples: int = 2000, out: Path | None = None,
                   force: bool = False) -> None:
-    from experiment.load import ExperimentUnreadable
-    from experiment.report import ReportRefused, write_report
+    from experiment.analysis.load import ExperimentUnreadable
+    from experiment.report.write import ReportRefused, write_report
 
     click.echo("report: analysing the runs and simulating the decision rules' error rates "
                "(about a minute) ...")
@@ -173,47 +175,53 @@ def conformance() -> None:
     """Check a learner or a game endpoint (yours, in any language) against the protocol."""
 
 
-@conformance.command("learner")
-@click.option("--endpoint", default=DEFAULT_ENDPOINT, show_default=True,
-              help="The learner's endpoint.")
-@click.option("--config", "config_path", required=True,
-              type=click.Path(exists=True, dir_okay=False, path_type=Path),
-              help="The config.json the learner was started with.")
-def conformance_learner(endpoint: str, config_path: Path) -> None:
-    """Drive the learner at ENDPOINT as a scripted game and print each check."""
-    from experiment.config import config_hash, load_config
+def _kit_command(side: str, endpoint_help: str, config_help: str, doc: str,
+                 run: Callable[[str, Any], list]) -> click.Command:  # type: ignore[type-arg]
+    """``conformance SIDE``: the endpoint and the config.json of the process checked, then
+    ``run(endpoint, config)``'s checks printed, exit 1 if one failed; a refusal (a ValueError,
+    e.g. a non-loopback endpoint, protocol/security.py) is one line. Both kits' commands are
+    made here, so the two cannot drift apart."""
+
+    @conformance.command(side, help=doc)
+    @click.option("--endpoint", default=DEFAULT_ENDPOINT, show_default=True, help=endpoint_help)
+    @click.option("--config", "config_path", required=True,
+                  type=click.Path(exists=True, dir_okay=False, path_type=Path), help=config_help)
+    def command(endpoint: str, config_path: Path) -> None:
+        from experiment.design.config import load_config
+
+        try:
+            checks = run(endpoint, load_config(config_path))
+        except ValueError as exc:
+            fail(f"conformance: {exc}")
+        _print_checks(checks)
+
+    return command
+
+
+def _check_learner(endpoint: str, config: Any) -> list:  # type: ignore[type-arg]
+    from experiment.design.config import config_hash
     from game.config import env_spec
     from protocol.conformance import check_learner
 
-    try:
-        config = load_config(config_path)
-        checks = check_learner(endpoint, env_spec(config.env), config_hash(config),
-                               mode=config.acting.mode, games=config.learner.games)
-    except ValueError as exc:  # e.g. a non-loopback endpoint (protocol/security.py)
-        fail(f"conformance: {exc}")
-    _print_checks(checks)
+    return check_learner(endpoint, env_spec(config.env), config_hash(config),
+                         mode=config.acting.mode, games=config.learner.games)
 
 
-@conformance.command("game")
-@click.option("--endpoint", default=DEFAULT_ENDPOINT, show_default=True,
-              help="The endpoint to bind; start the game with --connect to it.")
-@click.option("--config", "config_path", required=True,
-              type=click.Path(exists=True, dir_okay=False, path_type=Path),
-              help="The config.json the game is started with.")
-def conformance_game(endpoint: str, config_path: Path) -> None:
-    """Act as a scripted learner on ENDPOINT and check the game that connects."""
-    from experiment.config import load_config
+def _check_game(endpoint: str, config: Any) -> list:  # type: ignore[type-arg]
     from game.config import env_spec
     from protocol.conformance import check_game
 
-    try:
-        config = load_config(config_path)
-        checks = check_game(endpoint, env_spec(config.env), config.acting.weight_period,
-                            config.acting.weight_lag, config.total_frames,
-                            mode=config.acting.mode)
-    except ValueError as exc:
-        fail(f"conformance: {exc}")
-    _print_checks(checks)
+    return check_game(endpoint, env_spec(config.env), config.acting.weight_period,
+                      config.acting.weight_lag, config.total_frames, mode=config.acting.mode)
+
+
+conformance_learner = _kit_command(
+    "learner", "The learner's endpoint.", "The config.json the learner was started with.",
+    "Drive the learner at ENDPOINT as a scripted game and print each check.", _check_learner)
+conformance_game = _kit_command(
+    "game", "The endpoint to bind; start the game with --connect to it.",
+    "The config.json the game is started with.",
+    "Act as a scripted learner on ENDPOINT and check the game that connects.", _check_game)
 
 
 def _print_checks(checks) -> None:  # type: ignore[no-untyped-def]

@@ -39,11 +39,7 @@ initialised here (``pygame.font.init()``), and ``game.render`` hides pygame's im
 
 from __future__ import annotations
 
-import dataclasses
 import functools
-import statistics
-import tempfile
-import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
@@ -52,9 +48,9 @@ import imageio.v3 as iio
 import numpy as np
 
 from game.policy import BRANCH_NAMES, EXPLOIT, EXPLORE, TRANSFER
-from game.recording import Recording, Replay, resimulate
+from game.recording import Recording, Resimulation
 from game.render import AGENT, BACKGROUND, GOAL, HEADING, OBSTACLE, Renderer, pygame
-from game.world import ACTIONS, TASKS, Layout
+from game.world import ACTIONS
 
 PANEL_HEIGHT = 64  # [px at scale 1] below the scene; 400 + 64 = 464 = 29 macro blocks of 16
 BRANCH_COLOURS = {EXPLOIT: (80, 190, 255), EXPLORE: (255, 225, 50), TRANSFER: (235, 95, 235)}
@@ -91,7 +87,7 @@ def _even(n: int) -> int:
     return n + n % 2
 
 
-def render_frames(replay: Replay, scale: float = 1.0, hold_seconds: float = 1.0,
+def render_frames(episode: Resimulation, scale: float = 1.0, hold_seconds: float = 1.0,
                   fps: float = 30, title: str | None = None,
                   source: str | None = None) -> Iterator[np.ndarray]:
     """The episode's frames, (H, W, 3) uint8 each (module docstring). ``title`` replaces
@@ -101,8 +97,8 @@ def render_frames(replay: Replay, scale: float = 1.0, hold_seconds: float = 1.0,
         raise ValueError(f"scale must be >= 1 (frames at least the window's size), got {scale}")
     if hold_seconds < 0 or fps <= 0:
         raise ValueError(f"hold_seconds must be >= 0 and fps > 0, got {hold_seconds} and {fps}")
-    rec = replay.recording
-    renderer = Renderer(replay.task, scale)
+    rec = episode.recording
+    renderer = Renderer(episode.task, scale)
     w, h = renderer.rgb_size
     panel = round(PANEL_HEIGHT * scale)
     width, height = _even(w), _even(h + panel)
@@ -111,14 +107,14 @@ def render_frames(replay: Replay, scale: float = 1.0, hold_seconds: float = 1.0,
     # own drawing steps are reused (not rgb_frame) so that the agent is drawn over the path and
     # no frame is converted to an array and back.
     scene = pygame.Surface((w, h), depth=24)
-    renderer._draw_static(scene, (w, h), replay.layout, _SCENE_COLOURS)
+    renderer._draw_static(scene, (w, h), episode.layout, _SCENE_COLOURS)
     text = _Text()
     small, large = round(19 * scale), round(72 * scale)
     pad, row = round(8 * scale), round(19 * scale)
     rows = [h + round(6 * scale) + i * row for i in range(3)]
     title = title or f"{rec.kind} episode {rec.episode:,}"
     task_name = f"{rec.task.name} task"
-    sx, sy = w / replay.task.world_size[0], h / replay.task.world_size[1]
+    sx, sy = w / episode.task.world_size[0], h / episode.task.world_size[1]
     trail = max(1, round(2 * scale))
 
     def to_screen(pose: np.ndarray) -> tuple[float, float]:
@@ -127,10 +123,10 @@ def render_frames(replay: Replay, scale: float = 1.0, hold_seconds: float = 1.0,
     def draw(t: int) -> None:
         """The scene at pose t and the panel; t == steps is the final state."""
         canvas.blit(scene, (0, 0))
-        renderer._draw_agent(canvas, (w, h), replay.poses[t], _SCENE_COLOURS)
+        renderer._draw_agent(canvas, (w, h), episode.poses[t], _SCENE_COLOURS)
         canvas.fill(_PANEL_BG, pygame.Rect(0, h, width, height - h))
         final = t == rec.steps
-        ret = replay.returns[t - 1] if t else 0.0
+        ret = episode.returns[t - 1] if t else 0.0
         canvas.blit(text(title, small, _TEXT), (pad, rows[0]))
         where = source if source is not None else f"frame {rec.frames + t:,}"
         right = (f"end after {rec.steps} steps" if final else
@@ -160,10 +156,10 @@ def render_frames(replay: Replay, scale: float = 1.0, hold_seconds: float = 1.0,
         draw(t)
         yield _pixels(canvas, width, height)
         colour = tuple(int(PATH_SHADE * c) for c in BRANCH_COLOURS[rec.branch[t]])
-        pygame.draw.line(scene, colour, to_screen(replay.poses[t]), to_screen(replay.poses[t + 1]),
-                         trail)
+        pygame.draw.line(scene, colour, to_screen(episode.poses[t]),
+                         to_screen(episode.poses[t + 1]), trail)
     draw(rec.steps)
-    _draw_outcome(canvas, text, rec, replay.poses[-1], w, h, large, small)
+    _draw_outcome(canvas, text, rec, episode.poses[-1], w, h, large, small)
     last = _pixels(canvas, width, height)
     for _ in range(round(hold_seconds * fps)):
         yield last  # read-only, so handing out the same array is safe
@@ -275,41 +271,3 @@ def _even_sized(frame: np.ndarray) -> np.ndarray:
     if h % 2 == 0 and w % 2 == 0:
         return frame
     return np.pad(frame, ((0, h % 2), (0, w % 2), (0, 0)))
-
-
-# ------------------------------------------------------------------------------- benchmark
-def benchmark_recording(steps: int = 300) -> Recording:
-    """A ``steps``-step episode that survives to its step limit: the agent circles near its start.
-
-    Action 0 turns on a circle of radius v / (2 sin(ω / 2)) ≈ 14 px, clear of walls and of the
-    obstacle; branches and ε vary so that every part of the overlay is drawn.
-    """
-    task = dataclasses.replace(TASKS["source"], name="benchmark", step_limit=steps)
-    rng = np.random.default_rng(0)
-    return Recording(
-        task=task, obs="rays", n_rays=24, episode=1230, frames=456_789, kind="train",
-        layout=Layout(np.array([[200.0, 200.0, 30.0]])), actions=(0,) * steps,
-        epsilon=tuple(np.linspace(0.5, 0.4, steps).tolist()),
-        branch=tuple(rng.integers(3, size=steps).tolist()),
-        q_max=tuple(rng.normal(10.0, 3.0, size=steps).tolist()), outcome="timeout",
-        collided_with=None, episode_return=-float(steps))
-
-
-def benchmark(steps: int = 300, repeats: int = 3) -> dict[str, float]:
-    """Seconds to render a ``steps``-step episode, and to render and encode it to MP4 (medians)."""
-    replay = resimulate(benchmark_recording(steps))
-    render_s, total_s, size = [], [], 0
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "benchmark.mp4"
-        for _ in range(repeats):
-            started = time.perf_counter()
-            frames = sum(1 for _ in render_frames(replay))
-            render_s.append(time.perf_counter() - started)
-            started = time.perf_counter()
-            write_video(render_frames(replay), out)
-            total_s.append(time.perf_counter() - started)
-            size = out.stat().st_size
-    return {"steps": steps, "frames": frames, "repeats": repeats,
-            "render_seconds": statistics.median(render_s),
-            "render_encode_seconds": statistics.median(total_s),
-            "mp4_bytes": size}

@@ -8,6 +8,7 @@ import pytest
 from click.testing import CliRunner
 
 from launch import cli
+from learner.backends import BACKENDS, DEFAULT_BACKEND, DESCRIPTIONS
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,7 +36,7 @@ def test_demo_prints_one_line_per_episode():
 
 
 def test_config_file_and_overrides_do_not_mix(tmp_path):
-    from experiment.config import quick_profile, save_config
+    from experiment.design.config import quick_profile, save_config
 
     save_config(quick_profile(), tmp_path / "c.json")
     result = CliRunner().invoke(cli, ["game", "--config", str(tmp_path / "c.json"), "--seed", "3"])
@@ -48,7 +49,7 @@ def test_a_missing_checkpoint_is_a_clear_error(tmp_path):
 
 
 def test_game_process_never_imports_torch():
-    code = ("import sys, launch, game.client, experiment.run, experiment.evaluate, "
+    code = ("import sys, launch, game.client, experiment.runs.run, experiment.runs.evaluate, "
             "protocol.checkpoint; print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
                          check=True)
@@ -56,7 +57,7 @@ def test_game_process_never_imports_torch():
 
 
 def test_learner_process_never_imports_pygame():
-    code = ("import sys, launch, learner.server, learner.backends.torch_dqn, experiment.run; "
+    code = ("import sys, launch, learner.server, learner.backends.torch_dqn, experiment.runs.run; "
             "print('pygame' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
                          check=True)
@@ -123,3 +124,26 @@ def test_train_and_learner_refuse_a_directory_that_is_not_theirs_to_overwrite(tm
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 1 and "holds a finished run" in result.stderr
     assert (finished / "eval.jsonl").read_text() == "{}\n"  # its evaluation was not cleared
+
+
+def test_list_backends_names_and_describes_each():
+    assert set(DESCRIPTIONS) == set(BACKENDS)  # a new backend needs its line
+    out = CliRunner().invoke(cli, ["learner", "--list-backends"]).output
+    lines = out.strip().splitlines()
+    assert [line.split()[0] for line in lines] == sorted(BACKENDS)
+    for line in lines:
+        name = line.split()[0]
+        assert DESCRIPTIONS[name] in line and ":" not in line.split(maxsplit=1)[0]
+        assert ("(the default)" in line) == (name == DEFAULT_BACKEND)
+    assert "learner.backends" not in out
+
+
+def test_every_commands_short_help_fits_the_top_level_help():
+    out = CliRunner().invoke(cli, ["--help"]).output
+    rows = out.split("Commands:")[1].strip().splitlines()
+    assert len(rows) == len(cli.commands)
+    for row in rows:
+        name, text = row.split(maxsplit=1)
+        assert not text.endswith("...") and text.endswith("."), row
+        assert len(text.split()) >= 4, row  # a phrase, not a clipped "Figs."
+
