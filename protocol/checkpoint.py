@@ -168,7 +168,7 @@ def foreign_entries(run_dir: Path) -> list[str]:
 
 # ------------------------------------------------------------------------------- evaluation files
 # The run directory's evaluation files (PROTOCOL.md, section 12): the learner writes snapshots and
-# END, the evaluator (experiment/evaluator.py) plays the snapshots into EVAL_LOG and BEST.
+# END, the evaluator (experiment/runs/evaluator.py) plays the snapshots into EVAL_LOG and BEST.
 EVAL_DIR = "eval"  # the snapshots' folder in a run directory
 EVAL_END = "END"  # written there by a learner that has finished, after its last snapshot
 EVAL_LOG = "eval.jsonl"  # one line per evaluation point

@@ -111,7 +111,10 @@ def test_a_batch_plays_the_envs_game_bit_for_bit(task, n_rays):
                 got[i] = (np.array(seen_b[i]).tobytes(), rewards_b[i], step.outcomes[j],
                           step.collided_with[j], batch.steps, batch.poses[i].tobytes())
     assert [got[i] for i in range(60)] == want
-    assert {w[2] for w in want} >= {"collision", "goal"}
+    # Random plans reach the goal on every task of up to 8 obstacles; crowd's 14 let none
+    # through (its goal test is the same code, met on the others).
+    ends = {"collision", "goal"} if TASKS[task].n_obstacles <= 8 else {"collision"}
+    assert {w[2] for w in want} >= ends
 
 
 @pytest.mark.parametrize("task, n_rays", [("source", 24), ("clutter", 24), ("target", 256),

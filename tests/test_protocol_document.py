@@ -81,7 +81,7 @@ def later_fields() -> dict[str, str]:
     import dataclasses
     import json
 
-    from experiment.config import quick_profile, to_dict
+    from experiment.design.config import quick_profile, to_dict
 
     found: dict[str, str] = {}
 
@@ -105,9 +105,9 @@ def test_the_config_hash_row_lists_every_later_field_with_its_default() -> None:
 
 
 def test_the_timeouts_in_the_document_are_the_code_s() -> None:
-    from experiment.config import quick_profile
-    from experiment.keys import KEYS_WAIT
-    from experiment.run import reply_timeout
+    from experiment.design.config import quick_profile
+    from experiment.runs.keys import KEYS_WAIT
+    from experiment.runs.run import reply_timeout
     from game.client import HANDSHAKE_WAIT
     from game.uplink import LIVENESS, WAIT_NOTICE
     from protocol.gate import ADMIT_DEADLINE, PENDING_CAP
