@@ -98,6 +98,8 @@ def test_a_connection_not_admitted_within_the_deadline_is_shut():
     try:
         conn = socket.create_connection(("127.0.0.1", _port(endpoint)), timeout=10)
         _wait(lambda: _closed_by_peer(conn), "the silent connection closed at its deadline")
+        # The gate counts a shutdown after making it: the peer can see its end first.
+        _wait(lambda: gate.shut == 1, "the gate counted the shutdown")
         assert gate.shut == 1 and gate.pending == 0
         conn.close()
     finally:
