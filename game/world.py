@@ -73,6 +73,9 @@ OUTCOMES = ("goal", "collision", "timeout")
 
 # Attempts per layout before sampling gives up; a feasible task needs a handful at most.
 _MAX_LAYOUT_TRIES = 10_000
+# Whole layouts drawn again when the obstacles placed leave no room for the rest (crowd: about 1
+# in 10,000 first attempts; game.world.sample_layout).
+_LAYOUT_RESTARTS = 100
 # Layouts tried when a task is validated: all must succeed for the task to be accepted.
 _FEASIBILITY_PROBES = 64
 
@@ -178,11 +181,18 @@ def _try_layout(task: Task, rng: np.random.Generator, tries: int) -> Layout | No
 
 
 def sample_layout(task: Task, rng: np.random.Generator) -> Layout:
-    """Draw one episode's obstacles for ``task`` from ``rng`` (deterministic for its state)."""
-    layout = _try_layout(task, rng, _MAX_LAYOUT_TRIES)
-    if layout is None:  # pragma: no cover - Task.__post_init__ probes feasibility
-        raise RuntimeError(f"could not place the obstacles of task {task.name!r}")
-    return layout
+    """Draw one episode's obstacles for ``task`` from ``rng`` (deterministic for its state).
+
+    Obstacles are placed one by one; a dense task (crowd) can place some so that no room is left
+    for the rest, and then the layout is drawn again from the start, from the same stream. A
+    layout whose first attempt succeeds (every layout of the sparser tasks) is drawn exactly
+    as before restarts existed."""
+    for _ in range(_LAYOUT_RESTARTS):
+        layout = _try_layout(task, rng, _MAX_LAYOUT_TRIES)
+        if layout is not None:
+            return layout
+    raise RuntimeError(f"could not place the obstacles of task {task.name!r} in "  # pragma: no cover
+                       f"{_LAYOUT_RESTARTS} attempts")
 
 
 TASKS: dict[str, Task] = {

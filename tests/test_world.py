@@ -223,3 +223,28 @@ def test_every_layout_is_solvable_well_within_the_step_limit(name):
         assert shortest is not None, f"{name}: no driver reached the goal on {layout}"
         lengths.append(shortest)
     assert max(lengths) * 3 <= task.step_limit
+
+
+def test_a_layout_with_no_room_left_is_drawn_again_and_others_are_as_before(monkeypatch):
+    """Placed one by one, a dense task's obstacles can leave no room for the rest (crowd: a
+    training run met it about once in 12,000 resets): the layout is drawn again from the same
+    stream. A first attempt that succeeds is the layout the stream always gave."""
+    import game.world as world
+
+    task = TASKS["crowd"]
+    first = world._try_layout(task, np.random.default_rng(5), world._MAX_LAYOUT_TRIES)
+    assert sample_layout(task, np.random.default_rng(5)) == first
+    calls = []
+    real = world._try_layout
+
+    def stuck_once(task, rng, tries):  # type: ignore[no-untyped-def]
+        calls.append(tries)
+        if len(calls) == 1:
+            rng.random(7)  # a stuck attempt consumes draws and gives nothing
+            return None
+        return real(task, rng, tries)
+
+    monkeypatch.setattr(world, "_try_layout", stuck_once)
+    rng = np.random.default_rng(5)
+    again = sample_layout(task, rng)
+    assert len(calls) == 2 and again is not None and len(again.obstacles) == task.n_obstacles
