@@ -31,7 +31,8 @@ DPI = 150
 PAPER_COLOURS = {"bootstrap": "#8b0000", "copy_expert": "#e41a1c"}
 TRANSFER_COLOURS = {150_000: "#e6b800", 300_000: "#1f5fbf", 700_000: "#2ca02c",
                     1_000_000: "#e377c2"}  # keyed by the paper's transfer period [frames]
-SPARE_COLOURS = ("#9467bd", "#17becf", "#7f7f7f", "#bcbd22", "#8c564b")
+MATCHED_COLOUR = "#7f7f7f"  # copy expert with matched exploration (grey)
+SPARE_COLOURS = ("#9467bd", "#17becf", "#bcbd22", "#8c564b", "#393b79")
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,8 @@ def colour_for(kind: str, paper_transfer_period: int | None, index: int) -> str:
     """The paper's colour for a configuration; a spare one for periods the paper did not run."""
     if kind in PAPER_COLOURS:
         return PAPER_COLOURS[kind]
+    if kind == "copy_matched":  # a control, not a transfer period: the paper has no colour for it
+        return MATCHED_COLOUR
     if paper_transfer_period in TRANSFER_COLOURS:
         return TRANSFER_COLOURS[paper_transfer_period]
     return SPARE_COLOURS[index % len(SPARE_COLOURS)]
