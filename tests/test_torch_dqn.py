@@ -16,6 +16,7 @@ from learner.backends.torch_dqn import (DQNConfig, TorchDQN, build_network, expo
                                         import_params)
 from learner.replay import Batch
 from protocol.models import ArchSpec, init_params, param_shapes, q_values
+from tests.test_backends import params_bytes, random_batch, random_obs
 
 RAYS = ArchSpec("dueling_mlp", (27,), 5, (256, 256))
 RAYS_ONE_LAYER = ArchSpec("dueling_mlp", (7,), 3, (16,))
@@ -25,24 +26,6 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
-
-
-def random_obs(arch: ArchSpec, n: int, rng: np.random.Generator) -> np.ndarray:
-    if arch.is_cnn:
-        return rng.integers(0, 256, (n, *arch.in_shape), dtype=np.uint8)
-    return rng.normal(size=(n, *arch.in_shape)).astype(np.float32)
-
-
-def random_batch(arch: ArchSpec, n: int, rng: np.random.Generator) -> Batch:
-    return Batch(obs=random_obs(arch, n, rng), actions=rng.integers(0, arch.n_actions, n),
-                 rewards=rng.choice(np.array([200.0, -900.0, -1.0], np.float32), n),
-                 next_obs=random_obs(arch, n, rng),
-                 terminated=(rng.random(n) < 0.2).astype(np.float32),
-                 truncated=(rng.random(n) < 0.1).astype(np.float32))
-
-
-def params_bytes(params: dict[str, np.ndarray]) -> list[tuple[str, bytes]]:
-    return [(name, value.tobytes()) for name, value in params.items()]
 
 
 # --------------------------------------------------------------------------- protocol parity
