@@ -82,7 +82,7 @@ def test_the_matched_copy_expert_explores_at_epsilon_times_one_minus_p(study):
 def test_the_report_leads_with_the_student_alone_and_its_twins(study):
     path = write_report(study, resamples=200, sims=50, variance_sims=20, draw_figures=False)
     text = path.read_text()
-    assert text.index("## The answer, in five lines") < text.index("## How the verdicts")
+    assert text.index("## The answer, in 4 lines") < text.index("## How the verdicts")  # 1 control
     assert "What learning adds over the frozen twin" in text and "Collapse rate" in text
     assert "### The student alone: crowd" in text and "includes the expert's actions" in text
     student = json.loads((study / "metrics.json").read_text())["tasks"]["crowd"]["student"]

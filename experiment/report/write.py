@@ -139,7 +139,7 @@ def report_markdown(exp: Experiment, analyses: Sequence[TaskAnalysis],
     lines = [
         "# Transfer RL for collision avoidance: the experiment's report (third edition)", "",
         *([partial_text(exp), ""] if exp.missing else []),
-        *(["## The answer, in five lines", "",
+        *([f"## The answer, in {len(answer)} lines", "",
            "On the student alone (its greedy success; the expert never acts in it), with the "
            "rules below; each line is a row of the tables under *The student alone*.", "",
            *answer, ""] if answer else []),
