@@ -481,8 +481,9 @@ def test_a_game_whose_final_ack_came_does_not_wait_for_a_learner_that_closed():
 def test_a_prioritised_k_step_run_killed_and_resumed_is_the_same_run(tmp_path):
     """The priorities are part of the state: with prioritised replay and 3-step returns a
     SIGKILLed learner resumes to the same episodes and the same final weights, bit for bit."""
-    config = resume_config(**{"learner.dqn.priority_alpha": 0.5, "learner.dqn.n_step": 3,
-                              "total_frames": 3_000})
+    # 6,000 frames as the other resume tests: at 3,000 the 2,000 frames after the first state
+    # took less than the random stop's 1.5 s on a quiet machine, and the run ended first.
+    config = resume_config(**{"learner.dqn.priority_alpha": 0.5, "learner.dqn.n_step": 3})
     reference = tmp_path / "reference"
     train(config, reference, device="cpu", backend=BACKEND, progress=False, evaluate_after=False)
     run_dir, _, resumed_out, _ = interrupted_run(
