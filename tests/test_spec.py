@@ -53,6 +53,7 @@ def test_the_shipped_specs_are_the_experiments_of_the_kept_results():
     assert _plan_digest(PROFILES["smoke"]) == "9513b8b4a89d4123"
     assert _plan_digest(PROFILES["plateau"]) == "24f7855917a034d6"  # results/plateau-numpy
     assert _plan_digest(PROFILES["plateau-replay"]) == "6df72b6a7478ccbb"
+    assert _plan_digest(PROFILES["similar"]) == "ea417d4d7ac48a46"
     assert _plan_digest(PROFILES["pixels"]) == "d13f7bd1715ee37f"  # pixels keep one step
     assert _plan_digest(PROFILES["paper"]) == "1d1974fed293edae"
 
