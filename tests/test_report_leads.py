@@ -103,3 +103,42 @@ def test_a_title_wider_than_its_figure_is_wrapped_to_fit() -> None:
     figures.fit_titles(short)
     assert short._suptitle.get_text() == "Fig. 6 — short"
     plt.close("all")
+
+
+def _plateau_verdicts(report: str) -> tuple[list[str], list[str]]:
+    """The answer's plateau verdicts and the student table's last column, arm by arm."""
+    line = next(x for x in report.splitlines() if "**Plateau**" in x)
+    answer = [part.strip().rstrip(".") for part in line.split("points): ")[1].split(", ")]
+    table = report.split("### The student alone")[1].split("**Primary")[0]
+    rows = [r for r in table.splitlines() if r.startswith("| ") and not r.startswith("| arm ")
+            and "pts" in r]
+    return answer, [f"{r.split(' | ')[0][2:]} {r.rstrip(' |').split(': ')[-1]}" for r in rows]
+
+
+def test_the_answers_plateau_line_is_the_tables_verdict(tmp_path) -> None:
+    """The plateau line of the answer is read from the table's own tests (one computation):
+    the same verdict, arm by arm."""
+    report = write_report(make_experiment(tmp_path, FAST, seeds=(0, 1, 2)),
+                          **NUMBERS_ONLY).read_text()
+    answer, table = _plateau_verdicts(report)
+    assert len(answer) == len(table) == 6
+    assert answer == table
+
+
+def test_the_answer_states_the_change_test_it_is_given() -> None:
+    """answer_lines takes each arm's change test rather than drawing its own: a falling change
+    and a rising one are said so."""
+    from experiment.analysis.student import ArmOutcomes, StudentOutcomes
+    from experiment.report.student_text import answer_lines
+
+    def arm(name: str) -> ArmOutcomes:
+        z = np.zeros(4)
+        return ArmOutcomes(name, name, (0, 1, 2, 3), z + 0.9, z + 0.9, z + 0.5,
+                           np.zeros(4, bool), z, np.zeros(4, bool), z, z)
+
+    o = StudentOutcomes("crowd", 0, 5, {"a": arm("a"), "b": arm("b")}, {}, ())
+    rng = np.random.default_rng(0)
+    changes = {"a": mean_difference(np.array([-0.3, -0.2, -0.25, -0.35]), np.zeros(4), rng),
+               "b": mean_difference(np.array([0.3, 0.2, 0.25, 0.35]), np.zeros(4), rng)}
+    line = answer_lines(o, changes)[-1]
+    assert "a falling" in line and "b still rising" in line

@@ -57,6 +57,7 @@ def test_a_frozen_twins_weights_never_change_and_its_episodes_are_its_arms_until
             assert json.loads((learns / "learner_summary.json").read_text())["updates"] > 0
             points = [json.loads(line) for line in (twin / "eval.jsonl").open()]
             assert len(points) == 5 and {p["weights_sha256"] for p in points} == {start}
+            assert len({p["success_rate"] for p in points}) == 1  # the same layouts each time
             assert weights_digest(load_weights(twin / "checkpoints" / "final.safetensors")[1]) \
                 == start
             assert weights_digest(load_weights(learns / "checkpoints" / "final.safetensors")[1]) \
@@ -91,6 +92,10 @@ def test_the_report_leads_with_the_student_alone_and_its_twins(study):
     assert families == {"P1": "primary", "P2": "primary", "L1": "learning", "L2": "learning",
                         "S1": "secondary", "R1": "secondary", "T1": "secondary"}  # and net of
     # the twins, and the time past the teacher
-    # A twin's greedy success is the same at every point: its network never changes.
+    # A twin's greedy success is the same at every point (its network never changes and the
+    # evaluator plays the same layouts at each): its final equals its after-window mean and its
+    # last-20% change is 0, seed by seed.
     for twin in student["twins"].values():
-        assert len(set(twin["after"])) <= 2 and not any(twin["collapsed"])
+        assert twin["final"] == pytest.approx(twin["after"], abs=1e-12)
+        assert twin["change_last_20"] == pytest.approx([0.0, 0.0], abs=1e-12)
+        assert not any(twin["collapsed"])

@@ -3,15 +3,15 @@ report's five-line answer, its primary tables and the rule's error rates."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
 from experiment.analysis.claims import ALPHA, interval_text
 from experiment.runs.evaluate import wilson_interval
-from experiment.analysis.paired import mean_difference, paired_bootstrap, sign_flip_floor
+from experiment.analysis.paired import PairedTest, mean_difference, paired_bootstrap, sign_flip_floor
 from experiment.analysis.student import (
-    FELL, FLAT, PAST_TEACHER, REACHED, ArmOutcomes, Comparison, StudentOutcomes, paired_outcome,
+    FELL, FLAT, PAST_TEACHER, REACHED, Comparison, StudentOutcomes, paired_outcome,
     flat_verdict, named, power, spreads,
 )
 from experiment.report.tables import _p, table
@@ -34,12 +34,17 @@ def _verdict(c: Comparison) -> str:
     return f"**{c.verdict}** ({interval_text(c.test.interval, 'points')}, Holm p {_p(c.p_holm)})"
 
 
-def arm_rows(o: StudentOutcomes, rng: np.random.Generator, resamples: int) -> list[list[str]]:
+def arm_rows(o: StudentOutcomes, rng: np.random.Generator, resamples: int,
+             changes: dict[str, PairedTest] | None = None) -> list[list[str]]:
+    """The table's rows; each arm's last-20% change test goes into ``changes`` (by arm name) so
+    the answer states the same verdict as the table, from the same draws."""
     rows = []
     for name, a in o.arms.items():
         twin = o.twins.get(name)
         learning = paired_outcome(a, twin, "after", rng, resamples) if twin is not None else None
         change = mean_difference(a.change, np.zeros_like(a.change), rng, resamples)
+        if changes is not None:
+            changes[name] = change
         gain = a.final - a.teacher
         finite = np.isfinite(gain)
         past = (f"{np.median(a.past_teacher):,.0f} ({int(a.past_censored.sum())}/{len(a.seeds)} "
@@ -58,7 +63,8 @@ def arm_rows(o: StudentOutcomes, rng: np.random.Generator, resamples: int) -> li
 
 
 def outcomes_markdown(o: StudentOutcomes, rng: np.random.Generator, resamples: int,
-                      sims: int = 300) -> list[str]:
+                      sims: int = 300, changes: dict[str, PairedTest] | None = None
+                      ) -> list[str]:
     header = ["arm", "seeds", "final greedy success", "after the window", "teacher",
               "final − teacher", "frozen twin, final", "learning: after − twin's",
               f"collapses (≥{REACHED:.0%} then ≤{FELL:.0%})",
@@ -69,7 +75,7 @@ def outcomes_markdown(o: StudentOutcomes, rng: np.random.Generator, resamples: i
              f"never acts there). *After the window*: the {o.after_blocks} blocks that end after "
              f"the longest transfer window ({o.window:,} frames). Means over seeds with 95% "
              f"intervals; differences in percentage points.", "",
-             table(header, arm_rows(o, rng, resamples)), ""]
+             table(header, arm_rows(o, rng, resamples, changes)), ""]
     for family, title in (("primary", "Primary: ε_T-greedy against copy expert and matched "
                                       "copy expert (Holm within the family)"),
                           ("learning", "Learning: each arm against its frozen twin (Holm within "
@@ -121,8 +127,11 @@ def _rule_text(o: StudentOutcomes, rng: np.random.Generator, sims: int) -> str:
             f"differences, Bonferroni). An *undecided* row is not evidence of no difference.")
 
 
-def answer_lines(o: StudentOutcomes) -> list[str]:
-    """The report's opening answer (five lines a reader can check against the tables)."""
+def answer_lines(o: StudentOutcomes, changes: Mapping[str, PairedTest]) -> list[str]:
+    """The report's opening answer (five lines a reader can check against the tables).
+
+    ``changes``: each arm's last-20% change test as the table computed it (``arm_rows``), so the
+    plateau line and the table's last column are one verdict, not two computations."""
     arms = o.arms
     primary = named(o, "primary")
     lines = []
@@ -144,12 +153,8 @@ def answer_lines(o: StudentOutcomes) -> list[str]:
                              for a in arms.values()) + ".")
     lines.append(f"{len(lines) + 1}. **Plateau** (last 20%, flat if the change's interval is "
                  f"within ±{100 * FLAT:.0f} points): " + ", ".join(
-                     f"{a.label} {flat_verdict(_change(a))}" for a in arms.values()) + ".")
+                     f"{a.label} {flat_verdict(changes[name])}" for name, a in arms.items()) + ".")
     return lines
-
-
-def _change(a: ArmOutcomes):  # type: ignore[no-untyped-def]
-    return mean_difference(a.change, np.zeros_like(a.change), np.random.default_rng(0), 1000)
 
 
 __all__: Sequence[str] = ("outcomes_markdown", "answer_lines", "spread_markdown")

@@ -25,7 +25,7 @@ from experiment.analysis.measures import (
 )
 from experiment.analysis.claims import Claim, family_size, ordering_verdict, task_claims
 from experiment.analysis.load import Experiment, load_experiment
-from experiment.analysis.paired import paired_bootstrap
+from experiment.analysis.paired import PairedTest, paired_bootstrap
 from experiment.analysis.simulate import error_rates
 from experiment.analysis.student import StudentOutcomes, as_json as student_json, student_outcomes
 from experiment.report.student_text import answer_lines, outcomes_markdown, spread_markdown
@@ -135,7 +135,15 @@ def report_markdown(exp: Experiment, analyses: Sequence[TaskAnalysis],
                     resamples: int = 2000, sims: int = 300) -> str:
     families = {ta.task.task: family_size(claims[ta.task.task]) for ta in analyses}
     main = next((ta for ta in analyses if ta.task.role == "main"), None)
-    answer = answer_lines(students[main.task.task]) if main is not None else []
+    # The task sections first (they draw from rng in the order they are printed), so the answer
+    # above them can state the verdicts their tables computed.
+    sections: list[str] = []
+    changes: dict[str, dict[str, PairedTest]] = {}
+    for ta, names in ((ta, figure_files[ta.task.task]) for ta in analyses):
+        sections += task_section(exp, ta, names, claims, summaries, students, rng, resamples,
+                                 sims, changes.setdefault(ta.task.task, {}))
+    answer = answer_lines(students[main.task.task], changes[main.task.task]) \
+        if main is not None else []
     lines = [
         "# Transfer RL for collision avoidance: the experiment's report (third edition)", "",
         *([partial_text(exp), ""] if exp.missing else []),
@@ -160,51 +168,60 @@ def report_markdown(exp: Experiment, analyses: Sequence[TaskAnalysis],
         "Verdicts on the direction are Holm-adjusted within each task; sizes are 95% intervals "
         "and, where censoring or the resolution floor bounds them, lower or upper bounds.", "",
         experts_text(exp, analyses),
+        *sections,
     ]
-    for ta, names in ((ta, figure_files[ta.task.task]) for ta in analyses):
-        task = ta.task.task
-        lines += [f"## {task} task ({ta.task.role})", ""]
-        lines += [f"- {note}" for note in ta.notes]
-        lines += outcomes_markdown(students[task], rng, resamples, sims)
-        lines += spread_markdown(students[task], dict(ta.curves), dict(ta.twins))
-        if ta.plateau is not None and ta.random_return is not None:
-            levels = ", ".join(f"{th:.0%}: {ta.random_return + th * (ta.plateau - ta.random_return):.0f}"
-                               for th in THRESHOLDS)
-            lines += [f"Competence levels (training return): random {ta.random_return:.0f}, "
-                      f"plateau {ta.plateau:.0f} ({exp.configurations[ta.plateau_of].label}); "
-                      f"{levels}. One block (the resolution) is {exp.budget / BLOCKS:,.0f} "
-                      f"frames.", ""]
-        lines += ["### Claims: the paper's (secondary to the student's outcomes above: on the "
-                  "training return, which includes the expert's actions)", "",
-                  "Read with: the training return is the return of the *acting* policy. Under "
-                  "ε_T-greedy it includes the expert's actions (β0 = 0.9 at frame 0, falling to 0 "
-                  "at T_tran), as in the paper's Figs. 6 and 7, so claims 1 to 3 measure the "
-                  "behaviour; claim 6b (greedy success) measures the student alone.", "",
-                  claims_table(claims[task], True), ""]
-        if any(c.key.startswith("3") for c in claims[task]):
-            lines += [f"Claim 3 as a whole (3a, 3b and 3c all in the paper's direction): "
-                      f"**{ordering_verdict(claims[task])}**. Claim 4 as a whole (4a and 4b): "
-                      f"**{ordering_verdict(claims[task], ('4a', '4b'))}**.", ""]
-        lines += ["Secondary rows (each transfer period alone; unadjusted, decide nothing):", "",
-                  claims_table(claims[task], False), "",
-                  "### Every configuration", "",
-                  "Means over seeds with 95% bootstrap intervals; times are medians over seeds "
-                  "(≥: half or more of the runs censored, so the median is a lower bound).",
-                  "", summary_table(summaries[task]), ""]
-        by_expert = [(r["label"], r["final_greedy_success_by_expert"]) for r in summaries[task]
-                     if "final_greedy_success_by_expert" in r]
-        if by_expert and exp.n_experts > 1:
-            keys = sorted({k for _, d in by_expert for k in d}, key=int)
-            lines += ["Final greedy success by the expert that taught the seed (the "
-                      "between-expert spread):", "",
-                      table(["configuration", *[f"expert {k}" for k in keys]],
-                             [[label, *[pct(d.get(k)) for k in keys]] for label, d in by_expert]),
-                      ""]
-        lines += [f"![Fig. 6]({names[0]})", "", f"![Fig. 7]({names[1]})", "",
-                  f"![Fig. 8]({names[2]})", ""]
     if exp.missing:
         lines += ["## Missing runs", "", *[f"- {m}" for m in exp.missing], ""]
     return "\n".join(lines) + "\n"
+
+
+def task_section(exp: Experiment, ta: TaskAnalysis, names: Sequence[str],
+                 claims: Mapping[str, Sequence[Claim]], summaries: Mapping[str, list],  # type: ignore[type-arg]
+                 students: Mapping[str, StudentOutcomes], rng: np.random.Generator,
+                 resamples: int, sims: int, changes: dict[str, PairedTest]) -> list[str]:
+    """One task's section: the student's outcomes, spreads, the paper's claims, every
+    configuration and the figures. Fills ``changes`` with the plateau tests of its table."""
+    task = ta.task.task
+    lines = [f"## {task} task ({ta.task.role})", ""]
+    lines += [f"- {note}" for note in ta.notes]
+    lines += outcomes_markdown(students[task], rng, resamples, sims, changes)
+    lines += spread_markdown(students[task], dict(ta.curves), dict(ta.twins))
+    if ta.plateau is not None and ta.random_return is not None:
+        levels = ", ".join(f"{th:.0%}: {ta.random_return + th * (ta.plateau - ta.random_return):.0f}"
+                           for th in THRESHOLDS)
+        lines += [f"Competence levels (training return): random {ta.random_return:.0f}, "
+                  f"plateau {ta.plateau:.0f} ({exp.configurations[ta.plateau_of].label}); "
+                  f"{levels}. One block (the resolution) is {exp.budget / BLOCKS:,.0f} "
+                  f"frames.", ""]
+    lines += ["### Claims: the paper's (secondary to the student's outcomes above: on the "
+              "training return, which includes the expert's actions)", "",
+              "Read with: the training return is the return of the *acting* policy. Under "
+              "ε_T-greedy it includes the expert's actions (β0 = 0.9 at frame 0, falling to 0 "
+              "at T_tran), as in the paper's Figs. 6 and 7, so claims 1 to 3 measure the "
+              "behaviour; claim 6b (greedy success) measures the student alone.", "",
+              claims_table(claims[task], True), ""]
+    if any(c.key.startswith("3") for c in claims[task]):
+        lines += [f"Claim 3 as a whole (3a, 3b and 3c all in the paper's direction): "
+                  f"**{ordering_verdict(claims[task])}**. Claim 4 as a whole (4a and 4b): "
+                  f"**{ordering_verdict(claims[task], ('4a', '4b'))}**.", ""]
+    lines += ["Secondary rows (each transfer period alone; unadjusted, decide nothing):", "",
+              claims_table(claims[task], False), "",
+              "### Every configuration", "",
+              "Means over seeds with 95% bootstrap intervals; times are medians over seeds "
+              "(≥: half or more of the runs censored, so the median is a lower bound).",
+              "", summary_table(summaries[task]), ""]
+    by_expert = [(r["label"], r["final_greedy_success_by_expert"]) for r in summaries[task]
+                 if "final_greedy_success_by_expert" in r]
+    if by_expert and exp.n_experts > 1:
+        keys = sorted({k for _, d in by_expert for k in d}, key=int)
+        lines += ["Final greedy success by the expert that taught the seed (the "
+                  "between-expert spread):", "",
+                  table(["configuration", *[f"expert {k}" for k in keys]],
+                         [[label, *[pct(d.get(k)) for k in keys]] for label, d in by_expert]),
+                  ""]
+    lines += [f"![Fig. 6]({names[0]})", "", f"![Fig. 7]({names[1]})", "",
+              f"![Fig. 8]({names[2]})", ""]
+    return lines
 
 
 def partial_text(exp: Experiment) -> str:
