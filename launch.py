@@ -5,7 +5,7 @@ This file declares the commands of a run's processes (``train``, ``learner``, ``
 ``evaluator``) and two small tools (``keys``, ``config-diff``); the other commands are declared
 beside their work and added at the end: ``evaluate``, ``plot`` and ``demo``
 (``experiment/tools.py``), ``bench`` (``benchmarks/cli.py``), ``replay``
-(``experiment/runs/video.py``), ``experiment``, ``report`` and ``conformance``
+(``experiment/runs/video.py``), ``experiment``, ``report``, ``ablation`` and ``conformance``
 (``experiment/commands.py``). The options several commands share, and how a command fails, are in
 ``experiment/options.py``; what the config options resolve to, and the process settings a command
 hands on, in ``experiment/runs/settings.py``. A command imports its work only when it runs, so
@@ -25,7 +25,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import click  # noqa: E402
 
 from benchmarks.cli import bench  # noqa: E402
-from experiment.commands import conformance, experiment, report  # noqa: E402
+from experiment.commands import ablation, conformance, experiment, report  # noqa: E402
 from experiment.options import (  # noqa: E402
     Commands, backend_option, build_security, config_options, device_option, fail,
     game_refused, insecure_option, key_path, no_auth_option, portable_kernels_option,
@@ -355,6 +355,7 @@ cli.add_command(bench)  # benchmarks/cli.py
 cli.add_command(conformance)  # experiment/commands.py
 cli.add_command(experiment)
 cli.add_command(report)
+cli.add_command(ablation)  # experiment/commands.py
 cli.add_command(replay)  # experiment/runs/video.py
 cli.add_command(evaluate)  # experiment/tools.py
 cli.add_command(plot)

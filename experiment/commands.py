@@ -1,8 +1,9 @@
-"""``launch.py experiment``, ``report`` and ``conformance``: the commands beside a run's own
-processes. ``experiment`` runs the paper's experiment (``experiment/experiment.py``) and writes
-its report; ``report`` writes the report again from what an experiment directory holds
-(``experiment/report/write.py``); ``conformance`` checks another implementation's learner or game
-against the protocol (``protocol/conformance/``). Each imports its work only when it runs."""
+"""``launch.py experiment``, ``report``, ``ablation`` and ``conformance``: the commands beside a
+run's own processes. ``experiment`` runs the paper's experiment (``experiment/experiment.py``) and
+writes its report; ``report`` writes the report again from what an experiment directory holds
+(``experiment/report/write.py``); ``ablation`` reads one kept result's arms against another's,
+seed by seed (``experiment/report/ablation_text.py``); ``conformance`` checks another
+implementation's learner or game against the protocol (``protocol/conformance/``). Each imports its work only when it runs."""
 
 from __future__ import annotations
 
@@ -168,6 +169,51 @@ def report(exp_dir, resamples, out, force) -> None:  # type: ignore[no-untyped-d
     holds (REPORT.md, metrics.json). A report is never replaced by one of fewer runs (a kept
     result directory holds no runs) unless --force."""
     _write_report(exp_dir, resamples, out, force)
+
+
+def _pair(ctx, param, values):  # type: ignore[no-untyped-def]
+    pairs = []
+    for value in values:
+        base, sep, variant = value.partition("=")
+        if not (sep and base and variant):
+            raise click.BadParameter(f"{value!r} is not BASE_ARM=VARIANT_ARM", ctx, param)
+        pairs.append((base, variant))
+    return pairs
+
+
+@click.command(short_help="An ablation: a result's arms against another result's, by seed.")
+@click.argument("base_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("variant_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--pair", "pairs", multiple=True, required=True, callback=_pair,
+              metavar="BASE_ARM=VARIANT_ARM",
+              help="A configuration of BASE_DIR and the one of VARIANT_DIR that changes it, "
+                   "e.g. bootstrap=bootstrap_replay_1pct; repeatable (one family, Holm).")
+@click.option("--task", default=None, help="The task (default: BASE_DIR's main task).")
+@click.option("--resamples", type=click.IntRange(min=100), default=2000, show_default=True,
+              help="Bootstrap resamples per interval.")
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="The markdown file to write (default: VARIANT_DIR/ABLATION.md).")
+def ablation(base_dir, variant_dir, pairs, task, resamples, out) -> None:  # type: ignore[no-untyped-def]
+    """Each --pair's variant arm (VARIANT_DIR) against its base arm (BASE_DIR), seed by seed:
+    greedy success final and after the transfer window, sign-flip tests with Holm, and each
+    side's collapses and plateau. Both are result directories (experiment.json, metrics.json,
+    as `report` writes them, so kept results under results/ will do); refused unless every
+    paired seed has the same expert, budget and transfer window on both sides."""
+    from experiment.analysis.ablation import AblationRefused
+    from experiment.report.ablation_text import write_ablation
+
+    command = "python launch.py ablation " + " ".join(
+        [str(base_dir), str(variant_dir), *[f"--pair {b}={v}" for b, v in pairs],
+         *([f"--task {task}"] if task else []),
+         *([f"--resamples {resamples}"] if resamples != 2000 else []),
+         *([f"--out {out}"] if out else [])])
+    try:
+        path = write_ablation(base_dir, variant_dir, pairs,
+                              out or Path(variant_dir) / "ABLATION.md", task=task,
+                              resamples=resamples, command=command)
+    except AblationRefused as exc:
+        fail(f"ablation: {exc}")
+    click.echo(f"ablation: {path}")
 
 
 @click.group(short_help="Check a learner or game endpoint against the protocol.")

@@ -1,0 +1,180 @@
+"""An ablation read across two kept results: each variant arm against the base arm it changes,
+seed by seed (issue 26, item 4: the replay share of a run).
+
+Both sides are result directories as ``report`` writes them (``experiment.json`` and
+``metrics.json``), so the comparison is made from what ``results/`` keeps, without the runs. The
+pairing is sound only when a seed means the same thing on both sides: the same task, budget and
+transfer window, the same seed → expert map and the same expert weights for every paired seed.
+:func:`load_pairs` checks each of these and refuses, naming the first that differs.
+
+Outcomes are the student's (``experiment/analysis/student.py``): greedy success over the last 10%
+(*final*) and after the longest transfer window (*after*), per seed. The family is every
+pair × {final, after}: sign-flip tests of the paired per-seed differences (variant − base), Holm
+within the family, the verdict rule of the report. Collapses (with Wilson intervals) and the
+flatness of the last 20% are read on each side and decide nothing.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from experiment.analysis.paired import PairedTest, holm, mean_difference
+from experiment.analysis.student import Comparison
+
+OUTCOMES = ("final", "after")
+
+
+class AblationRefused(Exception):
+    """The two results cannot be paired seed by seed (the message says why)."""
+
+
+@dataclass(frozen=True)
+class Side:
+    """One arm of one result: its per-seed student outcomes, restricted to the paired seeds."""
+
+    result: str  # the result directory's name
+    name: str  # the configuration
+    label: str
+    seeds: tuple[int, ...]
+    final: np.ndarray
+    after: np.ndarray
+    collapsed: np.ndarray
+    change: np.ndarray  # last 10% − the 10% before it
+
+
+@dataclass(frozen=True)
+class Pair:
+    base: Side
+    variant: Side
+
+
+@dataclass(frozen=True)
+class Ablation:
+    task: str
+    base_dir: Path
+    variant_dir: Path
+    budget: int
+    window: int
+    pairs: tuple[Pair, ...]
+    comparisons: tuple[Comparison, ...]  # family "ablation", Holm-adjusted
+    changes: Mapping[str, tuple[PairedTest, PairedTest]]  # variant name -> (base's, variant's)
+
+
+def _read(directory: Path, name: str) -> dict:  # type: ignore[type-arg]
+    path = Path(directory) / name
+    try:
+        value = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise AblationRefused(f"{path} does not exist: is {directory} a result directory "
+                              "(written by `python launch.py report`)?") from None
+    except ValueError as exc:
+        raise AblationRefused(f"{path} is not JSON: {exc}") from None
+    if not isinstance(value, dict):
+        raise AblationRefused(f"{path} is not a JSON object")
+    return value
+
+
+def _experts(spec: dict, seeds: Sequence[int]) -> dict[int, str]:  # type: ignore[type-arg]
+    """seed -> the weights digest of the expert that taught it."""
+    experts = spec.get("experts") or []
+    if not experts:
+        raise AblationRefused("experiment.json names no experts")
+    digests = [(e.get("eval") or {}).get("weights_sha256") for e in experts]
+    if spec.get("expert_of_seed", "seed % n") not in ("seed % n", f"seed % {len(experts)}"):
+        raise AblationRefused(f"unknown seed → expert map {spec.get('expert_of_seed')!r}")
+    return {s: digests[s % len(experts)] for s in seeds}
+
+
+def _side(result: Path, student: dict, name: str, seeds: Sequence[int]) -> Side:  # type: ignore[type-arg]
+    arms = student.get("arms", {})
+    if name not in arms:
+        raise AblationRefused(f"{result} has no arm {name!r} (it has: {', '.join(arms)})")
+    arm = arms[name]
+    where = [list(arm["seeds"]).index(s) for s in seeds]
+
+    def at(key: str) -> np.ndarray:
+        return np.asarray(arm[key], dtype=float)[where]
+
+    return Side(Path(result).name, name, arm.get("label", name), tuple(seeds), at("final"),
+                at("after"), np.asarray(arm["collapsed"], dtype=bool)[where],
+                at("change_last_20"))
+
+
+def load_pairs(base_dir: Path, variant_dir: Path, pairs: Sequence[tuple[str, str]],
+               task: str | None = None) -> tuple[str, int, int, list[Pair]]:
+    """The paired sides of (base arm, variant arm) on ``task`` (default: the base's main task):
+    returns (task, budget, window, pairs); :class:`AblationRefused` if a seed would not mean
+    the same on both sides."""
+    if not pairs:
+        raise AblationRefused("no pair given (BASE_ARM=VARIANT_ARM)")
+    specs = [_read(d, "experiment.json") for d in (base_dir, variant_dir)]
+    metrics = [_read(d, "metrics.json") for d in (base_dir, variant_dir)]
+    if task is None:
+        task = next((t for t, v in metrics[0].get("tasks", {}).items()
+                     if v.get("role") == "main"), None)
+    students = []
+    for d, m in zip((base_dir, variant_dir), metrics):
+        t = m.get("tasks", {}).get(task)
+        if not t or "student" not in t:
+            raise AblationRefused(f"{d} has no student outcomes on task {task!r} (a report of "
+                                  "the third edition or later)")
+        students.append(t["student"])
+    for key in ("budget_frames", "frame_scale", "backend"):
+        a, b = (s.get(key) for s in specs)
+        if a != b:
+            raise AblationRefused(f"the two results differ in {key}: {a} against {b}")
+    windows = [s["window_frames"] for s in students]
+    if windows[0] != windows[1]:
+        raise AblationRefused(f"the longest transfer windows differ ({windows[0]:,} against "
+                              f"{windows[1]:,} frames): 'after' would not be the same blocks")
+    out = []
+    for base_arm, variant_arm in pairs:
+        seeds_of = [set(s.get("arms", {}).get(n, {}).get("seeds", []))
+                    for s, n in zip(students, (base_arm, variant_arm))]
+        seeds = sorted(seeds_of[0] & seeds_of[1])
+        if len(seeds) < 2:
+            for d, s, n in zip((base_dir, variant_dir), students, (base_arm, variant_arm)):
+                _side(d, s, n, [])  # names a missing arm first
+            raise AblationRefused(f"{base_arm} and {variant_arm} share {len(seeds)} seed(s); "
+                                  "a paired test needs two")
+        experts = [_experts(s, seeds) for s in specs]
+        for seed in seeds:
+            if experts[0][seed] != experts[1][seed] or experts[0][seed] is None:
+                raise AblationRefused(f"seed {seed} learned from different experts (weights "
+                                      f"{str(experts[0][seed])[:12]} against "
+                                      f"{str(experts[1][seed])[:12]}): the seeds do not pair")
+        out.append(Pair(_side(base_dir, students[0], base_arm, seeds),
+                        _side(variant_dir, students[1], variant_arm, seeds)))
+    return task, int(specs[0]["budget_frames"]), int(windows[0]), out
+
+
+def ablation(base_dir: Path, variant_dir: Path, pairs: Sequence[tuple[str, str]],
+             rng: np.random.Generator, resamples: int = 2000,
+             task: str | None = None) -> Ablation:
+    """Every variant − base comparison on final and after, Holm within the family."""
+    task, budget, window, paired = load_pairs(base_dir, variant_dir, pairs, task)
+    tests, changes = [], {}
+    for p in paired:
+        for outcome in OUTCOMES:
+            test = mean_difference(getattr(p.variant, outcome), getattr(p.base, outcome), rng,
+                                   resamples)
+            tests.append(Comparison(f"A{len(tests) + 1}",
+                                    f"{p.variant.label} − {p.base.label}: {outcome}", test,
+                                    family="ablation", arm=p.variant.name, control=p.base.name,
+                                    outcome=outcome))
+        changes[p.variant.name] = tuple(
+            mean_difference(s.change, np.zeros_like(s.change), rng, resamples)
+            for s in (p.base, p.variant))
+    adjusted = holm([c.test.p for c in tests])
+    comparisons = tuple(Comparison(c.key, c.what, c.test, p, c.family, c.arm, c.control,
+                                   c.outcome) for c, p in zip(tests, adjusted))
+    return Ablation(task, Path(base_dir), Path(variant_dir), budget, window, tuple(paired),
+                    comparisons, changes)
+
+
+__all__: Sequence[str] = ("Ablation", "AblationRefused", "Pair", "Side", "ablation", "load_pairs")

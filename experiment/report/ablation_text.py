@@ -1,0 +1,83 @@
+"""An ablation across two kept results as markdown (``experiment/analysis/ablation.py`` computes
+it): a lead line per variant, the paired table with Holm-adjusted verdicts, and each side's
+collapses and plateau, for ``python launch.py ablation``."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from experiment.analysis.ablation import Ablation, ablation
+from experiment.analysis.claims import ALPHA, interval_text
+from experiment.analysis.paired import paired_bootstrap, sign_flip_floor
+from experiment.analysis.student import FELL, FLAT, REACHED, flat_verdict
+from experiment.report.tables import _p, table
+from experiment.runs.evaluate import wilson_interval
+
+
+def _mean(values: np.ndarray, rng: np.random.Generator, resamples: int) -> str:
+    i = paired_bootstrap([values], lambda v: float(np.mean(v)), rng, resamples)
+    return f"{100 * i.estimate:.1f}% [{100 * i.low:.1f}, {100 * i.high:.1f}]"
+
+
+def _rate(k: int, n: int) -> str:
+    low, high = wilson_interval(k, n)
+    return f"{k}/{n} [{100 * low:.0f}, {100 * high:.0f}%]"
+
+
+def ablation_markdown(a: Ablation, rng: np.random.Generator, resamples: int,
+                      command: str = "") -> str:
+    seeds = max(len(p.base.seeds) for p in a.pairs)
+    family = len(a.comparisons)
+    base, variant = a.base_dir.name, a.variant_dir.name
+    lines = [f"# Ablation: {variant} against {base} ({a.task})", "",
+             f"Each arm of `{variant}` against the arm of `{base}` it changes, seed by seed (the "
+             f"same seeds, experts and layouts on both sides; checked from the two "
+             f"experiment.json). Budget {a.budget:,} frames; *after*: the blocks that end after "
+             f"the longest transfer window ({a.window:,} frames). Greedy success of the "
+             f"student's own network; differences in percentage points, variant − base, 95% "
+             f"intervals; sign-flip tests, Holm over the {family} tests." + (
+                 f" Made by `{command}`." if command else ""), ""]
+    for p in a.pairs:
+        cs = [c for c in a.comparisons if c.arm == p.variant.name]
+        lines.append(f"- **{p.variant.label}** against **{p.base.label}** "
+                     f"({len(p.base.seeds)} seeds): " + "; ".join(
+                         f"{c.outcome} **{c.verdict}** ({interval_text(c.test.interval, 'points')},"
+                         f" Holm p {_p(c.p_holm)})" for c in cs) + ".")
+    lines += ["", table(["#", "comparison", "estimate [95% CI]", "p (raw / Holm)", "verdict"],
+                        [[c.key, c.what, interval_text(c.test.interval, "points"),
+                          f"{_p(c.test.p)} / {_p(c.p_holm)}", f"**{c.verdict}**"]
+                         for c in a.comparisons]), ""]
+    rows = []
+    for p in a.pairs:
+        for side, change in zip((p.base, p.variant), a.changes[p.variant.name]):
+            rows.append([f"{side.label} (`{side.result}`)", str(len(side.seeds)),
+                         _mean(side.final, rng, resamples), _mean(side.after, rng, resamples),
+                         _rate(int(side.collapsed.sum()), len(side.seeds)),
+                         f"{interval_text(change.interval, 'points')}: {flat_verdict(change)}"])
+    lines += ["Each side (unadjusted; decides nothing):", "",
+              table(["arm", "seeds", "final greedy success", "after the window",
+                     f"collapses (≥{REACHED:.0%} then ≤{FELL:.0%})",
+                     f"last 20%: change (flat within ±{100 * FLAT:.0f} pts)"], rows), "",
+              f"_The rule:_ at {seeds} seeds the exact sign-flip test's smallest p is "
+              f"{sign_flip_floor(seeds):.2g}, and Holm's strictest threshold over the {family} "
+              f"tests is {ALPHA / family:.2g}; under no difference the chance of any false call "
+              f"is at most {ALPHA:.0%}. An *undecided* row is not evidence of no difference.", ""]
+    return "\n".join(lines)
+
+
+def write_ablation(base_dir: Path, variant_dir: Path, pairs: Sequence[tuple[str, str]],
+                   out: Path, *, task: str | None = None, resamples: int = 2000, seed: int = 0,
+                   command: str = "") -> Path:
+    """Compare, write ``out`` (markdown) and return it."""
+    rng = np.random.default_rng(seed)
+    a = ablation(base_dir, variant_dir, pairs, rng, resamples, task)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(ablation_markdown(a, rng, resamples, command))
+    return out
+
+
+__all__: Sequence[str] = ("ablation_markdown", "write_ablation")
