@@ -11,20 +11,10 @@ import numpy as np
 
 from experiment.analysis.ablation import Ablation, ablation
 from experiment.analysis.claims import ALPHA, interval_text
-from experiment.analysis.paired import paired_bootstrap, sign_flip_floor
+from experiment.analysis.paired import sign_flip_floor
 from experiment.analysis.student import FELL, FLAT, REACHED, flat_verdict
+from experiment.report.student_text import _mean, _rate
 from experiment.report.tables import _p, table
-from experiment.runs.evaluate import wilson_interval
-
-
-def _mean(values: np.ndarray, rng: np.random.Generator, resamples: int) -> str:
-    i = paired_bootstrap([values], lambda v: float(np.mean(v)), rng, resamples)
-    return f"{100 * i.estimate:.1f}% [{100 * i.low:.1f}, {100 * i.high:.1f}]"
-
-
-def _rate(k: int, n: int) -> str:
-    low, high = wilson_interval(k, n)
-    return f"{k}/{n} [{100 * low:.0f}, {100 * high:.0f}%]"
 
 
 def ablation_markdown(a: Ablation, rng: np.random.Generator, resamples: int,
