@@ -17,7 +17,7 @@ flatness of the last 20% are read on each side and decide nothing.
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -51,6 +51,7 @@ class Side:
 class Pair:
     base: Side
     variant: Side
+    dropped: tuple[int, ...] = ()  # seeds of either side left out: not on both, or not finite
 
 
 @dataclass(frozen=True)
@@ -61,8 +62,13 @@ class Ablation:
     budget: int
     window: int
     pairs: tuple[Pair, ...]
-    comparisons: tuple[Comparison, ...]  # family "ablation", Holm-adjusted
-    changes: Mapping[str, tuple[PairedTest, PairedTest]]  # variant name -> (base's, variant's)
+    comparisons: tuple[Comparison, ...]  # family "ablation", Holm-adjusted; final and after of
+    # pairs[0], then of pairs[1], ...
+    changes: tuple[tuple[PairedTest, PairedTest], ...]  # per pair: (base's, variant's)
+
+    def of(self, i: int) -> tuple[Comparison, ...]:
+        """The comparisons of pair ``i``."""
+        return self.comparisons[len(OUTCOMES) * i:len(OUTCOMES) * (i + 1)]
 
 
 def _read(directory: Path, name: str) -> dict:  # type: ignore[type-arg]
@@ -95,14 +101,30 @@ def _side(result: Path, student: dict, name: str, seeds: Sequence[int]) -> Side:
     if name not in arms:
         raise AblationRefused(f"{result} has no arm {name!r} (it has: {', '.join(arms)})")
     arm = arms[name]
-    where = [list(arm["seeds"]).index(s) for s in seeds]
+    try:
+        where = [list(arm["seeds"]).index(s) for s in seeds]
 
-    def at(key: str) -> np.ndarray:
-        return np.asarray(arm[key], dtype=float)[where]
+        def at(key: str) -> np.ndarray:
+            return np.asarray([np.nan if v is None else v for v in arm[key]], dtype=float)[where]
 
-    return Side(Path(result).name, name, arm.get("label", name), tuple(seeds), at("final"),
-                at("after"), np.asarray(arm["collapsed"], dtype=bool)[where],
-                at("change_last_20"))
+        return Side(Path(result).name, name, arm.get("label", name), tuple(seeds), at("final"),
+                    at("after"), np.asarray(arm["collapsed"], dtype=bool)[where],
+                    at("change_last_20"))
+    except KeyError as exc:
+        raise AblationRefused(f"{result}/metrics.json: arm {name!r} has no {exc} (a report of "
+                              "the third edition or later)") from None
+    except (TypeError, ValueError, IndexError) as exc:
+        raise AblationRefused(f"{result}/metrics.json: arm {name!r} is malformed: {exc}") from None
+
+
+def _finite(student: dict, name: str) -> set[int]:  # type: ignore[type-arg]
+    """The seeds of arm ``name`` whose final and after are numbers."""
+    arm = student.get("arms", {}).get(name, {})
+    try:
+        return {s for s, f, a in zip(arm["seeds"], arm["final"], arm["after"])
+                if f is not None and a is not None and np.isfinite(f) and np.isfinite(a)}
+    except (KeyError, TypeError):
+        return set()
 
 
 def load_pairs(base_dir: Path, variant_dir: Path, pairs: Sequence[tuple[str, str]],
@@ -116,7 +138,9 @@ def load_pairs(base_dir: Path, variant_dir: Path, pairs: Sequence[tuple[str, str
     metrics = [_read(d, "metrics.json") for d in (base_dir, variant_dir)]
     if task is None:
         task = next((t for t, v in metrics[0].get("tasks", {}).items()
-                     if v.get("role") == "main"), None)
+                     if isinstance(v, dict) and v.get("role") == "main"), None)
+        if task is None:
+            raise AblationRefused(f"{base_dir} has no main task: name one with --task")
     students = []
     for d, m in zip((base_dir, variant_dir), metrics):
         t = m.get("tasks", {}).get(task)
@@ -124,24 +148,37 @@ def load_pairs(base_dir: Path, variant_dir: Path, pairs: Sequence[tuple[str, str
             raise AblationRefused(f"{d} has no student outcomes on task {task!r} (a report of "
                                   "the third edition or later)")
         students.append(t["student"])
-    for key in ("budget_frames", "frame_scale", "backend"):
+    for key in ("budget_frames", "frame_scale", "backend", "eval_points"):
         a, b = (s.get(key) for s in specs)
         if a != b:
             raise AblationRefused(f"the two results differ in {key}: {a} against {b}")
-    windows = [s["window_frames"] for s in students]
+    levels = [next((t.get("levels") for t in s.get("tasks", []) if t.get("task") == task), None)
+              for s in specs]
+    for key in ("layout_seed", "episodes", "straight_success_rate", "random_success_rate"):
+        a, b = ((lv or {}).get(key) for lv in levels)
+        if a != b:  # the task's layouts, or the task itself, differ under the same name
+            raise AblationRefused(f"task {task} differs between the two results: its {key} "
+                                  f"is {a} against {b}")
+    try:
+        windows = [int(s["window_frames"]) for s in students]
+    except (KeyError, TypeError, ValueError):
+        raise AblationRefused("a metrics.json has no window_frames for its student outcomes "
+                              "(a report of the third edition or later)") from None
     if windows[0] != windows[1]:
         raise AblationRefused(f"the longest transfer windows differ ({windows[0]:,} against "
                               f"{windows[1]:,} frames): 'after' would not be the same blocks")
     out = []
     for base_arm, variant_arm in pairs:
-        seeds_of = [set(s.get("arms", {}).get(n, {}).get("seeds", []))
+        for d, s, n in zip((base_dir, variant_dir), students, (base_arm, variant_arm)):
+            _side(d, s, n, [])  # a missing or malformed arm is named first
+        seeds_of = [set(s["arms"][n].get("seeds", []))
                     for s, n in zip(students, (base_arm, variant_arm))]
-        seeds = sorted(seeds_of[0] & seeds_of[1])
+        finite = [_finite(s, n) for s, n in zip(students, (base_arm, variant_arm))]
+        seeds = sorted(seeds_of[0] & seeds_of[1] & finite[0] & finite[1])
+        dropped = tuple(sorted((seeds_of[0] | seeds_of[1]) - set(seeds)))
         if len(seeds) < 2:
-            for d, s, n in zip((base_dir, variant_dir), students, (base_arm, variant_arm)):
-                _side(d, s, n, [])  # names a missing arm first
-            raise AblationRefused(f"{base_arm} and {variant_arm} share {len(seeds)} seed(s); "
-                                  "a paired test needs two")
+            raise AblationRefused(f"{base_arm} and {variant_arm} share {len(seeds)} seed(s) "
+                                  "with numbers on both sides; a paired test needs two")
         experts = [_experts(s, seeds) for s in specs]
         for seed in seeds:
             if experts[0][seed] != experts[1][seed] or experts[0][seed] is None:
@@ -149,7 +186,7 @@ def load_pairs(base_dir: Path, variant_dir: Path, pairs: Sequence[tuple[str, str
                                       f"{str(experts[0][seed])[:12]} against "
                                       f"{str(experts[1][seed])[:12]}): the seeds do not pair")
         out.append(Pair(_side(base_dir, students[0], base_arm, seeds),
-                        _side(variant_dir, students[1], variant_arm, seeds)))
+                        _side(variant_dir, students[1], variant_arm, seeds), dropped))
     return task, int(specs[0]["budget_frames"]), int(windows[0]), out
 
 
@@ -158,7 +195,7 @@ def ablation(base_dir: Path, variant_dir: Path, pairs: Sequence[tuple[str, str]]
              task: str | None = None) -> Ablation:
     """Every variant − base comparison on final and after, Holm within the family."""
     task, budget, window, paired = load_pairs(base_dir, variant_dir, pairs, task)
-    tests, changes = [], {}
+    tests, changes = [], []
     for p in paired:
         for outcome in OUTCOMES:
             test = mean_difference(getattr(p.variant, outcome), getattr(p.base, outcome), rng,
@@ -167,14 +204,13 @@ def ablation(base_dir: Path, variant_dir: Path, pairs: Sequence[tuple[str, str]]
                                     f"{p.variant.label} − {p.base.label}: {outcome}", test,
                                     family="ablation", arm=p.variant.name, control=p.base.name,
                                     outcome=outcome))
-        changes[p.variant.name] = tuple(
-            mean_difference(s.change, np.zeros_like(s.change), rng, resamples)
-            for s in (p.base, p.variant))
+        changes.append(tuple(mean_difference(s.change, np.zeros_like(s.change), rng, resamples)
+                             for s in (p.base, p.variant)))
     adjusted = holm([c.test.p for c in tests])
     comparisons = tuple(Comparison(c.key, c.what, c.test, p, c.family, c.arm, c.control,
                                    c.outcome) for c, p in zip(tests, adjusted))
     return Ablation(task, Path(base_dir), Path(variant_dir), budget, window, tuple(paired),
-                    comparisons, changes)
+                    comparisons, tuple(changes))  # type: ignore[arg-type]
 
 
 __all__: Sequence[str] = ("Ablation", "AblationRefused", "Pair", "Side", "ablation", "load_pairs")

@@ -77,7 +77,7 @@ def sign_flip_p(differences: np.ndarray, rng: np.random.Generator) -> float:
     difference the two runs of a seed are exchangeable, so each difference's sign is a coin.
     Exact (every pattern, the observed one among them) up to ``EXACT_UP_TO`` seeds."""
     d = np.asarray(differences, dtype=float)
-    if d.size == 0:
+    if d.size == 0 or not np.all(np.isfinite(d)):  # a NaN would compare false: p 0, not "none"
         return float("nan")
     observed = abs(d.mean())
     patterns = sign_patterns(d.size, rng)

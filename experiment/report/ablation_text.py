@@ -19,42 +19,45 @@ from experiment.report.tables import _p, table
 
 def ablation_markdown(a: Ablation, rng: np.random.Generator, resamples: int,
                       command: str = "") -> str:
-    seeds = max(len(p.base.seeds) for p in a.pairs)
-    family = len(a.comparisons)
+    family = sum(np.isfinite(c.test.p) for c in a.comparisons)
     base, variant = a.base_dir.name, a.variant_dir.name
     lines = [f"# Ablation: {variant} against {base} ({a.task})", "",
-             f"Each arm of `{variant}` against the arm of `{base}` it changes, seed by seed (the "
-             f"same seeds, experts and layouts on both sides; checked from the two "
-             f"experiment.json). Budget {a.budget:,} frames; *after*: the blocks that end after "
-             f"the longest transfer window ({a.window:,} frames). Greedy success of the "
-             f"student's own network; differences in percentage points, variant − base, 95% "
-             f"intervals; sign-flip tests, Holm over the {family} tests." + (
+             f"Each arm of `{variant}` against the arm of `{base}` it changes, seed by seed. "
+             f"Checked from the two experiment.json before any number: the same task layouts, "
+             f"budget ({a.budget:,} frames), frame scale, backend, evaluation points and "
+             f"transfer window, and the same expert weights for every paired seed. *After*: the "
+             f"blocks that end after the longest transfer window ({a.window:,} frames). Greedy "
+             f"success of the student's own network; differences in percentage points, variant "
+             f"− base, 95% intervals; sign-flip tests, Holm over the {family} tests." + (
                  f" Made by `{command}`." if command else ""), ""]
-    for p in a.pairs:
-        cs = [c for c in a.comparisons if c.arm == p.variant.name]
+    for i, p in enumerate(a.pairs):
+        left_out = f"; seeds {', '.join(map(str, p.dropped))} left out (not on both sides with " \
+                   "numbers)" if p.dropped else ""
         lines.append(f"- **{p.variant.label}** against **{p.base.label}** "
-                     f"({len(p.base.seeds)} seeds): " + "; ".join(
+                     f"({len(p.base.seeds)} seeds{left_out}): " + "; ".join(
                          f"{c.outcome} **{c.verdict}** ({interval_text(c.test.interval, 'points')},"
-                         f" Holm p {_p(c.p_holm)})" for c in cs) + ".")
+                         f" Holm p {_p(c.p_holm)})" for c in a.of(i)) + ".")
     lines += ["", table(["#", "comparison", "estimate [95% CI]", "p (raw / Holm)", "verdict"],
                         [[c.key, c.what, interval_text(c.test.interval, "points"),
                           f"{_p(c.test.p)} / {_p(c.p_holm)}", f"**{c.verdict}**"]
                          for c in a.comparisons]), ""]
     rows = []
-    for p in a.pairs:
-        for side, change in zip((p.base, p.variant), a.changes[p.variant.name]):
+    for p, pair_changes in zip(a.pairs, a.changes):
+        for side, change in zip((p.base, p.variant), pair_changes):
             rows.append([f"{side.label} (`{side.result}`)", str(len(side.seeds)),
                          _mean(side.final, rng, resamples), _mean(side.after, rng, resamples),
                          _rate(int(side.collapsed.sum()), len(side.seeds)),
                          f"{interval_text(change.interval, 'points')}: {flat_verdict(change)}"])
+    seeds = sorted({len(p.base.seeds) for p in a.pairs})
+    floors = ", ".join(f"{sign_flip_floor(n):.2g} at {n} seeds" for n in seeds)
     lines += ["Each side (unadjusted; decides nothing):", "",
               table(["arm", "seeds", "final greedy success", "after the window",
                      f"collapses (≥{REACHED:.0%} then ≤{FELL:.0%})",
                      f"last 20%: change (flat within ±{100 * FLAT:.0f} pts)"], rows), "",
-              f"_The rule:_ at {seeds} seeds the exact sign-flip test's smallest p is "
-              f"{sign_flip_floor(seeds):.2g}, and Holm's strictest threshold over the {family} "
-              f"tests is {ALPHA / family:.2g}; under no difference the chance of any false call "
-              f"is at most {ALPHA:.0%}. An *undecided* row is not evidence of no difference.", ""]
+              f"_The rule:_ the exact sign-flip test's smallest p is {floors}, and Holm's "
+              f"strictest threshold over the {family} tests is {ALPHA / max(family, 1):.2g}; "
+              f"under no difference the chance of any false call is at most {ALPHA:.0%}. An "
+              f"*undecided* row is not evidence of no difference.", ""]
     return "\n".join(lines)
 
 
