@@ -283,6 +283,8 @@ def test_a_report_is_never_replaced_by_one_of_fewer_runs(tmp_path: Path) -> None
     metrics_before = (exp / "metrics.json").read_text()
     write_report(exp, **NUMBERS_ONLY, out_dir=other)
     assert (other / "REPORT.md").is_file() and (exp / "metrics.json").read_text() == metrics_before
+    # ... with the experiment's manifest beside it (a kept result names its command and experts)
+    assert (other / "experiment.json").read_bytes() == (exp / "experiment.json").read_bytes()
     # fewer runs than before is refused in the experiment directory too, unless forced
     for done in (exp / "runs" / "target" / "bootstrap").glob("seed_*/DONE"):
         done.unlink()

@@ -270,7 +270,12 @@ def write_report(exp_dir: Path, *, resamples: int = 2000, seed: int = 0, sims: i
                 f"{found}: not replacing it (is this a kept result rather than an experiment "
                 f"directory with its runs?). Write elsewhere with --out DIR, or --force.")
     out.mkdir(parents=True, exist_ok=True)
-    if out != exp.exp_dir:
+    if out.resolve() != exp.exp_dir.resolve():
+        # A report written elsewhere (a kept result) carries the experiment's manifest: the
+        # command, experts and levels it was made from (what `ablation` checks seeds against).
+        manifest = exp.exp_dir / "experiment.json"
+        if manifest.is_file():
+            (out / "experiment.json").write_bytes(manifest.read_bytes())
         exp = replace(exp, exp_dir=out)  # figures and files go there; the runs were read above
     rng = np.random.default_rng(seed)
     analyses = [analyse_task(exp, t) for t in exp.tasks]
