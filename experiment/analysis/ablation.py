@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +35,7 @@ class AblationRefused(Exception):
 
 @dataclass(frozen=True)
 class Side:
-    """One arm of one result: its per-seed student outcomes, restricted to the paired seeds."""
+    """One arm of one result: its per-seed student outcomes (in a Pair: the paired seeds')."""
 
     result: str  # the result directory's name
     name: str  # the configuration
@@ -45,6 +45,18 @@ class Side:
     after: np.ndarray
     collapsed: np.ndarray
     change: np.ndarray  # last 10% − the 10% before it
+
+    def numbered(self) -> set[int]:
+        """The seeds whose final and after are numbers."""
+        ok = np.isfinite(self.final) & np.isfinite(self.after)
+        return {s for s, good in zip(self.seeds, ok) if good}
+
+    def on(self, seeds: Sequence[int]) -> Side:
+        """This side on ``seeds`` only, in their order."""
+        where = [self.seeds.index(s) for s in seeds]
+        return replace(self, seeds=tuple(seeds), final=self.final[where],
+                       after=self.after[where], collapsed=self.collapsed[where],
+                       change=self.change[where])
 
 
 @dataclass(frozen=True)
@@ -96,35 +108,24 @@ def _experts(spec: dict, seeds: Sequence[int]) -> dict[int, str]:  # type: ignor
     return {s: digests[s % len(experts)] for s in seeds}
 
 
-def _side(result: Path, student: dict, name: str, seeds: Sequence[int]) -> Side:  # type: ignore[type-arg]
+def _side(result: Path, student: dict, name: str) -> Side:  # type: ignore[type-arg]
+    """Arm ``name`` of a result's student outcomes, every seed it has."""
     arms = student.get("arms", {})
     if name not in arms:
         raise AblationRefused(f"{result} has no arm {name!r} (it has: {', '.join(arms)})")
     arm = arms[name]
     try:
-        where = [list(arm["seeds"]).index(s) for s in seeds]
-
         def at(key: str) -> np.ndarray:
-            return np.asarray([np.nan if v is None else v for v in arm[key]], dtype=float)[where]
+            return np.asarray([np.nan if v is None else v for v in arm[key]], dtype=float)
 
-        return Side(Path(result).name, name, arm.get("label", name), tuple(seeds), at("final"),
-                    at("after"), np.asarray(arm["collapsed"], dtype=bool)[where],
-                    at("change_last_20"))
+        return Side(Path(result).name, name, arm.get("label", name),
+                    tuple(int(s) for s in arm["seeds"]), at("final"), at("after"),
+                    np.asarray(arm["collapsed"], dtype=bool), at("change_last_20"))
     except KeyError as exc:
         raise AblationRefused(f"{result}/metrics.json: arm {name!r} has no {exc} (a report of "
                               "the third edition or later)") from None
-    except (TypeError, ValueError, IndexError) as exc:
+    except (TypeError, ValueError) as exc:
         raise AblationRefused(f"{result}/metrics.json: arm {name!r} is malformed: {exc}") from None
-
-
-def _finite(student: dict, name: str) -> set[int]:  # type: ignore[type-arg]
-    """The seeds of arm ``name`` whose final and after are numbers."""
-    arm = student.get("arms", {}).get(name, {})
-    try:
-        return {s for s, f, a in zip(arm["seeds"], arm["final"], arm["after"])
-                if f is not None and a is not None and np.isfinite(f) and np.isfinite(a)}
-    except (KeyError, TypeError):
-        return set()
 
 
 def load_pairs(base_dir: Path, variant_dir: Path, pairs: Sequence[tuple[str, str]],
@@ -169,13 +170,10 @@ def load_pairs(base_dir: Path, variant_dir: Path, pairs: Sequence[tuple[str, str
                               f"{windows[1]:,} frames): 'after' would not be the same blocks")
     out = []
     for base_arm, variant_arm in pairs:
-        for d, s, n in zip((base_dir, variant_dir), students, (base_arm, variant_arm)):
-            _side(d, s, n, [])  # a missing or malformed arm is named first
-        seeds_of = [set(s["arms"][n].get("seeds", []))
-                    for s, n in zip(students, (base_arm, variant_arm))]
-        finite = [_finite(s, n) for s, n in zip(students, (base_arm, variant_arm))]
-        seeds = sorted(seeds_of[0] & seeds_of[1] & finite[0] & finite[1])
-        dropped = tuple(sorted((seeds_of[0] | seeds_of[1]) - set(seeds)))
+        base, variant = (_side(d, st, n) for d, st, n in
+                         zip((base_dir, variant_dir), students, (base_arm, variant_arm)))
+        seeds = sorted(base.numbered() & variant.numbered())
+        dropped = tuple(sorted((set(base.seeds) | set(variant.seeds)) - set(seeds)))
         if len(seeds) < 2:
             raise AblationRefused(f"{base_arm} and {variant_arm} share {len(seeds)} seed(s) "
                                   "with numbers on both sides; a paired test needs two")
@@ -185,8 +183,7 @@ def load_pairs(base_dir: Path, variant_dir: Path, pairs: Sequence[tuple[str, str
                 raise AblationRefused(f"seed {seed} learned from different experts (weights "
                                       f"{str(experts[0][seed])[:12]} against "
                                       f"{str(experts[1][seed])[:12]}): the seeds do not pair")
-        out.append(Pair(_side(base_dir, students[0], base_arm, seeds),
-                        _side(variant_dir, students[1], variant_arm, seeds), dropped))
+        out.append(Pair(base.on(seeds), variant.on(seeds), dropped))
     return task, int(specs[0]["budget_frames"]), int(windows[0]), out
 
 
@@ -207,8 +204,7 @@ def ablation(base_dir: Path, variant_dir: Path, pairs: Sequence[tuple[str, str]]
         changes.append(tuple(mean_difference(s.change, np.zeros_like(s.change), rng, resamples)
                              for s in (p.base, p.variant)))
     adjusted = holm([c.test.p for c in tests])
-    comparisons = tuple(Comparison(c.key, c.what, c.test, p, c.family, c.arm, c.control,
-                                   c.outcome) for c, p in zip(tests, adjusted))
+    comparisons = tuple(replace(c, p_holm=p) for c, p in zip(tests, adjusted))
     return Ablation(task, Path(base_dir), Path(variant_dir), budget, window, tuple(paired),
                     comparisons, tuple(changes))  # type: ignore[arg-type]
 
